@@ -1,0 +1,23 @@
+"""Every accuracy knob of the solver in one place (mesh size and Ewald tolerance live in the scene)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+
+@dataclass(frozen=True)
+class QuadratureParams:
+    """Quadrature orders for the boundary integrals and where each applies.
+
+    A triangle is 'near' a target point x when dist(x, centroid) < near_ratio * diameter,
+    'mid' when < mid_ratio * diameter, else 'far'. The triangle that has x as a vertex
+    is integrated with a Duffy rule of singular_order x singular_order Gauss points.
+    """
+
+    singular_order: int = 6     # Gauss-Legendre points per direction of the Duffy square
+    near_ratio: float = 1.5     # near elements: subdivided rule
+    near_levels: int = 2        # near elements are split 4**near_levels times
+    near_degree: int = 5        # triangle rule degree on each sub-triangle
+    mid_ratio: float = 4.0
+    mid_degree: int = 5         # degree of the rule on mid elements
+    far_degree: int = 2         # degree of the rule on far elements
