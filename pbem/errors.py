@@ -8,3 +8,7 @@ class InputError(Exception):
         super().__init__(f"{key}: {message}")
         self.key = key
         self.message = message
+
+
+class SolverError(RuntimeError):
+    """The linear solver failed (singular factorisation, no convergence): one line, exit 1."""

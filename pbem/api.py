@@ -1,0 +1,202 @@
+"""User-facing pipeline: scene -> mesh -> Green's function -> PETSc operator -> tractions.
+
+Each stage is built only when the scene needs it: no Ewald set-up for an unbounded scene,
+no mesh, operator or PETSc for a scene without bodies.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .mesh import SurfaceMesh
+from .parameters import QuadratureParams
+from .scene import Scene
+
+
+def default_mesh_dir() -> Path:
+    """Return the mesh cache folder: $PBEM_MESH_DIR, else ./meshes."""
+    import os
+
+    return Path(os.environ.get("PBEM_MESH_DIR", "meshes"))
+
+
+def log(msg: str) -> None:
+    """Print one progress line to stderr (stdout stays clean for data)."""
+    print(f"pbem: {msg}", file=sys.stderr, flush=True)
+
+
+def build_green(scene: Scene):
+    """Return the Green's function the scene needs (free space, or Ewald for a box)."""
+    from .greens import make_green
+
+    if scene.box is None:
+        return make_green(None)
+    e = scene.ewald
+    return make_green(scene.box, tol=e.tol, xi=e.xi, images=e.images)
+
+
+def build_mesh(scene: Scene, cache_dir: Path | None = None, stats: dict | None = None) -> SurfaceMesh:
+    """Mesh every body of the scene (cached under cache_dir)."""
+    from .geometry import build_mesh as _build
+
+    return _build(scene.bodies, scene.box, scene.mesh_size,
+                  cache_dir or default_mesh_dir(), stats=stats)
+
+
+def null_space_constraints(mesh: SurfaceMesh) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Return (u, w) pairs, one per closed body: w.f = integral of f.n over it, u = its normals.
+
+    A uniform normal traction on a closed surface (a z-spanning tube included) produces no
+    velocity, so the first-kind operator has the nodal normal field in its null space.
+    """
+    n = mesh.n_nodes
+    out = []
+    nn = mesh.nodal_normals()
+    nb = mesh.node_body
+    na = mesh.normals_area / 2.0  # n_e * A_e
+    for b, closed in enumerate(mesh.body_closed):
+        if not closed:
+            continue
+        w = np.zeros((n, 3))
+        sel = mesh.body == b
+        for k in range(3):
+            np.add.at(w, mesh.tris[sel, k], na[sel] / 3.0)
+        u = np.where((nb == b)[:, None], nn, 0.0)
+        out.append((u.reshape(-1), w.reshape(-1)))
+    return out
+
+
+@dataclass
+class Solution:
+    """A solved scene: wall tractions and everything needed to evaluate the flow."""
+
+    scene: Scene
+    mesh: SurfaceMesh | None
+    green: Any
+    traction: np.ndarray            # (N, 3) fluid traction on the wall, mu U / a
+    forces: np.ndarray              # (n_bodies, 3) force of the fluid on each body, mu a U
+    quad: QuadratureParams = field(default_factory=QuadratureParams)
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def velocity(self, points: np.ndarray) -> np.ndarray:
+        """Return the fluid velocity (P, 3) at points (P, 3) from eq. 2.1."""
+        pts = np.atleast_2d(np.asarray(points, dtype=float))
+        v = np.tile(np.asarray(self.scene.flow, float), (len(pts), 1))
+        if self.mesh is None or self.mesh.n_nodes == 0:
+            return v
+        from .kernels import velocity
+
+        return v + velocity(pts, self.mesh, self.traction, self.green, self.quad)
+
+
+def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: str = "",
+                mesh_dir: Path | None = None, progress: Callable[[str], None] = log) -> Solution:
+    """Solve the wall tractions of a scene for its background flow (eqs 2.1, 2.11)."""
+    quad = quad or QuadratureParams()
+    t0 = time.perf_counter()
+    timings = {"mesh_s": 0.0, "assemble_s": 0.0, "factor_s": 0.0, "solve_s": 0.0}
+    info: dict[str, Any] = {"operator": None, "ewald": None, "ranks": 1}
+    if not scene.bodies:
+        progress("no bodies: the flow is the background flow; nothing to mesh or solve")
+        timings["total_s"] = time.perf_counter() - t0
+        info["timings"] = timings
+        info["mesh"] = {"nodes": 0, "elements": 0}
+        return Solution(scene, None, None, np.zeros((0, 3)), np.zeros((0, 3)), quad, info)
+
+    from .operator import WallOperator
+
+    stats: dict[str, Any] = {}
+    ta = time.perf_counter()
+    mesh = _mesh_on_rank0_first(scene, mesh_dir, stats)
+    timings["mesh_s"] = time.perf_counter() - ta
+    progress(f"mesh: {mesh.n_nodes} nodes, {mesh.n_elements} triangles "
+             f"({stats.get('cache_hits', 0)} from cache) in {timings['mesh_s']:.1f} s")
+    info["mesh"] = {"nodes": mesh.n_nodes, "elements": mesh.n_elements,
+                    "size": scene.mesh_size, **{k: v for k, v in stats.items() if k != "mesh_s"}}
+
+    tg = time.perf_counter()
+    green = build_green(scene)
+    if green.periodic:
+        info["ewald"] = green.describe() if hasattr(green, "describe") else green.params.to_dict()
+        progress(f"Ewald: {info['ewald']} ({time.perf_counter() - tg:.1f} s)")
+    timings["green_s"] = time.perf_counter() - tg
+
+    from .kernels import assemble_rows
+
+    def fill(i0: int, i1: int, out: np.ndarray) -> None:
+        assemble_rows(mesh, green, quad, i0, i1, out)
+
+    op = WallOperator(mesh.n_nodes, fill, constraints=null_space_constraints(mesh), prefix=prefix)
+    try:
+        progress(f"assembling the {3 * mesh.n_nodes}x{3 * mesh.n_nodes} wall operator "
+                 f"on {op.ranks} rank(s)")
+        op.assemble()
+        progress(f"factoring ({op.mat_type})")
+        op.factor()
+        rhs = np.tile(np.asarray(scene.flow, float), mesh.n_nodes)
+        x = op.solve(rhs)
+        cond = op.condition_estimate()
+        timings.update({k: float(v) for k, v in op.timings.items() if k in timings})
+        info["operator"] = {"n": op.n, "mat_type": op.mat_type, "condition_estimate": float(cond)}
+        info["ranks"] = op.ranks
+    finally:
+        op.destroy()
+    traction = x.reshape(-1, 3)
+    forces = mesh.integrate(traction)
+    timings["total_s"] = time.perf_counter() - t0
+    info["timings"] = timings
+    return Solution(scene, mesh, green, traction, forces, quad, info)
+
+
+def _mesh_on_rank0_first(scene: Scene, mesh_dir, stats) -> SurfaceMesh:
+    """Mesh on rank 0 first (it fills the cache), then on the other ranks (cache hits)."""
+    from petsc4py import PETSc
+
+    comm = PETSc.COMM_WORLD
+    if comm.getSize() == 1:
+        return build_mesh(scene, mesh_dir, stats)
+    mesh = build_mesh(scene, mesh_dir, stats) if comm.getRank() == 0 else None
+    comm.barrier()
+    if comm.getRank() != 0:
+        mesh = build_mesh(scene, mesh_dir, stats)
+    return mesh
+
+
+def summary_dict(sol: Solution) -> dict[str, Any]:
+    """Return the summary.json contract for a solution."""
+    bodies = []
+    for i, b in enumerate(sol.scene.bodies):
+        bodies.append({"name": b.name, "kind": b.kind,
+                       "force": [float(v) for v in sol.forces[i]] if len(sol.forces) else [0, 0, 0]})
+    return {
+        "pbem_version": __import__("pbem").__version__,
+        "units": "lengths a, velocity U, force mu*a*U, traction mu*U/a",
+        "bodies": bodies,
+        "mesh": sol.info.get("mesh"),
+        "operator": sol.info.get("operator"),
+        "ewald": sol.info.get("ewald"),
+        "flow": list(sol.scene.flow),
+        "box": list(sol.scene.box) if sol.scene.box else None,
+        "timings": sol.info.get("timings"),
+        "ranks": sol.info.get("ranks", 1),
+    }
+
+
+def write_outputs(sol: Solution, out: Path, extra: dict[str, Any] | None = None) -> None:
+    """Write summary.json and fields.h5/.xdmf (rank 0 only)."""
+    from .io import write_fields, write_json
+
+    if sol.info.get("rank", 0) != 0:
+        return
+    s = summary_dict(sol)
+    if extra:
+        s.update(extra)
+    if sol.mesh is not None:
+        write_fields(out, sol.mesh, sol.traction)
+    write_json(out / "summary.json", s)

@@ -1,0 +1,108 @@
+"""Command line: parse arguments and call the library. Nothing else lives here."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+from .errors import InputError
+
+EPILOG_PETSC = ("PETSc options (-ksp_type, -pc_type, -mat_type, -pc_factor_mat_solver_type, "
+                "-log_view, ...) may follow the arguments and reach the wall solver.")
+
+
+class _Parser(argparse.ArgumentParser):
+    """ArgumentParser whose usage errors are one line and exit status 2."""
+
+    def error(self, message: str):  # noqa: D401 - argparse API
+        print(f"pbem: error: {message} (see '{self.prog} --help')", file=sys.stderr)
+        sys.exit(2)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = _Parser(prog="pbem", description="Periodic Stokes boundary elements (see README.md).",
+                allow_abbrev=False)
+    sub = p.add_subparsers(dest="cmd", required=True, parser_class=_Parser)
+
+    r = sub.add_parser("run", help="solve a scene: wall tractions, body forces, fields",
+                       description="Solve SCENE and write DIR/summary.json and DIR/fields.h5 "
+                                   "(+ fields.xdmf for ParaView).", epilog=EPILOG_PETSC,
+                       allow_abbrev=False)
+    r.add_argument("scene", help="scene TOML file")
+    r.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    r.add_argument("--prefix", default="", help="PETSc options prefix of the wall solver")
+
+    m = sub.add_parser("mesh", help="mesh the bodies of a scene only",
+                       description="Mesh SCENE's bodies and write DIR/mesh.vtu and DIR/mesh.json.",
+                       allow_abbrev=False)
+    m.add_argument("scene")
+    m.add_argument("--out", required=True, metavar="DIR")
+
+    s = sub.add_parser("scene", help="print a built-in scene as TOML",
+                       description="Print a built-in scene (only 'paper' so far) to stdout.",
+                       allow_abbrev=False)
+    s.add_argument("name", choices=["paper"])
+    s.add_argument("--layout", default="staggered", choices=["staggered", "aligned"],
+                   help="pillar rows staggered by half a pitch (default) or aligned")
+    s.add_argument("--variant", default="coarse", choices=["coarse", "full"],
+                   help="coarse (quick) or full (the paper's resolution)")
+
+    c = sub.add_parser("converge", help="error against run time for one accuracy knob",
+                       description="Solve SCENE once per value of KEY and write "
+                                   "DIR/convergence.csv and DIR/convergence.png.",
+                       epilog=EPILOG_PETSC, allow_abbrev=False)
+    c.add_argument("scene")
+    c.add_argument("--vary", required=True, metavar="KEY=V1,V2,...",
+                   help="e.g. mesh.size=2,1.4,1 or ewald.tol=1e-3,1e-5,1e-7")
+    c.add_argument("--out", required=True, metavar="DIR")
+    c.add_argument("--reference", choices=["auto", "finest"], default="auto",
+                   help="auto: the analytic reference when the scene has one, else the finest run")
+    return p
+
+
+def _split_petsc(extra: list[str]) -> list[str]:
+    """Return the PETSc options among unparsed arguments; anything else is an error."""
+    for i, a in enumerate(extra):
+        if not a.startswith("-") and (i == 0 or not extra[i - 1].startswith("-")):
+            raise InputError(a, "unexpected argument (PETSc options start with '-')")
+        if a.startswith("--"):
+            raise InputError(a, "unknown option")
+    return extra
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Run the pbem command line; return the exit status."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    parser = _parser()
+    args, extra = parser.parse_known_args(argv)
+    try:
+        petsc_args = _split_petsc(extra)
+        if args.cmd == "scene":
+            if petsc_args:
+                raise InputError(petsc_args[0], "unexpected argument")
+            from .scene import paper_scene_toml
+
+            sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant))
+            return 0
+        from . import commands
+
+        if args.cmd == "run":
+            return commands.run(args.scene, args.out, petsc_args, prefix=args.prefix)
+        if args.cmd == "mesh":
+            if petsc_args:
+                raise InputError(petsc_args[0], "unexpected argument")
+            return commands.mesh(args.scene, args.out)
+        if args.cmd == "converge":
+            return commands.converge(args.scene, args.vary, args.out, petsc_args,
+                                     reference=args.reference)
+    except InputError as e:
+        print(f"pbem: error: {e.key}: {e.message}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("pbem: interrupted", file=sys.stderr)
+        return 130
+    return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,123 @@
+"""The library side of each command: validate everything first, compute, then write."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+from .errors import InputError, SolverError
+
+
+def _init_petsc(petsc_args: list[str]) -> None:
+    from .operator import init_petsc
+
+    init_petsc(petsc_args)
+
+
+def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "") -> int:
+    """Solve a scene and write summary.json and fields.h5/.xdmf into out."""
+    from .api import log, solve_scene, write_outputs
+    from .io import prepare_out
+    from .scene import load_scene
+
+    scene = load_scene(scene_path)
+    outp = prepare_out(out)
+    if scene.bodies:
+        _init_petsc(petsc_args)
+    elif petsc_args:
+        log("no bodies: PETSc options ignored")
+    try:
+        sol = solve_scene(scene, prefix=prefix)
+    except SolverError as e:
+        print(f"pbem: solver failed: {e}", file=sys.stderr)
+        return 1
+    write_outputs(sol, outp)
+    if sol.info.get("rank", 0) == 0:
+        _print_forces(sol)
+        log(f"wrote {outp / 'summary.json'}" + (f" and {outp / 'fields.xdmf'}" if sol.mesh else ""))
+    return 0
+
+
+def _print_forces(sol) -> None:
+    t = sol.info["timings"]
+    print(f"{'body':<16} {'kind':<8} {'Fx':>12} {'Fy':>12} {'Fz':>12}   (force of the fluid, mu a U)")
+    for b, f in zip(sol.scene.bodies, sol.forces):
+        print(f"{b.name:<16} {b.kind:<8} {f[0]:12.6g} {f[1]:12.6g} {f[2]:12.6g}")
+    op = sol.info.get("operator")
+    if op:
+        print(f"operator n={op['n']} {op['mat_type']} cond~{op['condition_estimate']:.3g}; "
+              f"mesh {t['mesh_s']:.2f} s, assemble {t['assemble_s']:.2f} s, factor "
+              f"{t['factor_s']:.2f} s, solve {t['solve_s']:.3f} s, total {t['total_s']:.2f} s")
+
+
+def mesh(scene_path: str, out: str) -> int:
+    """Mesh a scene's bodies; write out/mesh.vtu (ParaView) and out/mesh.json."""
+    import time
+
+    import meshio
+    import numpy as np
+
+    from .api import build_mesh, log
+    from .io import display_mesh, prepare_out, write_json
+    from .scene import load_scene
+
+    scene = load_scene(scene_path)
+    if not scene.bodies:
+        raise InputError("bodies", "the scene has no bodies to mesh")
+    outp = prepare_out(out)
+    stats: dict = {}
+    t0 = time.perf_counter()
+    m = build_mesh(scene, stats=stats)
+    dt = time.perf_counter() - t0
+    pts, tri, _ = display_mesh(m)
+    tmp = outp / ".mesh.tmp.vtu"
+    meshio.write(tmp, meshio.Mesh(pts, [("triangle", tri)], cell_data={"body": [m.body]}))
+    tmp.replace(outp / "mesh.vtu")
+    q = _quality(m)
+    info = {"nodes": m.n_nodes, "elements": m.n_elements, "mesh_s": dt,
+            "bodies": [{"name": n, "elements": int(np.sum(m.body == i)), "closed": bool(c)}
+                       for i, (n, c) in enumerate(zip(m.body_names, m.body_closed))],
+            "min_angle_deg": q[0], "mean_edge": q[1], "max_edge": q[2], **stats}
+    write_json(outp / "mesh.json", info)
+    print(f"{m.n_nodes} nodes, {m.n_elements} triangles, min angle {q[0]:.1f} deg, "
+          f"edges mean {q[1]:.3g} max {q[2]:.3g}; {dt:.2f} s")
+    log(f"wrote {outp / 'mesh.vtu'}")
+    return 0
+
+
+def _quality(m):
+    import numpy as np
+
+    v = m.verts
+    e = [v[:, 1] - v[:, 0], v[:, 2] - v[:, 1], v[:, 0] - v[:, 2]]
+    L = np.stack([np.linalg.norm(x, axis=1) for x in e], axis=1)
+    ang = []
+    for k in range(3):
+        a, b = -e[(k + 2) % 3], e[k]
+        c = np.sum(a * b, axis=1) / (np.linalg.norm(a, axis=1) * np.linalg.norm(b, axis=1))
+        ang.append(np.degrees(np.arccos(np.clip(c, -1, 1))))
+    return float(np.min(ang)), float(L.mean()), float(L.max())
+
+
+def converge(scene_path: str, vary: str, out: str, petsc_args: list[str],
+             reference: str = "auto") -> int:
+    """Solve a scene for several values of one key; write convergence.csv and .png."""
+    from .converge import run_convergence
+    from .io import prepare_out
+    from .scene import load_scene
+
+    scene = load_scene(scene_path)
+    if "=" not in vary:
+        raise InputError("--vary", "must be KEY=V1,V2,... (e.g. mesh.size=2,1.4,1)")
+    key, vals = vary.split("=", 1)
+    from .scene import override, parse_value
+
+    values = [parse_value(v.strip()) for v in vals.split(",") if v.strip()]
+    if len(values) < 2:
+        raise InputError("--vary", "needs at least two values")
+    scenes = [override(scene, key, v) for v in values]  # validates every value before any run
+    if not scene.bodies:
+        raise InputError("bodies", "the scene has no bodies: there is nothing to converge")
+    outp = prepare_out(out)
+    _init_petsc(petsc_args)
+    return run_convergence(scenes, key, values, outp, reference=reference)

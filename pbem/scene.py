@@ -1,0 +1,361 @@
+"""Scene files (TOML): parse, validate, and the paper's pillar scene.
+
+The keys are the public contract (docs/scene.md). Every problem is reported as an
+InputError naming the key, before anything is computed or written.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .errors import InputError
+
+# Allowed keys per section; anything else is an error (typos must not pass silently).
+_DOMAIN_KEYS = {"box", "flow"}
+_EWALD_KEYS = {"tol", "xi", "images"}
+_MESH_KEYS = {"size"}
+_BODY_KEYS = {
+    "pillar": {"kind", "name", "section", "center", "side", "radius"},
+    "sphere": {"kind", "name", "center", "radius"},
+    "mesh": {"kind", "name", "file"},
+}
+_TOP_KEYS = {"domain", "ewald", "mesh", "bodies"}
+
+DEFAULT_TOL = 1e-6
+DEFAULT_SIZE = 1.5
+
+
+@dataclass(frozen=True)
+class Body:
+    """One wall body: a z-spanning pillar, a sphere, or an imported surface mesh."""
+
+    kind: str
+    name: str
+    center: tuple[float, ...] = ()
+    section: str | None = None
+    side: float | None = None
+    radius: float | None = None
+    file: Path | None = None
+    key: str = ""  # "bodies[i]", for error messages
+
+    def half_extent_xy(self) -> tuple[float, float]:
+        """Return the half widths (x, y) of the body's footprint."""
+        if self.kind == "pillar" and self.section == "square":
+            return (self.side / 2, self.side / 2)
+        return (self.radius, self.radius)
+
+
+@dataclass(frozen=True)
+class EwaldSpec:
+    """Ewald summation request: a tolerance, or the paper's fixed truncation."""
+
+    tol: float | None = DEFAULT_TOL
+    xi: float | None = None
+    images: int | None = None
+
+
+@dataclass
+class Scene:
+    """A validated scene. `raw` is the parsed TOML, kept for overrides (pbem converge)."""
+
+    box: tuple[float, float, float] | None
+    flow: tuple[float, float, float]
+    ewald: EwaldSpec | None
+    mesh_size: float
+    bodies: list[Body]
+    raw: dict[str, Any] = field(repr=False, default_factory=dict)
+    base_dir: Path = Path(".")
+
+    @property
+    def periodic(self) -> bool:
+        return self.box is not None
+
+
+# --------------------------------------------------------------------------- helpers
+
+def _num(value: Any, key: str, positive: bool = False, nonneg: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise InputError(key, f"must be a number, got {value!r}")
+    v = float(value)
+    if not math.isfinite(v):
+        raise InputError(key, f"must be finite, got {value!r}")
+    if positive and v <= 0:
+        raise InputError(key, f"must be > 0, got {value!r}")
+    if nonneg and v < 0:
+        raise InputError(key, f"must be >= 0, got {value!r}")
+    return v
+
+
+def _vec(value: Any, key: str, n: int, positive: bool = False) -> tuple[float, ...]:
+    if not isinstance(value, list):
+        raise InputError(key, f"must be a list of {n} numbers, got {value!r}")
+    if len(value) != n:
+        raise InputError(key, f"must have {n} components, got {len(value)}")
+    return tuple(_num(v, f"{key}[{i}]", positive=positive) for i, v in enumerate(value))
+
+
+def _table(value: Any, key: str) -> dict:
+    if not isinstance(value, dict):
+        raise InputError(key, f"must be a table, got {value!r}")
+    return value
+
+
+def _check_keys(d: dict, allowed: set[str], prefix: str) -> None:
+    for k in d:
+        if k not in allowed:
+            raise InputError(f"{prefix}{k}", f"unknown key (allowed: {', '.join(sorted(allowed))})")
+
+
+# --------------------------------------------------------------------------- parsing
+
+def load_scene(path: str | Path) -> Scene:
+    """Read and validate a scene TOML file."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(str(path), "scene file not found")
+    try:
+        raw = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise InputError(str(path), f"not valid TOML ({e})") from None
+    except UnicodeDecodeError:
+        raise InputError(str(path), "not a text file") from None
+    return parse_scene(raw, base_dir=p.parent)
+
+
+def parse_scene(raw: dict[str, Any], base_dir: str | Path = ".") -> Scene:
+    """Validate a parsed scene dictionary and return a Scene."""
+    base_dir = Path(base_dir)
+    _check_keys(raw, _TOP_KEYS, "")
+    dom = _table(raw.get("domain", {}), "domain")
+    _check_keys(dom, _DOMAIN_KEYS, "domain.")
+    box = _vec(dom["box"], "domain.box", 3, positive=True) if "box" in dom else None
+    flow = _vec(dom.get("flow", [1.0, 0.0, 0.0]), "domain.flow", 3)
+
+    ewald = None
+    if "ewald" in raw:
+        ew = _table(raw["ewald"], "ewald")
+        _check_keys(ew, _EWALD_KEYS, "ewald.")
+        if box is None:
+            raise InputError("ewald", "only for periodic scenes (set domain.box or remove [ewald])")
+        if "tol" in ew and "images" in ew:
+            raise InputError("ewald.images", "give either ewald.tol or ewald.images (paper mode), not both")
+        xi = _num(ew["xi"], "ewald.xi", positive=True) if "xi" in ew else None
+        if "images" in ew:
+            im = ew["images"]
+            if isinstance(im, bool) or not isinstance(im, int) or im < 1:
+                raise InputError("ewald.images", f"must be a whole number >= 1, got {im!r}")
+            ewald = EwaldSpec(tol=None, xi=xi, images=im)
+        else:
+            tol = _num(ew.get("tol", DEFAULT_TOL), "ewald.tol", positive=True)
+            if tol >= 0.1:
+                raise InputError("ewald.tol", f"must be < 0.1, got {tol!r}")
+            if tol < 1e-12:
+                raise InputError("ewald.tol", f"must be >= 1e-12 (double precision), got {tol!r}")
+            ewald = EwaldSpec(tol=tol, xi=xi)
+    elif box is not None:
+        ewald = EwaldSpec()
+
+    msh = _table(raw.get("mesh", {}), "mesh")
+    _check_keys(msh, _MESH_KEYS, "mesh.")
+    size = _num(msh.get("size", DEFAULT_SIZE), "mesh.size", positive=True)
+
+    bl = raw.get("bodies", [])
+    if not isinstance(bl, list):
+        raise InputError("bodies", "must be an array of tables ([[bodies]])")
+    bodies = [_parse_body(b, i, box, base_dir) for i, b in enumerate(bl)]
+    names = [b.name for b in bodies]
+    for i, n in enumerate(names):
+        if names.index(n) != i:
+            raise InputError(f"bodies[{i}].name", f"duplicate name {n!r}")
+    if box is not None:
+        for b in bodies:
+            if b.kind != "mesh" and size > 0.25 * min(box):
+                raise InputError("mesh.size", f"{size} is too coarse for the box (must be <= min(box)/4)")
+    _check_overlaps(bodies, box)
+    return Scene(box=box, flow=flow, ewald=ewald, mesh_size=size, bodies=bodies,
+                 raw=copy.deepcopy(raw), base_dir=base_dir)
+
+
+def _parse_body(b: Any, i: int, box, base_dir: Path) -> Body:
+    key = f"bodies[{i}]"
+    b = _table(b, key)
+    kind = b.get("kind")
+    if kind not in _BODY_KEYS:
+        raise InputError(f"{key}.kind", f"must be one of pillar, sphere, mesh, got {kind!r}")
+    _check_keys(b, _BODY_KEYS[kind], f"{key}.")
+    name = b.get("name", f"{kind}{i}")
+    if not isinstance(name, str) or not name:
+        raise InputError(f"{key}.name", f"must be a non-empty string, got {name!r}")
+    if kind == "pillar":
+        if box is None:
+            raise InputError(f"{key}.kind", "a pillar spans the z period: it needs domain.box")
+        section = b.get("section", "square")
+        if section not in ("square", "circle"):
+            raise InputError(f"{key}.section", f"must be 'square' or 'circle', got {section!r}")
+        if "center" not in b:
+            raise InputError(f"{key}.center", "missing (x, y) of the pillar axis")
+        center = _vec(b["center"], f"{key}.center", 2)
+        if section == "square":
+            if "radius" in b:
+                raise InputError(f"{key}.radius", "a square pillar takes 'side', not 'radius'")
+            if "side" not in b:
+                raise InputError(f"{key}.side", "missing side of the square section")
+            return Body("pillar", name, center, "square", side=_num(b["side"], f"{key}.side", positive=True), key=key)
+        if "side" in b:
+            raise InputError(f"{key}.side", "a circular pillar takes 'radius', not 'side'")
+        if "radius" not in b:
+            raise InputError(f"{key}.radius", "missing radius of the circular section")
+        return Body("pillar", name, center, "circle", radius=_num(b["radius"], f"{key}.radius", positive=True), key=key)
+    if kind == "sphere":
+        if "center" not in b:
+            raise InputError(f"{key}.center", "missing (x, y, z) of the sphere")
+        if "radius" not in b:
+            raise InputError(f"{key}.radius", "missing radius of the sphere")
+        return Body("sphere", name, _vec(b["center"], f"{key}.center", 3),
+                    radius=_num(b["radius"], f"{key}.radius", positive=True), key=key)
+    # imported mesh
+    f = b.get("file")
+    if not isinstance(f, str) or not f:
+        raise InputError(f"{key}.file", "missing path of the surface mesh")
+    p = Path(f) if Path(f).is_absolute() else base_dir / f
+    if not p.is_file():
+        raise InputError(f"{key}.file", f"file not found: {p}")
+    return Body("mesh", name, file=p, key=key)
+
+
+# --------------------------------------------------------------------------- overlaps
+
+def _wrap(d: float, L: float | None) -> float:
+    """Return the minimum-image separation of d for period L (None: not periodic)."""
+    return d - L * round(d / L) if L else d
+
+
+def _pillar_sq_dist(b: Body, px: float, py: float, box) -> float:
+    """Return the distance from point (px, py) to the footprint of pillar b (periodic in x, y)."""
+    dx = abs(_wrap(px - b.center[0], box[0]))
+    dy = abs(_wrap(py - b.center[1], box[1]))
+    if b.section == "circle":
+        return max(math.hypot(dx, dy) - b.radius, 0.0)
+    h = b.side / 2
+    return math.hypot(max(dx - h, 0.0), max(dy - h, 0.0))
+
+
+def _check_overlaps(bodies: list[Body], box) -> None:
+    """Reject bodies that touch or overlap each other or their own periodic images."""
+    L = box if box is not None else (None, None, None)
+    for b in bodies:
+        if b.kind == "mesh" or box is None:
+            continue
+        hx, hy = b.half_extent_xy()
+        ext = [2 * hx, 2 * hy] + ([2 * b.radius] if b.kind == "sphere" else [])
+        for k, e in enumerate(ext):
+            if e >= box[k]:
+                raise InputError(f"{b.key}", f"{b.name!r} overlaps its own periodic image along "
+                                 f"{'xyz'[k]} (size {e:g} >= box {box[k]:g})")
+    for i, a in enumerate(bodies):
+        for j in range(i + 1, len(bodies)):
+            b = bodies[j]
+            if "mesh" in (a.kind, b.kind):
+                continue
+            if _overlap(a, b, L, box):
+                raise InputError(f"{b.key}", f"{b.name!r} overlaps {a.name!r}")
+
+
+def _overlap(a: Body, b: Body, L, box) -> bool:
+    if a.kind == "sphere" and b.kind == "sphere":
+        d = math.sqrt(sum(_wrap(a.center[k] - b.center[k], L[k]) ** 2 for k in range(3)))
+        return d <= a.radius + b.radius
+    if a.kind == "sphere" or b.kind == "sphere":
+        s, p = (a, b) if a.kind == "sphere" else (b, a)
+        return _pillar_sq_dist(p, s.center[0], s.center[1], box) <= s.radius
+    # two pillars: both footprints periodic in x, y
+    dx = abs(_wrap(a.center[0] - b.center[0], box[0]))
+    dy = abs(_wrap(a.center[1] - b.center[1], box[1]))
+    if a.section == "square" and b.section == "square":
+        return dx <= (a.side + b.side) / 2 and dy <= (a.side + b.side) / 2
+    if a.section == "circle" and b.section == "circle":
+        return math.hypot(dx, dy) <= a.radius + b.radius
+    sq, ci = (a, b) if a.section == "square" else (b, a)
+    return _pillar_sq_dist(sq, ci.center[0], ci.center[1], box) <= ci.radius
+
+
+# --------------------------------------------------------------------------- overrides
+
+def override(scene: Scene, key: str, value: Any) -> Scene:
+    """Return the scene re-validated with one dotted key (e.g. 'mesh.size') set to value."""
+    raw = copy.deepcopy(scene.raw)
+    parts = key.split(".")
+    if len(parts) != 2 or parts[0] not in ("domain", "ewald", "mesh"):
+        raise InputError(key, "can only vary domain.*, ewald.* or mesh.* keys (e.g. mesh.size)")
+    sec = raw.setdefault(parts[0], {})
+    if parts[0] == "ewald" and parts[1] == "tol":
+        sec.pop("images", None)
+    if parts[0] == "ewald" and parts[1] == "images":
+        sec.pop("tol", None)
+    sec[parts[1]] = value
+    return parse_scene(raw, base_dir=scene.base_dir)
+
+
+def parse_value(text: str) -> Any:
+    """Parse one command-line value as TOML (number, list, string) or fall back to a string."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        return text
+
+
+# --------------------------------------------------------------------------- paper scene
+
+# Our reading of Fig. 1: rows of two 15a pillars, 10a gaps, rows spanning x in [20a, 85a]
+# so that 90a remain downstream of the third row (the paper's l_st max = 90a).
+PAPER_BOX = (175.0, 50.0, 50.0)
+PAPER_SIDE = 15.0
+PAPER_ROWS_X = (27.5, 52.5, 77.5)
+
+
+def paper_bodies(layout: str = "staggered") -> list[dict[str, Any]]:
+    """Return the six square pillars of the paper (layout 'staggered' or 'aligned')."""
+    if layout not in ("staggered", "aligned"):
+        raise InputError("layout", f"must be 'staggered' or 'aligned', got {layout!r}")
+    out = []
+    for r, x in enumerate(PAPER_ROWS_X):
+        shift = 12.5 if (layout == "staggered" and r == 1) else 0.0
+        for c, y in enumerate((12.5, 37.5)):
+            yy = (y + shift) % PAPER_BOX[1]
+            out.append({"kind": "pillar", "name": f"row{r + 1}_{c + 1}", "section": "square",
+                        "center": [x, yy], "side": PAPER_SIDE})
+    return out
+
+
+def paper_scene_toml(layout: str = "staggered", variant: str = "coarse") -> str:
+    """Return the paper's scene (§2.1) as TOML text; 'full' is the paper's resolution."""
+    from .geometry import PAPER_MESH_SIZE
+
+    if variant not in ("coarse", "full"):
+        raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")
+    size, tol = (PAPER_MESH_SIZE, 1e-6) if variant == "full" else (3.0, 1e-4)
+    lines = [
+        f"# The paper's pillar array (seed paper §2.1, Fig. 1), layout = {layout!r}, variant = {variant!r}.",
+        "# Six square pillars 15a x 15a, 10a gaps, three rows spanning x in [20a, 85a];",
+        "# the staggered layout shifts the middle row by half a pitch in y (docs/scene.md).",
+        "[domain]",
+        f"box = [{PAPER_BOX[0]}, {PAPER_BOX[1]}, {PAPER_BOX[2]}]",
+        "flow = [1.0, 0.0, 0.0]",
+        "",
+        "[ewald]",
+        f"tol = {tol:g}",
+        "",
+        "[mesh]",
+        f"size = {size}" + ("   # the paper's resolution, ~1920 triangles per pillar" if variant == "full"
+                             else "   # coarse; `pbem scene paper --variant full` for the paper's"),
+    ]
+    for b in paper_bodies(layout):
+        lines += ["", "[[bodies]]", f'kind = "pillar"', f'name = "{b["name"]}"',
+                  f'section = "square"', f"center = [{b['center'][0]}, {b['center'][1]}]",
+                  f"side = {b['side']}"]
+    return "\n".join(lines) + "\n"
