@@ -1,0 +1,79 @@
+"""Command line contract: bad input is one line on stderr, exit 2, output untouched."""
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+PBEM = [sys.executable, "-m", "pbem.cli"]
+
+
+def run(*args, cwd=None):
+    return subprocess.run([*PBEM, *args], capture_output=True, text=True, cwd=cwd, timeout=120)
+
+
+BAD = {
+    "unknown_key": ('[domain]\nbox = [50.0, 50.0, 50.0]\ncolour = "red"\n', "domain.colour"),
+    "negative_size": ('[mesh]\nsize = -1.0\n', "mesh.size"),
+    "flow_length": ('[domain]\nflow = [1.0, 0.0]\n', "domain.flow"),
+    "non_numeric": ('[domain]\nbox = [50.0, "x", 50.0]\n', "domain.box[1]"),
+    "overlap": ('[domain]\nbox = [50.0, 50.0, 50.0]\n[[bodies]]\nkind = "sphere"\n'
+                'center = [0.0, 0.0, 0.0]\nradius = 2.0\n[[bodies]]\nkind = "sphere"\n'
+                'center = [49.0, 0.0, 0.0]\nradius = 2.0\n', "bodies[1]"),
+    "missing_file": ('[[bodies]]\nkind = "mesh"\nfile = "missing.msh"\n', "bodies[0].file"),
+    "not_toml": ('[domain\nbox = 1\n', "scene.toml"),
+}
+
+
+@pytest.mark.parametrize("name", sorted(BAD))
+def test_bad_scene_one_line_exit2_output_kept(tmp_path, name):
+    text, key = BAD[name]
+    (tmp_path / "scene.toml").write_text(text)
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "summary.json").write_text("previous result\n")
+    r = run("run", str(tmp_path / "scene.toml"), "--out", str(out))
+    assert r.returncode == 2, r.stderr
+    lines = r.stderr.strip().splitlines()
+    assert len(lines) == 1 and key in lines[0] and "Traceback" not in r.stderr, r.stderr
+    assert (out / "summary.json").read_text() == "previous result\n"
+    assert sorted(p.name for p in out.iterdir()) == ["summary.json"]
+
+
+def test_missing_scene_file(tmp_path):
+    r = run("run", str(tmp_path / "nope.toml"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "o").exists()
+
+
+def test_usage_error_is_one_line():
+    r = run("run")
+    assert r.returncode == 2 and len(r.stderr.strip().splitlines()) == 1
+
+
+def test_help_for_each_command():
+    for cmd in ("run", "mesh", "scene", "converge"):
+        r = run(cmd, "--help")
+        assert r.returncode == 0 and "usage: pbem" in r.stdout
+
+
+def test_scene_paper_roundtrip(tmp_path):
+    r = run("scene", "paper")
+    assert r.returncode == 0
+    p = tmp_path / "paper.toml"
+    p.write_text(r.stdout)
+    from pbem.scene import load_scene
+
+    sc = load_scene(p)
+    assert sc.box == (175.0, 50.0, 50.0) and len(sc.bodies) == 6
+
+
+def test_no_bodies_scene_needs_no_solver(tmp_path):
+    (tmp_path / "s.toml").write_text("[domain]\nflow = [1.0, 2.0, 3.0]\n")
+    r = run("run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"))
+    assert r.returncode == 0, r.stderr
+    import json
+
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["operator"] is None and s["ewald"] is None and s["bodies"] == []
