@@ -1,0 +1,50 @@
+"""One rank and two ranks (ScaLAPACK LU) give the same answer to 1e-8."""
+
+import json
+import os
+import shutil
+import subprocess
+import sys
+
+import pytest
+
+SCENE = """
+[domain]
+box = [12.0, 12.0, 12.0]
+[ewald]
+tol = 1e-6
+[mesh]
+size = 0.6
+[[bodies]]
+kind = "sphere"
+center = [6.0, 6.0, 6.0]
+radius = 1.5
+[[bodies]]
+kind = "pillar"
+section = "circle"
+center = [1.0, 1.0]
+radius = 1.0
+"""
+
+
+@pytest.mark.mpi
+@pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
+def test_one_and_two_ranks_agree(tmp_path):
+    (tmp_path / "s.toml").write_text(SCENE)
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
+               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1")
+    cmd = [sys.executable, "-m", "pbem.cli", "run", str(tmp_path / "s.toml")]
+    r1 = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=env, capture_output=True,
+                        text=True, timeout=600)
+    assert r1.returncode == 0, r1.stderr
+    r2 = subprocess.run(["mpiexec", "-n", "2"] + cmd + ["--out", str(tmp_path / "two")], env=env,
+                        capture_output=True, text=True, timeout=600)
+    assert r2.returncode == 0, r2.stderr
+    s1 = json.loads((tmp_path / "one" / "summary.json").read_text())
+    s2 = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert s1["ranks"] == 1 and s2["ranks"] == 2
+    assert s2["operator"]["mat_type"] == "scalapack"
+    for b1, b2 in zip(s1["bodies"], s2["bodies"]):
+        for f1, f2 in zip(b1["force"], b2["force"]):
+            assert abs(f1 - f2) <= 1e-8 * max(1.0, abs(f1)), (b1, b2)
