@@ -1,0 +1,572 @@
+"""Numba loops of the single-layer operator: operator rows at the nodes, velocity at points.
+
+Conventions (docs/design.md): G = I/r + r r^T/r^3 without prefactor, f the traction of the
+fluid on the wall (P1 nodal), and
+
+    operator rows   out[3a+al, 3j+be] = (1/8pi) int G_al,be(x_{i0+a} - y) phi_j(y) dS(y)
+    velocity        u(x) = -(1/8pi) int G(x - y) f(y) dS(y)          (v_inf not included)
+
+Periodic G is J^E = S + R (design.md). S, the free-space Stokeslet of the image of each
+element nearest the target, is integrated per (target, element) with tiered quadrature:
+Duffy at a vertex the target sits on, a subdivided rule for near elements, a mid and a far
+rule. R is smooth on the scale of the box, so it is used in P1-interpolated form: its
+values at node pairs R(x_i - y_j - s_ij) (s_ij the minimum-image shift of the pair)
+contracted with the consistent mass matrix. That differs from 'R of the element's image'
+only on the rare (target, element) pairs where a vertex's minimum image is not the
+element's image; those pairs get the exact correction G(r - s_ij) - G(r - s_e) (computed
+in the S loop, where the element's shift is known).
+
+The numba cores see arrays only; the Python wrappers below unpack SurfaceMesh, the Green
+object and QuadratureParams. All cores are compiled with cache=True: note that numba's
+cache is invalidated by edits to this file only, not by edits to pbem/greens.py (whose
+remainder_eval is compiled into the periodic cores) -- delete pbem/__pycache__/kernels*.nbi
+/ .nbc after changing greens.py.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numba as nb
+import numpy as np
+from numba import njit, prange
+
+from pbem import quadrature as qd
+from pbem.greens import remainder_eval
+
+INV8PI = 1.0 / (8.0 * math.pi)
+
+
+# --------------------------------------------------------------------------- small helpers
+@njit(cache=True, inline="always")
+def _g6(rx, ry, rz):
+    """Return the free-space Stokeslet (Gxx, Gyy, Gzz, Gxy, Gxz, Gyz) at r (no prefactor)."""
+    # a tuple (not an out array) so LLVM keeps the six values in registers in the hot loops
+    ir = 1.0 / math.sqrt(rx * rx + ry * ry + rz * rz)
+    ir3 = ir * ir * ir
+    return (ir + rx * rx * ir3, ir + ry * ry * ir3, ir + rz * rz * ir3,
+            rx * ry * ir3, rx * rz * ir3, ry * rz * ir3)
+
+
+@njit(cache=True, inline="always")
+def _nint(v):
+    """Return the nearest integer to v as float (ties up; the same rule everywhere)."""
+    return math.floor(v + 0.5)
+
+
+@njit(cache=True)
+def _apply_rule(xx, xy, xz, verts, e, bary, w, scale, acc):
+    """Add scale * sum_q w_q phi_m(y_q) G(x - y_q) to acc (3, 6) for element e (x pre-shifted)."""
+    for q in range(w.shape[0]):
+        b0 = bary[q, 0]
+        b1 = bary[q, 1]
+        b2 = bary[q, 2]
+        yx = b0 * verts[e, 0, 0] + b1 * verts[e, 1, 0] + b2 * verts[e, 2, 0]
+        yy = b0 * verts[e, 0, 1] + b1 * verts[e, 1, 1] + b2 * verts[e, 2, 1]
+        yz = b0 * verts[e, 0, 2] + b1 * verts[e, 1, 2] + b2 * verts[e, 2, 2]
+        g0, g1, g2, g3, g4, g5 = _g6(xx - yx, xy - yy, xz - yz)
+        c = scale * w[q]
+        for m in range(3):
+            cm = c * bary[q, m]
+            acc[m, 0] += cm * g0
+            acc[m, 1] += cm * g1
+            acc[m, 2] += cm * g2
+            acc[m, 3] += cm * g3
+            acc[m, 4] += cm * g4
+            acc[m, 5] += cm * g5
+
+
+@njit(cache=True)
+def _apply_remainder(xx, xy, xz, verts, e, bary, w, scale, vals, h, buf, acc):
+    """Add scale * sum_q w_q phi_m(y_q) R(x - y_q) to acc (3, 6) (x pre-shifted to the element image)."""
+    for q in range(w.shape[0]):
+        b0 = bary[q, 0]
+        b1 = bary[q, 1]
+        b2 = bary[q, 2]
+        yx = b0 * verts[e, 0, 0] + b1 * verts[e, 1, 0] + b2 * verts[e, 2, 0]
+        yy = b0 * verts[e, 0, 1] + b1 * verts[e, 1, 1] + b2 * verts[e, 2, 1]
+        yz = b0 * verts[e, 0, 2] + b1 * verts[e, 1, 2] + b2 * verts[e, 2, 2]
+        remainder_eval(vals, h, xx - yx, xy - yy, xz - yz, buf)
+        c = scale * w[q]
+        for m in range(3):
+            cm = c * bary[q, m]
+            for k in range(6):
+                acc[m, k] += cm * buf[k]
+
+
+@njit(cache=True)
+def _scatter_block(out, a, col, g, c):
+    """Add c * (symmetric 3x3 given as 6 components g) to out[3a:3a+3, col:col+3]."""
+    out[3 * a, col] += c * g[0]
+    out[3 * a, col + 1] += c * g[3]
+    out[3 * a, col + 2] += c * g[4]
+    out[3 * a + 1, col] += c * g[3]
+    out[3 * a + 1, col + 1] += c * g[1]
+    out[3 * a + 1, col + 2] += c * g[5]
+    out[3 * a + 2, col] += c * g[4]
+    out[3 * a + 2, col + 1] += c * g[5]
+    out[3 * a + 2, col + 2] += c * g[2]
+
+
+@njit(cache=True)
+def _element_shift(x, point, periodic, box, n):
+    """Set n (3,) to the lattice index of the image of `point` nearest x (zeros if not periodic)."""
+    for k in range(3):
+        n[k] = _nint((x[k] - point[k]) / box[k]) if periodic else 0.0
+
+
+@njit(cache=True)
+def _shift_correction(x, e, tris, nodes, verts, lam, areas, ne, box, dg):
+    """Fill dg (3, 6) with G(x-v_m-t_m L) - G(x-v_m-n_e L) for vertices whose minimum image t_m differs.
+
+    Return True when any vertex needed it. t_m = nint((x - node)/L) + lam[e, m] is the image the
+    node-pair remainder used; n_e the element's image used for S.
+    """
+    any_diff = False
+    for m in range(3):
+        j = tris[e, m]
+        t0 = _nint((x[0] - nodes[j, 0]) / box[0]) + lam[e, m, 0]
+        t1 = _nint((x[1] - nodes[j, 1]) / box[1]) + lam[e, m, 1]
+        t2 = _nint((x[2] - nodes[j, 2]) / box[2]) + lam[e, m, 2]
+        for c in range(6):
+            dg[m, c] = 0.0
+        if t0 == ne[0] and t1 == ne[1] and t2 == ne[2]:
+            continue
+        any_diff = True
+        rx = x[0] - verts[e, m, 0]
+        ry = x[1] - verts[e, m, 1]
+        rz = x[2] - verts[e, m, 2]
+        a = _g6(rx - t0 * box[0], ry - t1 * box[1], rz - t2 * box[2])
+        b = _g6(rx - ne[0] * box[0], ry - ne[1] * box[1], rz - ne[2] * box[2])
+        for c in range(6):
+            dg[m, c] = a[c] - b[c]
+    return any_diff
+
+
+# --------------------------------------------------------------------------- operator rows
+@njit(parallel=True, cache=True)
+def _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
+                       duffy_b, duffy_w, near_b, near_w, mid_b, mid_w, far_b, far_w,
+                       near2, mid2, i0, i1, out, ncorr):
+    """Add the S part of rows i0..i1 to out (3(i1-i0), 3N), plus the per-element R work of rmode.
+
+    rmode 1 (node pairs): add the image-shift corrections; ncorr (i1-i0,) receives the number
+    of corrected (target, element) pairs per row. rmode 2 (quadrature): add R integrated at
+    the far rule on far elements and the mid rule on all others. rmode 0: free space.
+    """
+    n_el = tris.shape[0]
+    for a in prange(i1 - i0):
+        i = i0 + a
+        x = np.empty(3)
+        xs = np.empty(3)
+        ne = np.empty(3)
+        acc = np.empty((3, 6))
+        dg = np.empty((3, 6))
+        buf = np.empty(6)
+        for k in range(3):
+            x[k] = nodes[i, k]
+        nc = 0
+        for e in range(n_el):
+            kv = -1
+            for m in range(3):
+                if tris[e, m] == i:
+                    kv = m
+            if kv >= 0:
+                # the target is vertex kv (up to a lattice vector): image that puts it on x
+                _element_shift(x, verts[e, kv], periodic, box, ne)
+            else:
+                _element_shift(x, cents[e], periodic, box, ne)
+            for k in range(3):
+                xs[k] = x[k] - ne[k] * box[k]
+            acc[:, :] = 0.0
+            scale = areas[e] * INV8PI
+            far = False
+            if kv >= 0:
+                _apply_rule(xs[0], xs[1], xs[2], verts, e, duffy_b[kv], duffy_w, scale, acc)
+            else:
+                d2 = 0.0
+                for k in range(3):
+                    d2 += (xs[k] - cents[e, k]) ** 2
+                if d2 < near2 * diam2[e]:
+                    _apply_rule(xs[0], xs[1], xs[2], verts, e, near_b, near_w, scale, acc)
+                elif d2 < mid2 * diam2[e]:
+                    _apply_rule(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, acc)
+                else:
+                    far = True
+                    _apply_rule(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, acc)
+            if rmode == 2:
+                if far:
+                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, vals, h, buf, acc)
+                else:
+                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, vals, h, buf, acc)
+            for m in range(3):
+                _scatter_block(out, a, 3 * tris[e, m], acc[m], 1.0)
+            if rmode == 1:
+                if _shift_correction(x, e, tris, nodes, verts, lam, areas, ne, box, dg):
+                    nc += 1
+                    # consistent element mass matrix: area/12 * (1 + delta_mm')
+                    c0 = areas[e] / 12.0 * INV8PI
+                    for m in range(3):
+                        for mp in range(3):
+                            cm = c0 * (2.0 if m == mp else 1.0)
+                            _scatter_block(out, a, 3 * tris[e, mp], dg[m], cm)
+        ncorr[a] = nc
+
+
+@njit(parallel=True, cache=True)
+def _remainder_rows(nodes, box, vals, h, mptr, mind, mval, i0, i1, out):
+    """Add (1/8pi) sum_j R(x_i - y_j - s_ij) M_jk to out rows of targets i0..i1 (node pairs)."""
+    n = nodes.shape[0]
+    for a in prange(i1 - i0):
+        i = i0 + a
+        buf = np.empty(6)
+        for j in range(n):
+            rx = nodes[i, 0] - nodes[j, 0]
+            ry = nodes[i, 1] - nodes[j, 1]
+            rz = nodes[i, 2] - nodes[j, 2]
+            rx -= box[0] * _nint(rx / box[0])
+            ry -= box[1] * _nint(ry / box[1])
+            rz -= box[2] * _nint(rz / box[2])
+            remainder_eval(vals, h, rx, ry, rz, buf)
+            for p in range(mptr[j], mptr[j + 1]):
+                _scatter_block(out, a, 3 * mind[p], buf, mval[p] * INV8PI)
+
+
+# --------------------------------------------------------------------------- velocity
+@njit(cache=True)
+def _graded_edges(center, width, grading, edges):
+    """Write panel edges of [0, 1] graded geometrically towards `center` (smallest panel `width`).
+
+    Return the number of panels. Panels grow by 1/grading away from center; width >= 0.5
+    (or a non-positive width) gives the single panel [0, 1].
+    """
+    if width >= 0.5 or width <= 0.0:
+        edges[0] = 0.0
+        edges[1] = 1.0
+        return 1
+    width = max(width, 1e-9)
+    tmp = np.empty(edges.shape[0])
+    n = 0
+    # left of center, walking down to 0
+    cur = width
+    while center - cur > 0.0 and n < 30:
+        tmp[n] = center - cur
+        n += 1
+        cur /= grading
+    nl = n
+    edges[0] = 0.0
+    for k in range(nl):
+        edges[1 + k] = tmp[nl - 1 - k]
+    m = nl + 1
+    if center > 0.0 and center < 1.0:
+        edges[m] = center
+        m += 1
+    cur = width
+    while center + cur < 1.0 and m < edges.shape[0] - 2:
+        edges[m] = center + cur
+        m += 1
+        cur /= grading
+    edges[m] = 1.0
+    return m
+
+
+@njit(cache=True)
+def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
+    """Add the near-singular integral of phi_m G(x - y) over element e to acc (3, 6).
+
+    Split the triangle at the point p of the element closest to x into three sub-triangles
+    (p, v_k, v_k+1), each with a Duffy map at p (radial s, angular t). The radial direction
+    uses geometric panels towards s = 0 down to |x - p|, the angular direction panels towards
+    the point of the far edge closest to p (where the integrand peaks when p is near the
+    element's boundary). For x on the element (|x - p| ~ 0) it is the plain Duffy split.
+    """
+    v0 = verts[e, 0]
+    v1 = verts[e, 1]
+    v2 = verts[e, 2]
+    e1 = v1 - v0
+    e2 = v2 - v0
+    # barycentric coordinates of the projection of x onto the plane
+    d = x - v0
+    a11 = e1 @ e1
+    a12 = e1 @ e2
+    a22 = e2 @ e2
+    det = a11 * a22 - a12 * a12
+    r1 = d @ e1
+    r2 = d @ e2
+    l1 = (a22 * r1 - a12 * r2) / det
+    l2 = (a11 * r2 - a12 * r1) / det
+    bp = np.array([1.0 - l1 - l2, l1, l2])
+    if bp[0] < 0.0 or bp[1] < 0.0 or bp[2] < 0.0:
+        # outside: closest point on the boundary (closest to x and to its projection alike)
+        best = 1e300
+        for k in range(3):
+            ka = k
+            kb = (k + 1) % 3
+            pa = verts[e, ka]
+            ed = verts[e, kb] - pa
+            t = ((x - pa) @ ed) / (ed @ ed)
+            t = min(1.0, max(0.0, t))
+            q = pa + t * ed
+            dist = np.sum((x - q) ** 2)
+            if dist < best:
+                best = dist
+                bp[:] = 0.0
+                bp[ka] = 1.0 - t
+                bp[kb] = t
+    p = bp[0] * v0 + bp[1] * v1 + bp[2] * v2
+    delta = math.sqrt(np.sum((x - p) ** 2))
+    area = areas[e]
+    ns = gs.shape[0]
+    sedges = np.empty(64)
+    tedges = np.empty(64)
+    bb = np.empty(3)
+    for k in range(3):
+        ka = k
+        kb = (k + 1) % 3
+        pa = verts[e, ka]
+        pb = verts[e, kb]
+        sub = 0.5 * math.sqrt(np.sum(np.cross(pa - p, pb - p) ** 2))
+        if sub <= 1e-13 * area:
+            continue
+        rmax = math.sqrt(max(np.sum((pa - p) ** 2), np.sum((pb - p) ** 2)))
+        nsp = _graded_edges(0.0, delta / rmax, grading, sedges)
+        # angular peak: point of edge (pa, pb) closest to p, width ~ its distance (and delta)
+        ab = pb - pa
+        lab = math.sqrt(ab @ ab)
+        tc = min(1.0, max(0.0, ((p - pa) @ ab) / (lab * lab)))
+        dc2 = np.sum((pa + tc * ab - p) ** 2)
+        ntp = _graded_edges(tc, math.sqrt(dc2 + delta * delta) / lab, grading, tedges)
+        for ip in range(nsp):
+            s0 = sedges[ip]
+            ds = sedges[ip + 1] - s0
+            for qs in range(ns):
+                s = s0 + ds * gs[qs]
+                for it in range(ntp):
+                    t0 = tedges[it]
+                    dt = tedges[it + 1] - t0
+                    for qt in range(ns):
+                        t = t0 + dt * gs[qt]
+                        # barycentric of y = p + s((1-t)(pa-p) + t(pb-p))
+                        for m in range(3):
+                            bb[m] = (1.0 - s) * bp[m]
+                        bb[ka] += s * (1.0 - t)
+                        bb[kb] += s * t
+                        yx = bb[0] * v0[0] + bb[1] * v1[0] + bb[2] * v2[0]
+                        yy = bb[0] * v0[1] + bb[1] * v1[1] + bb[2] * v2[1]
+                        yz = bb[0] * v0[2] + bb[1] * v1[2] + bb[2] * v2[2]
+                        g = _g6(x[0] - yx, x[1] - yy, x[2] - yz)
+                        c = scale * 2.0 * sub * s * ds * dt * gw[qs] * gw[qt]
+                        for m in range(3):
+                            cm = c * bb[m]
+                            for cc in range(6):
+                                acc[m, cc] += cm * g[cc]
+
+
+@njit(parallel=True, cache=True)
+def _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
+                f, mfe, gs, gw, grading, mid_b, mid_w, far_b, far_w, near2, mid2, u):
+    """Add -(1/8pi) int G(x-y) f(y) dS (S part + the per-element R work of rmode) to u (P, 3).
+
+    mfe (E, 3, 3): element mass matrix applied to the element's nodal f (for corrections).
+    rmode as in _single_layer_rows.
+    """
+    n_el = tris.shape[0]
+    for p in prange(points.shape[0]):
+        x = np.empty(3)
+        xs = np.empty(3)
+        ne = np.empty(3)
+        acc = np.empty((3, 6))
+        dg = np.empty((3, 6))
+        buf = np.empty(6)
+        for k in range(3):
+            x[k] = points[p, k]
+        ux = 0.0
+        uy = 0.0
+        uz = 0.0
+        for e in range(n_el):
+            _element_shift(x, cents[e], periodic, box, ne)
+            for k in range(3):
+                xs[k] = x[k] - ne[k] * box[k]
+            acc[:, :] = 0.0
+            d2 = 0.0
+            for k in range(3):
+                d2 += (xs[k] - cents[e, k]) ** 2
+            scale = areas[e] * INV8PI
+            far = False
+            if d2 < near2 * diam2[e]:
+                _near_singular(xs, verts, e, areas, gs, gw, grading, INV8PI, acc)
+            elif d2 < mid2 * diam2[e]:
+                _apply_rule(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, acc)
+            else:
+                far = True
+                _apply_rule(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, acc)
+            if rmode == 2:
+                if far:
+                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, vals, h, buf, acc)
+                else:
+                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, vals, h, buf, acc)
+            for m in range(3):
+                j = tris[e, m]
+                fx = f[j, 0]
+                fy = f[j, 1]
+                fz = f[j, 2]
+                ux -= acc[m, 0] * fx + acc[m, 3] * fy + acc[m, 4] * fz
+                uy -= acc[m, 3] * fx + acc[m, 1] * fy + acc[m, 5] * fz
+                uz -= acc[m, 4] * fx + acc[m, 5] * fy + acc[m, 2] * fz
+            if rmode == 1:
+                if _shift_correction(x, e, tris, nodes, verts, lam, areas, ne, box, dg):
+                    for m in range(3):
+                        fx = mfe[e, m, 0] * INV8PI
+                        fy = mfe[e, m, 1] * INV8PI
+                        fz = mfe[e, m, 2] * INV8PI
+                        ux -= dg[m, 0] * fx + dg[m, 3] * fy + dg[m, 4] * fz
+                        uy -= dg[m, 3] * fx + dg[m, 1] * fy + dg[m, 5] * fz
+                        uz -= dg[m, 4] * fx + dg[m, 5] * fy + dg[m, 2] * fz
+        u[p, 0] += ux
+        u[p, 1] += uy
+        u[p, 2] += uz
+
+
+@njit(parallel=True, cache=True)
+def _velocity_r(points, nodes, box, vals, h, mf, u):
+    """Add -(1/8pi) sum_j R(x - y_j - s_j) (M f)_j to u (P, 3) (P1-interpolated remainder)."""
+    n = nodes.shape[0]
+    for p in prange(points.shape[0]):
+        buf = np.empty(6)
+        ux = 0.0
+        uy = 0.0
+        uz = 0.0
+        for j in range(n):
+            rx = points[p, 0] - nodes[j, 0]
+            ry = points[p, 1] - nodes[j, 1]
+            rz = points[p, 2] - nodes[j, 2]
+            rx -= box[0] * _nint(rx / box[0])
+            ry -= box[1] * _nint(ry / box[1])
+            rz -= box[2] * _nint(rz / box[2])
+            remainder_eval(vals, h, rx, ry, rz, buf)
+            fx = mf[j, 0]
+            fy = mf[j, 1]
+            fz = mf[j, 2]
+            ux += buf[0] * fx + buf[3] * fy + buf[4] * fz
+            uy += buf[3] * fx + buf[1] * fy + buf[5] * fz
+            uz += buf[4] * fx + buf[5] * fy + buf[2] * fz
+        u[p, 0] -= ux * INV8PI
+        u[p, 1] -= uy * INV8PI
+        u[p, 2] -= uz * INV8PI
+
+
+# --------------------------------------------------------------------------- Python wrappers
+def _mesh_arrays(mesh, box):
+    """Return the contiguous per-element arrays the cores read (verts, areas, centroids, diam^2, lam)."""
+    verts = np.ascontiguousarray(mesh.verts, dtype=np.float64)
+    nodes = np.ascontiguousarray(mesh.nodes, dtype=np.float64)
+    tris = np.ascontiguousarray(mesh.tris, dtype=np.int64)
+    # lattice index of node minus unwrapped vertex (0 in free space)
+    lam = np.rint((nodes[tris] - verts) / box).astype(np.float64)
+    return (nodes, tris, verts, np.ascontiguousarray(mesh.areas), np.ascontiguousarray(mesh.centroids),
+            np.ascontiguousarray(mesh.diameters ** 2), lam)
+
+
+REMAINDER_MODES = {"nodes": 1, "quadrature": 2}
+
+
+def _green_arrays(green):
+    """Return (periodic, box (3,), table vals (nx,ny,nz,6), table h (3,)) for a Green object."""
+    if getattr(green, "periodic", False):
+        box = np.asarray(green.box, dtype=np.float64).reshape(3)
+        return (True, box, np.ascontiguousarray(green.table.vals, dtype=np.float64),
+                np.asarray(green.table.h, dtype=np.float64).reshape(3))
+    return False, np.ones(3), np.zeros((1, 1, 1, 6)), np.ones(3)
+
+
+def _remainder_mode(green, mesh, remainder: str) -> int:
+    """Return the core's rmode (0 free space, 1 node pairs, 2 quadrature) and check the table reach."""
+    if not getattr(green, "periodic", False):
+        return 0
+    if remainder not in REMAINDER_MODES:
+        raise ValueError(f"remainder must be one of {sorted(REMAINDER_MODES)}, got {remainder!r}")
+    mode = REMAINDER_MODES[remainder]
+    margin = np.min(getattr(green.table, "margin", 0.125 * np.min(green.box)))
+    if mode == 2 and mesh.n_elements and mesh.diameters.max() >= margin:
+        # quadrature points of the centroid-nearest image reach |r_k| <= L_k/2 + diameter
+        raise ValueError(f"remainder='quadrature' needs element diameters < table margin {margin:g}")
+    return mode
+
+
+def operator_rules(quad):
+    """Return the quadrature arrays of the operator: duffy (3, q, 3) per vertex, w, near, mid, far."""
+    db, dw = qd.duffy_rule(quad.singular_order)
+    duffy = np.ascontiguousarray(np.stack([qd.rotate_rule(db, k) for k in range(3)]))
+    nb_, nw = qd.subdivided_rule(quad.near_degree, quad.near_levels)
+    mb, mw = qd.triangle_rule(quad.mid_degree)
+    fb, fw = qd.triangle_rule(quad.far_degree)
+    return duffy, dw, nb_, nw, mb, mw, fb, fw
+
+
+def assemble_rows(mesh, green, quad, i0: int, i1: int, out: np.ndarray | None = None,
+                  *, remainder: str = "nodes", return_corrections: bool = False):
+    """Fill out (3*(i1-i0), 3N) with operator rows of nodes i0..i1 (1/8pi int G phi_j dS) and return it.
+
+    out may be C-ordered, F-ordered (e.g. a PETSc MatDense local array) or any strided float64
+    view; it is overwritten. Rows are written by the thread owning the target, so there are
+    no races in any layout (C order is fastest; numba compiles one specialisation per layout).
+    Periodic green: remainder="nodes" (default) uses R at node pairs with the P1 mass matrix
+    (O(h^2) in R, cost ~N per row); "quadrature" evaluates R at the element quadrature points
+    (converged to the table tolerance, several times slower). With return_corrections also
+    return the number of (target, element) pairs that received an image-shift correction.
+    """
+    n = mesh.n_nodes
+    if not (0 <= i0 <= i1 <= n):
+        raise ValueError(f"row range [{i0}, {i1}) outside [0, {n}]")
+    if out is None:
+        out = np.zeros((3 * (i1 - i0), 3 * n))
+    if out.shape != (3 * (i1 - i0), 3 * n) or out.dtype != np.float64:
+        raise ValueError(f"out must be float64 of shape {(3 * (i1 - i0), 3 * n)}, got {out.dtype} {out.shape}")
+    out[...] = 0.0
+    rmode = _remainder_mode(green, mesh, remainder)
+    periodic, box, vals, h = _green_arrays(green)
+    nodes, tris, verts, areas, cents, diam2, lam = _mesh_arrays(mesh, box)
+    rules = operator_rules(quad)
+    ncorr = np.zeros(i1 - i0, dtype=np.int64)
+    _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
+                       *rules, quad.near_ratio ** 2, quad.mid_ratio ** 2, i0, i1, out, ncorr)
+    if rmode == 1:
+        M = mesh.mass_matrix().tocsr()
+        M.sort_indices()
+        _remainder_rows(nodes, box, vals, h, M.indptr.astype(np.int64), M.indices.astype(np.int64),
+                        M.data.astype(np.float64), i0, i1, out)
+    if return_corrections:
+        return out, int(ncorr.sum())
+    return out
+
+
+def assemble(mesh, green, quad, *, remainder: str = "nodes") -> np.ndarray:
+    """Return the full dense (3N, 3N) operator (C order)."""
+    return assemble_rows(mesh, green, quad, 0, mesh.n_nodes, remainder=remainder)
+
+
+def velocity(points, mesh, f, green, quad, *, remainder: str = "nodes",
+             grading: float = 0.25) -> np.ndarray:
+    """Return the disturbance velocity -(1/8pi) int G(x - y) f(y) dS at points (P, 3): (P, 3).
+
+    f (N, 3) nodal P1 traction. Elements with dist(x, centroid) < near_ratio*diameter use the
+    near-singular split rule (singular_order^2 points per radial panel, panels shrinking by
+    `grading` down to the distance from x to the element); points on the wall are allowed.
+    """
+    points = np.ascontiguousarray(np.asarray(points, dtype=np.float64).reshape(-1, 3))
+    f = np.ascontiguousarray(np.asarray(f, dtype=np.float64).reshape(mesh.n_nodes, 3))
+    rmode = _remainder_mode(green, mesh, remainder)
+    periodic, box, vals, h = _green_arrays(green)
+    nodes, tris, verts, areas, cents, diam2, lam = _mesh_arrays(mesh, box)
+    gs, gw = qd._gauss01(quad.singular_order)
+    mb, mw = qd.triangle_rule(quad.mid_degree)
+    fb, fw = qd.triangle_rule(quad.far_degree)
+    fe = f[tris]  # (E, 3, 3)
+    mfe = np.ascontiguousarray((areas / 12.0)[:, None, None] * (fe + fe.sum(axis=1, keepdims=True)))
+    u = np.zeros_like(points)
+    _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
+                f, mfe, gs, gw, grading, mb, mw, fb, fw, quad.near_ratio ** 2, quad.mid_ratio ** 2, u)
+    if rmode == 1:
+        mf = np.ascontiguousarray(mesh.mass_matrix() @ f)
+        _velocity_r(points, nodes, box, vals, h, mf, u)
+    return u
