@@ -92,7 +92,8 @@ class Solution:
             return v
         from .kernels import velocity
 
-        return v + velocity(pts, self.mesh, self.traction, self.green, self.quad)
+        return v + velocity(pts, self.mesh, self.traction, self.green, self.quad,
+                            remainder=self.quad.remainder)
 
 
 def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: str = "",
@@ -130,9 +131,14 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
     from .kernels import assemble_rows
 
     def fill(i0: int, i1: int, out: np.ndarray) -> None:
-        assemble_rows(mesh, green, quad, i0, i1, out)
+        assemble_rows(mesh, green, quad, i0, i1, out, remainder=quad.remainder)
 
-    op = WallOperator(mesh.n_nodes, fill, constraints=null_space_constraints(mesh), prefix=prefix)
+    from .operator import mean_diagonal
+
+    # u_c scaled like the operator's diagonal keeps the augmented matrix's conditioning
+    scale = mean_diagonal(mesh.n_nodes, fill)
+    cons = [(scale * u, w) for u, w in null_space_constraints(mesh)]
+    op = WallOperator(mesh.n_nodes, fill, constraints=cons, prefix=prefix)
     try:
         progress(f"assembling the {3 * mesh.n_nodes}x{3 * mesh.n_nodes} wall operator "
                  f"on {op.ranks} rank(s)")
@@ -145,6 +151,7 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
         timings.update({k: float(v) for k, v in op.timings.items() if k in timings})
         info["operator"] = {"n": op.n, "mat_type": op.mat_type, "condition_estimate": float(cond)}
         info["ranks"] = op.ranks
+        info["rank"] = op.comm.getRank()
     finally:
         op.destroy()
     traction = x.reshape(-1, 3)

@@ -21,3 +21,7 @@ class QuadratureParams:
     mid_ratio: float = 4.0
     mid_degree: int = 5         # degree of the rule on mid elements
     far_degree: int = 2         # degree of the rule on far elements
+    # periodic remainder R = J^E - S: "nodes" evaluates R at node pairs and applies the P1
+    # mass matrix (error ~0.7 (h/L)^2, like the discretisation); "quadrature" evaluates it at
+    # every quadrature point (converges to the Ewald tolerance, 2-3x the assembly time)
+    remainder: str = "nodes"
