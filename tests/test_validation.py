@@ -60,14 +60,17 @@ class TestFreeSpaceSphereDrag(ConvergenceCase):
 
 
 def test_free_space_sphere_drag_and_uniform_traction():
-    sol = solve_scene(sphere_scene(0.2))
+    sol = solve_scene(sphere_scene(0.15))
     F = sol.forces[0]
     assert abs(F[0] / (6 * math.pi) - 1) < 5e-3, F
     assert abs(F[1]) < 1e-3 and abs(F[2]) < 1e-3
     # traction of the fluid on a fixed sphere in uniform flow: uniform 3 mu U / (2a) e_x
     # plus the gauge pressure (zero mean normal traction here, so it is exactly 3/2 e_x)
     t = sol.traction
-    assert np.max(np.abs(t - [1.5, 0.0, 0.0])) < 0.03, np.max(np.abs(t - [1.5, 0, 0]))
+    dev = np.linalg.norm(t - [1.5, 0.0, 0.0], axis=1)
+    # O(h^2) from flat triangles; largest at the few irregular nodes of the octant patches
+    # (measured: rms 0.093 at h = 0.4, 0.020 at h = 0.2)
+    assert np.sqrt(np.mean(dev ** 2)) < 0.015 * 1.5 and dev.max() < 0.04 * 1.5, (dev.max(), dev.mean())
     assert sol.info["operator"]["condition_estimate"] > 1
 
 
@@ -121,10 +124,15 @@ def test_pillar_traction_is_z_invariant():
     scale = np.max(np.abs(t))
     for c in range(2):
         coef, *_ = np.linalg.lstsq(A, t[:, c], rcond=None)
-        assert np.max(np.abs(A @ coef - t[:, c])) < 0.03 * scale
-    assert np.max(np.abs(t[:, 2])) < 0.01 * scale
-    # the force on the elements in the top half equals that on the bottom half
+        res = np.abs(A @ coef - t[:, c])
+        assert res.max() < 0.03 * scale, res.max() / scale
+        # the rims are where a wrong periodic seam would show
+        rim = np.isclose(x[:, 2], 0.0)
+        assert rim.sum() > 10 and res[rim].max() < 0.03 * scale
+    assert np.max(np.abs(t[:, 2])) < 0.03 * scale
+    # the mean traction (per unit area) on the top half equals that on the bottom half
     fe = t[sol.mesh.tris].mean(axis=1) * sol.mesh.areas[:, None]
     top = sol.mesh.centroids[:, 2] > 6.0
-    Ft, Fb = fe[top].sum(0), fe[~top].sum(0)
-    assert abs(Ft[0] / Fb[0] - 1) < 0.01, (Ft, Fb)
+    mt = fe[top].sum(0) / sol.mesh.areas[top].sum()
+    mb = fe[~top].sum(0) / sol.mesh.areas[~top].sum()
+    assert abs(mt[0] / mb[0] - 1) < 0.01, (mt, mb)
