@@ -147,8 +147,10 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
         op.factor()
         rhs = np.tile(np.asarray(scene.flow, float), mesh.n_nodes)
         x = op.solve(rhs)
-        cond = op.condition_estimate()
         timings.update({k: float(v) for k, v in op.timings.items() if k in timings})
+        tc = time.perf_counter()
+        cond = op.condition_estimate()  # ~10 more solves; timed on its own
+        timings["condition_s"] = time.perf_counter() - tc
         info["operator"] = {"n": op.n, "mat_type": op.mat_type, "condition_estimate": float(cond)}
         info["ranks"] = op.ranks
         info["rank"] = op.comm.getRank()

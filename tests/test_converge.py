@@ -1,0 +1,50 @@
+"""pbem converge: error against run time, with the analytic reference where one exists."""
+
+import csv
+import json
+import os
+import subprocess
+import sys
+
+import numpy as np
+
+from pbem.converge import hasimoto_K, observed_order
+
+SPHERE = '[mesh]\nsize = 0.5\n[[bodies]]\nkind = "sphere"\ncenter = [0.0, 0.0, 0.0]\nradius = 1.0\n'
+
+
+def pbem(*args, env=None):
+    return subprocess.run([sys.executable, "-m", "pbem.cli", *args], capture_output=True,
+                          text=True, timeout=600, env=env)
+
+
+def test_converge_mesh_size_against_stokes_drag(tmp_path):
+    (tmp_path / "s.toml").write_text(SPHERE)
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
+    r = pbem("converge", str(tmp_path / "s.toml"), "--vary", "mesh.size=0.6,0.42,0.3",
+             "--out", str(tmp_path / "c"), env=env)
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(tmp_path / "c" / "convergence.csv")))
+    assert [float(x["mesh.size"]) for x in rows] == [0.6, 0.42, 0.3]
+    err = np.array([float(x["rel_error"]) for x in rows])
+    # the reference is the analytic Stokes drag, so every run has an error, decreasing
+    assert np.all(err > 0) and np.all(np.diff(err) < 0)
+    info = json.loads((tmp_path / "c" / "convergence.json").read_text())
+    assert "Stokes" in info["reference"]
+    assert abs(info["observed_order"] - 2.0) < 0.3, info["observed_order"]
+    assert (tmp_path / "c" / "convergence.png").stat().st_size > 1000
+    assert len(list((tmp_path / "c" / "runs").glob("*/summary.json"))) == 3
+
+
+def test_converge_bad_value_exit2_nothing_written(tmp_path):
+    (tmp_path / "s.toml").write_text(SPHERE)
+    r = pbem("converge", str(tmp_path / "s.toml"), "--vary", "mesh.size=1,-1",
+             "--out", str(tmp_path / "c"))
+    assert r.returncode == 2 and "mesh.size" in r.stderr and len(r.stderr.splitlines()) == 1
+    assert not (tmp_path / "c").exists()
+
+
+def test_observed_order_and_hasimoto_limits():
+    h = np.array([1.0, 0.5, 0.25])
+    assert abs(observed_order(h, 3 * h ** 2) - 2.0) < 1e-12
+    assert hasimoto_K(1e-9) > 1 and abs(hasimoto_K(1e-9) - 1) < 2e-3  # K -> 1 + 1.76 phi^1/3
