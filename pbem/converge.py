@@ -60,6 +60,8 @@ def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
     from .api import log, solve_scene, summary_dict
     from .io import write_json
 
+    # warm-up: the first solve in a process pays for loading compiled kernels and PETSc
+    solve_scene(scenes[0], progress=lambda m: None)
     runs = []
     for s, v in zip(scenes, values):
         log(f"converge: {key} = {v}")
@@ -70,9 +72,9 @@ def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
         if sol.info.get("rank", 0) == 0:
             write_json(rd / "summary.json", summary_dict(sol))
     rank = runs[0][1].info.get("rank", 0)
-    ana = analytic_forces(scenes[-1]) if reference == "auto" else None
-    if ana is not None and key.startswith("domain."):
-        ana = None  # the reference itself changes with the domain
+    # an analytic reference measures the discretisation error, so it serves mesh knobs; for
+    # ewald.* the mesh error would swamp the Ewald error, so those compare with the finest run
+    ana = analytic_forces(scenes[-1]) if (reference == "auto" and key.startswith("mesh.")) else None
     if ana is not None:
         ref, ref_name = ana
         ref_idx = None

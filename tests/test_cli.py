@@ -77,3 +77,37 @@ def test_no_bodies_scene_needs_no_solver(tmp_path):
 
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["operator"] is None and s["ewald"] is None and s["bodies"] == []
+
+
+def test_run_writes_summary_and_paraview_fields(tmp_path):
+    """A fixed sphere in free space: summary.json contract and an XDMF that meshio reads."""
+    import json
+    import os
+
+    import h5py
+    import meshio
+    import numpy as np
+
+    (tmp_path / "s.toml").write_text('[mesh]\nsize = 0.5\n[[bodies]]\nkind = "sphere"\n'
+                                     'name = "ball"\ncenter = [0.0, 0.0, 0.0]\nradius = 1.0\n')
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
+    r = subprocess.run([*PBEM, "run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    s = json.loads((tmp_path / "o" / "summary.json").read_text())
+    assert s["bodies"][0]["name"] == "ball" and s["bodies"][0]["kind"] == "sphere"
+    assert 0.98 < s["bodies"][0]["force"][0] / (6 * np.pi) < 1.0  # inscribed mesh: from below
+    assert s["ewald"] is None and s["ranks"] == 1
+    assert s["operator"]["n"] == 3 * s["mesh"]["nodes"] and s["operator"]["condition_estimate"] > 1
+    assert set(s["timings"]) >= {"mesh_s", "assemble_s", "factor_s", "solve_s", "total_s"}
+    m = meshio.read(tmp_path / "o" / "fields.xdmf")
+    t = m.point_data["traction"]
+    assert m.cells_dict["triangle"].shape[0] == s["mesh"]["elements"]
+    with h5py.File(tmp_path / "o" / "fields.h5") as f:
+        assert np.allclose(f["wall/traction"][:], t)
+    # the force in summary.json is the integral of the traction in fields.h5
+    pts, tri = m.points, m.cells_dict["triangle"]
+    area = 0.5 * np.linalg.norm(np.cross(pts[tri[:, 1]] - pts[tri[:, 0]],
+                                         pts[tri[:, 2]] - pts[tri[:, 0]]), axis=1)
+    F = (t[tri].mean(axis=1) * area[:, None]).sum(0)
+    assert np.allclose(F, s["bodies"][0]["force"], rtol=1e-10, atol=1e-10)
