@@ -124,21 +124,38 @@ def _plot(rows, key, ref_name, order, path: Path) -> None:
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
 
     pts = [(r["time_s"], r["error"], r["value"]) for r in rows if r["error"]]
-    fig, ax = plt.subplots(figsize=(5.5, 4.2), dpi=120)
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.5, 4.0), dpi=110)
     if pts:
         t, e, v = zip(*pts)
         ax.loglog(t, e, "o-")
         for ti, ei, vi in pts:
-            ax.annotate(f"{key}={vi}", (ti, ei), textcoords="offset points", xytext=(5, 5),
-                        fontsize=8)
+            ax.annotate(f"{vi}", (ti, ei), textcoords="offset points", xytext=(5, 5), fontsize=8)
+        x = np.array([float(vi) for vi in v])
+        bx.loglog(x, e, "o-", label="measured")
+        if np.isfinite(order) and len(x) > 1:
+            c = np.polyfit(np.log(x), np.log(np.array(e)), 1)
+            xx = np.geomspace(x.min(), x.max(), 20)
+            bx.loglog(xx, np.exp(np.polyval(c, np.log(xx))), "--", label=f"fit: order {order:.2f}")
+        bx.legend(fontsize=8)
+        bx.set_xticks(x)
+        bx.set_xticklabels([f"{vi}" for vi in v], fontsize=8)
+        ax.set_xticks(t)
+        ax.set_xticklabels([f"{ti:.3g}" for ti in t], fontsize=8)
+    for a in (ax, bx):
+        a.grid(True, which="both", alpha=0.3)
+        for axis in (a.xaxis, a.yaxis):
+            axis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("run time (s)")
     ax.set_ylabel("relative error of the body forces")
-    ax.set_title(f"error against run time, {key}\nreference: {ref_name}; order {order:.2f}",
-                 fontsize=9)
-    ax.grid(True, which="both", alpha=0.3)
+    ax.set_title("error against run time", fontsize=10)
+    bx.set_xlabel(key)
+    bx.set_title(f"error against {key}", fontsize=10)
+    fig.suptitle(f"reference: {ref_name}", fontsize=9)
     fig.tight_layout()
-    fig.savefig(path.with_name("." + path.name), format="png")
+    tmp = path.with_name("." + path.name)
+    fig.savefig(tmp, format="png")
     plt.close(fig)
-    path.with_name("." + path.name).replace(path)
+    tmp.replace(path)
