@@ -4,6 +4,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 PBEM = [sys.executable, "-m", "pbem.cli"]
@@ -111,3 +112,30 @@ def test_run_writes_summary_and_paraview_fields(tmp_path):
                                          pts[tri[:, 2]] - pts[tri[:, 0]]), axis=1)
     F = (t[tri].mean(axis=1) * area[:, None]).sum(0)
     assert np.allclose(F, s["bodies"][0]["force"], rtol=1e-10, atol=1e-10)
+
+
+def test_mesh_command_writes_vtu_and_counts(tmp_path):
+    import json
+    import os
+
+    import meshio
+
+    (tmp_path / "s.toml").write_text('[domain]\nbox = [20.0, 20.0, 10.0]\n[mesh]\nsize = 1.0\n'
+                                     '[[bodies]]\nkind = "pillar"\nsection = "square"\n'
+                                     'center = [0.0, 10.0]\nside = 6.0\n')
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
+    r = subprocess.run([*PBEM, "mesh", str(tmp_path / "s.toml"), "--out", str(tmp_path / "m")],
+                       capture_output=True, text=True, timeout=120, env=env)
+    assert r.returncode == 0, r.stderr
+    info = json.loads((tmp_path / "m" / "mesh.json").read_text())
+    m = meshio.read(tmp_path / "m" / "mesh.vtu")
+    tri = m.cells_dict["triangle"]
+    assert len(tri) == info["elements"]
+    # the pillar crosses the face x = 0 and spans z: merged it is a torus (V - E + F = 0),
+    # displayed unmerged it is an open tube; its lateral area is exactly 4 * side * Lz
+    p = m.points
+    area = 0.5 * np.linalg.norm(np.cross(p[tri[:, 1]] - p[tri[:, 0]], p[tri[:, 2]] - p[tri[:, 0]]),
+                                axis=1).sum()
+    assert abs(area - 4 * 6.0 * 10.0) < 1e-9
+    assert info["nodes"] == info["elements"] // 2
+    assert list((tmp_path / "meshes").glob("*.vtu"))
