@@ -42,11 +42,13 @@ def build_green(scene: Scene):
 
 
 def build_mesh(scene: Scene, cache_dir: Path | None = None, stats: dict | None = None) -> SurfaceMesh:
-    """Mesh every body of the scene (cached under cache_dir)."""
+    """Mesh every body of the scene (cached under cache_dir), corner-graded if the scene asks."""
     from .geometry import build_mesh as _build
 
     return _build(scene.bodies, scene.box, scene.mesh_size,
-                  cache_dir or default_mesh_dir(), stats=stats)
+                  cache_dir or default_mesh_dir(), stats=stats,
+                  corner_size=scene.mesh_corner_size,
+                  corner_distance=scene.mesh_corner_distance)
 
 
 def null_space_constraints(mesh: SurfaceMesh) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -147,11 +149,13 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
         op.factor()
         rhs = np.tile(np.asarray(scene.flow, float), mesh.n_nodes)
         x = op.solve(rhs)
+        desc = _solver_description(op)  # iterations of this solve, not the estimate's
         timings.update({k: float(v) for k, v in op.timings.items() if k in timings})
         tc = time.perf_counter()
         cond = op.condition_estimate()  # ~10 more solves; timed on its own
         timings["condition_s"] = time.perf_counter() - tc
-        info["operator"] = {"n": op.n, "mat_type": op.mat_type, "condition_estimate": float(cond)}
+        info["operator"] = {"n": op.n, "mat_type": op.mat_type, "condition_estimate": float(cond),
+                            **desc}
         info["ranks"] = op.ranks
         info["rank"] = op.comm.getRank()
     finally:
@@ -161,6 +165,20 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
     timings["total_s"] = time.perf_counter() - t0
     info["timings"] = timings
     return Solution(scene, mesh, green, traction, forces, quad, info)
+
+
+def _solver_description(op) -> dict[str, Any]:
+    """Return the KSP/PC configuration that actually ran (after PETSc options)."""
+    ksp = op.ksp
+    pc = ksp.getPC()
+    d = {"ksp_type": ksp.getType(), "pc_type": pc.getType(),
+         "iterations": int(ksp.getIterationNumber())}
+    if pc.getType() == "lu":
+        try:
+            d["factor_solver_type"] = pc.getFactorSolverType()
+        except Exception:  # not every PETSc build answers before/after setup
+            pass
+    return d
 
 
 def _mesh_on_rank0_first(scene: Scene, mesh_dir, stats) -> SurfaceMesh:
