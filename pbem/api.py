@@ -74,6 +74,29 @@ def null_space_constraints(mesh: SurfaceMesh) -> list[tuple[np.ndarray, np.ndarr
     return out
 
 
+class _Progress:
+    """Report the fraction done and an ETA every few seconds of a long loop."""
+
+    def __init__(self, progress: Callable[[str], None], what: str, every_s: float = 5.0):
+        self.progress, self.what, self.every_s = progress, what, every_s
+        self.reset(0)
+
+    def reset(self, total: int, quiet: bool = False) -> None:
+        self.total, self.done, self.quiet = total, 0, quiet
+        self.t0 = self.last = time.perf_counter()
+
+    def advance(self, k: int) -> None:
+        self.done += k
+        now = time.perf_counter()
+        if self.quiet or self.total <= 0 or now - self.last < self.every_s or self.done >= self.total:
+            return
+        self.last = now
+        frac = self.done / self.total
+        eta = (now - self.t0) * (1 - frac) / max(frac, 1e-12)
+        self.progress(f"{self.what} {100 * frac:.0f}% ({self.done}/{self.total} rows of nodes), "
+                      f"ETA {eta:.0f} s")
+
+
 @dataclass
 class Solution:
     """A solved scene: wall tractions and everything needed to evaluate the flow."""
@@ -132,8 +155,11 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
 
     from .kernels import assemble_rows
 
+    ticker = _Progress(progress, "assembly")
+
     def fill(i0: int, i1: int, out: np.ndarray) -> None:
         assemble_rows(mesh, green, quad, i0, i1, out, remainder=quad.remainder)
+        ticker.advance(i1 - i0)
 
     from .operator import mean_diagonal
 
@@ -141,11 +167,15 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
     scale = mean_diagonal(mesh.n_nodes, fill)
     cons = [(scale * u, w) for u, w in null_space_constraints(mesh)]
     op = WallOperator(mesh.n_nodes, fill, constraints=cons, prefix=prefix)
+    lo, hi = op.node_range
+    ticker.reset(hi - lo, quiet=op.comm.getRank() != 0)
     try:
         progress(f"assembling the {3 * mesh.n_nodes}x{3 * mesh.n_nodes} wall operator "
                  f"on {op.ranks} rank(s)")
         op.assemble()
-        progress(f"factoring ({op.mat_type})")
+        n = op.n
+        progress(f"factoring ({op.mat_type}, 2/3 n^3 = {2 * n ** 3 / 3e9:.0f} GF: "
+                 f"~{2 * n ** 3 / 3e11:.0f} s at 100 GF/s)")
         op.factor()
         rhs = np.tile(np.asarray(scene.flow, float), mesh.n_nodes)
         x = op.solve(rhs)
