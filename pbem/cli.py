@@ -31,6 +31,11 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("scene", help="scene TOML file")
     r.add_argument("--out", required=True, metavar="DIR", help="output folder")
     r.add_argument("--prefix", default="", help="PETSc options prefix of the wall solver")
+    r.add_argument("--slice", type=float, default=None, metavar="Z",
+                   help="also write the fluid velocity on the plane z = Z (DIR/slice.h5, "
+                        "slice.xdmf, slice.png)")
+    r.add_argument("--slice-spacing", type=float, default=None, metavar="H",
+                   help="grid spacing of the slice (default: min(1, mesh.size))")
 
     m = sub.add_parser("mesh", help="mesh the bodies of a scene only",
                        description="Mesh SCENE's bodies and write DIR/mesh.vtu and DIR/mesh.json.",
@@ -87,7 +92,8 @@ def main(argv: list[str] | None = None) -> int:
         from . import commands
 
         if args.cmd == "run":
-            return commands.run(args.scene, args.out, petsc_args, prefix=args.prefix)
+            return commands.run(args.scene, args.out, petsc_args, prefix=args.prefix,
+                                slice_z=args.slice, slice_spacing=args.slice_spacing)
         if args.cmd == "mesh":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

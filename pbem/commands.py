@@ -14,13 +14,20 @@ def _init_petsc(petsc_args: list[str]) -> None:
     init_petsc(petsc_args)
 
 
-def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "") -> int:
+def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
+        slice_z: float | None = None, slice_spacing: float | None = None) -> int:
     """Solve a scene and write summary.json and fields.h5/.xdmf into out."""
+    import math
+
     from .api import log, solve_scene, write_outputs
     from .io import prepare_out
     from .scene import load_scene
 
     scene = load_scene(scene_path)
+    if slice_spacing is not None and not (math.isfinite(slice_spacing) and slice_spacing > 0):
+        raise InputError("--slice-spacing", f"must be > 0, got {slice_spacing}")
+    if slice_z is not None and not math.isfinite(slice_z):
+        raise InputError("--slice", f"must be a number, got {slice_z}")
     outp = prepare_out(out)
     if scene.bodies:
         _init_petsc(petsc_args)
@@ -32,10 +39,33 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "") -> i
         print(f"pbem: solver failed: {e}", file=sys.stderr)
         return 1
     write_outputs(sol, outp)
+    if slice_z is not None:
+        _slice(sol, outp, slice_z, slice_spacing)
     if sol.info.get("rank", 0) == 0:
         _print_forces(sol)
         log(f"wrote {outp / 'summary.json'}" + (f" and {outp / 'fields.xdmf'}" if sol.mesh else ""))
     return 0
+
+
+def _slice(sol, outp: Path, z0: float, spacing: float | None) -> None:
+    """Evaluate the velocity on the plane z = z0 and write slice.h5/.xdmf/.png (rank 0)."""
+    import time
+
+    from .api import log, plane_grid
+    from .io import plot_slice, write_slice
+
+    if sol.info.get("rank", 0) != 0:
+        return
+    if sol.mesh is None:
+        log("no bodies: the velocity is the background flow everywhere; no slice written")
+        return
+    t0 = time.perf_counter()
+    x, y, pts = plane_grid(sol, z0, spacing)
+    u = sol.velocity(pts).reshape(len(y), len(x), 3)
+    write_slice(outp, x, y, z0, u)
+    plot_slice(outp, x, y, z0, u)
+    log(f"slice z = {z0:g}: {len(x)} x {len(y)} points in {time.perf_counter() - t0:.1f} s "
+        f"-> {outp / 'slice.png'}")
 
 
 def _print_forces(sol) -> None:

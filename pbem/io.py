@@ -113,3 +113,72 @@ def write_fields(out: Path, mesh: SurfaceMesh, traction: np.ndarray,
     tx = _tmp(x)
     tx.write_text(xdmf)
     os.replace(tx, x)
+
+
+def write_slice(out: Path, x: np.ndarray, y: np.ndarray, z0: float, u: np.ndarray) -> None:
+    """Write the velocity u (ny, nx, 3) on the plane z = z0 to DIR/slice.h5 and slice.xdmf."""
+    import h5py
+
+    h5 = out / "slice.h5"
+    tmp = _tmp(h5)
+    with h5py.File(tmp, "w") as f:
+        f.attrs["description"] = f"pbem fluid velocity on the plane z = {z0} (units U)"
+        f.attrs["z"] = z0
+        f["x"] = x
+        f["y"] = y
+        f["velocity"] = u
+        # ParaView's XDMF 2DCoRectMesh wants a (1, ny, nx) block for a plane in 3D
+        f["velocity_3d"] = u[None]
+    os.replace(tmp, h5)
+    nx, ny = len(x), len(y)
+    dx = x[1] - x[0] if nx > 1 else 1.0
+    dy = y[1] - y[0] if ny > 1 else 1.0
+    xdmf = f"""<?xml version="1.0" ?>
+<Xdmf Version="3.0">
+  <Domain>
+    <Grid Name="slice" GridType="Uniform">
+      <Topology TopologyType="3DCoRectMesh" Dimensions="1 {ny} {nx}"/>
+      <Geometry GeometryType="ORIGIN_DXDYDZ">
+        <DataItem Dimensions="3" NumberType="Float" Format="XML">{z0} {y[0]} {x[0]}</DataItem>
+        <DataItem Dimensions="3" NumberType="Float" Format="XML">1.0 {dy} {dx}</DataItem>
+      </Geometry>
+      <Attribute Name="velocity" AttributeType="Vector" Center="Node">
+        <DataItem Dimensions="1 {ny} {nx} 3" NumberType="Float" Precision="8" Format="HDF">slice.h5:/velocity_3d</DataItem>
+      </Attribute>
+    </Grid>
+  </Domain>
+</Xdmf>
+"""
+    x_ = out / "slice.xdmf"
+    tx = _tmp(x_)
+    tx.write_text(xdmf)
+    os.replace(tx, x_)
+
+
+def plot_slice(out: Path, x: np.ndarray, y: np.ndarray, z0: float, u: np.ndarray) -> None:
+    """Draw DIR/slice.png: speed and streamlines on the plane z = z0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    speed = np.linalg.norm(u, axis=2)
+    w = 9.0
+    h = max(2.5, w * (y[-1] - y[0]) / max(x[-1] - x[0], 1e-9) + 1.2)
+    fig, ax = plt.subplots(figsize=(w, h), dpi=110)
+    im = ax.pcolormesh(x, y, speed, shading="auto", cmap="viridis")
+    # inside rigid bodies the velocity is zero up to discretisation noise: no streamlines there
+    still = speed < 0.05 * max(float(np.median(speed)), 1e-300)
+    ux = np.ma.masked_where(still, u[..., 0])
+    uy = np.ma.masked_where(still, u[..., 1])
+    ax.streamplot(x, y, ux, uy, color="w", linewidth=0.5, density=1.2, arrowsize=0.6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x / a")
+    ax.set_ylabel("y / a")
+    ax.set_title(f"|u| / U on the plane z = {z0:g} (eq. 2.1)", fontsize=10)
+    fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.tight_layout()
+    tmp = out / ".slice.png.tmp"
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, out / "slice.png")

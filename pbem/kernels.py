@@ -326,7 +326,8 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
         pa = verts[e, ka]
         pb = verts[e, kb]
         sub = 0.5 * math.sqrt(np.sum(np.cross(pa - p, pb - p) ** 2))
-        if sub <= 1e-13 * area:
+        # a target on (or within rounding of) an edge makes a sliver whose integral vanishes
+        if sub <= 1e-9 * area:
             continue
         rmax = math.sqrt(max(np.sum((pa - p) ** 2), np.sum((pb - p) ** 2)))
         nsp = _graded_edges(0.0, delta / rmax, grading, sedges)
@@ -354,7 +355,10 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
                         yx = bb[0] * v0[0] + bb[1] * v1[0] + bb[2] * v2[0]
                         yy = bb[0] * v0[1] + bb[1] * v1[1] + bb[2] * v2[1]
                         yz = bb[0] * v0[2] + bb[1] * v1[2] + bb[2] * v2[2]
-                        g = _g6(x[0] - yx, x[1] - yy, x[2] - yz)
+                        rx, ry, rz = x[0] - yx, x[1] - yy, x[2] - yz
+                        if rx * rx + ry * ry + rz * rz == 0.0:
+                            continue  # a measure-zero point of an integrable singularity
+                        g = _g6(rx, ry, rz)
                         c = scale * 2.0 * sub * s * ds * dt * gw[qs] * gw[qt]
                         for m in range(3):
                             cm = c * bb[m]

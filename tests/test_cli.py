@@ -139,3 +139,32 @@ def test_mesh_command_writes_vtu_and_counts(tmp_path):
     assert abs(area - 4 * 6.0 * 10.0) < 1e-9
     assert info["nodes"] == info["elements"] // 2
     assert list((tmp_path / "meshes").glob("*.vtu"))
+
+
+def test_run_slice_velocity_matches_stokes_solution(tmp_path):
+    """--slice Z writes the velocity on a plane; for a fixed sphere it is Stokes' solution."""
+    import os
+
+    import h5py
+
+    (tmp_path / "s.toml").write_text('[mesh]\nsize = 0.4\n[[bodies]]\nkind = "sphere"\n'
+                                     'center = [0.0, 0.0, 0.0]\nradius = 1.0\n')
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
+    r = subprocess.run([*PBEM, "run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"),
+                        "--slice", "0.5", "--slice-spacing", "0.5"],
+                       capture_output=True, text=True, timeout=300, env=env)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "o" / "slice.png").stat().st_size > 1000
+    assert "slice.h5:/velocity_3d" in (tmp_path / "o" / "slice.xdmf").read_text()
+    with h5py.File(tmp_path / "o" / "slice.h5") as f:
+        x, y, u = f["x"][:], f["y"][:], f["velocity"][:]
+    X, Y = np.meshgrid(x, y)
+    P = np.stack([X, Y, np.full_like(X, 0.5)], axis=-1)
+    rr = np.linalg.norm(P, axis=-1)
+    out = rr > 1.3
+    U = np.array([1.0, 0.0, 0.0])
+    xu = P @ U
+    exact = (U - 0.75 * (U / rr[..., None] + P * (xu / rr ** 3)[..., None])
+             - 0.25 * (U / rr[..., None] ** 3 - 3 * P * (xu / rr ** 5)[..., None]))
+    assert np.max(np.abs(u[out] - exact[out])) < 0.02
+    assert np.max(np.linalg.norm(u[rr < 0.8], axis=-1)) < 0.02  # inside the fixed sphere: at rest

@@ -136,3 +136,48 @@ def test_pillar_traction_is_z_invariant():
     mt = fe[top].sum(0) / sol.mesh.areas[top].sum()
     mb = fe[~top].sum(0) / sol.mesh.areas[~top].sum()
     assert abs(mt[0] / mb[0] - 1) < 0.01, (mt, mb)
+
+
+class TestFluxThroughPlaneIsMeanFlow(ConvergenceCase):
+    """Periodic box, k = 0 omitted: the flux through every x-plane is U Ly Lz (continuity).
+
+    Sampled on a plane between the pillar's images, where u is smooth, with the periodic
+    trapezoid rule (spectrally accurate); the error left is the discretisation's, O(h^2).
+    """
+
+    expected_rate = 2.0
+    tolerance = 0.3
+    sizes = (0.8, 0.55, 0.4)
+
+    def error(self, size):
+        Ly = Lz = 12.0
+        raw = {"domain": {"box": [20.0, Ly, Lz]}, "mesh": {"size": size}, "ewald": {"tol": 1e-6},
+               "bodies": [{"kind": "pillar", "section": "circle", "center": [10.0, 6.0],
+                           "radius": 3.0}]}
+        sol = solve_scene(parse_scene(raw))
+        n = 24
+        y, z = np.meshgrid((np.arange(n) + 0.5) * Ly / n, (np.arange(n) + 0.5) * Lz / n)
+        pts = np.column_stack([np.full(y.size, 3.0), y.ravel(), z.ravel()])
+        u = sol.velocity(pts)
+        assert abs(u[:, 1].mean()) < 1e-3 and abs(u[:, 2].mean()) < 1e-3
+        return abs(u[:, 0].mean() - 1.0)
+
+
+def test_velocity_on_the_wall_is_no_slip():
+    """Points exactly on a square pillar's faces and edges (some on mesh edges): u ~ 0."""
+    raw = {"domain": {"box": [30.0, 30.0, 10.0]}, "mesh": {"size": 1.0}, "ewald": {"tol": 1e-6},
+           "bodies": [{"kind": "pillar", "section": "square", "center": [15.0, 15.0], "side": 10.0}]}
+    sol = solve_scene(parse_scene(raw))
+    s = np.arange(10.0, 20.01, 0.5)
+    z = np.arange(0.0, 10.0, 0.5)
+    pts = []
+    for zz in z:
+        for t in s:
+            pts += [[t, 10.0, zz], [t, 20.0, zz], [10.0, t, zz], [20.0, t, zz]]
+    u = np.linalg.norm(sol.velocity(np.array(pts)), axis=1)
+    assert np.all(np.isfinite(u))
+    # no slip holds to the discretisation error between nodes (measured: median 1.7e-4, max
+    # 0.067 half a cell from a corner, where the traction is singular) and to the quadrature
+    # error at the collocation nodes (measured 3.4e-6)
+    assert np.median(u) < 2e-3 and u.max() < 0.1, (np.median(u), u.max())
+    assert np.abs(sol.velocity(sol.mesh.nodes[::7])).max() < 1e-4
