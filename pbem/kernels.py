@@ -17,10 +17,11 @@ element's image; those pairs get the exact correction G(r - s_ij) - G(r - s_e) (
 in the S loop, where the element's shift is known).
 
 The numba cores see arrays only; the Python wrappers below unpack SurfaceMesh, the Green
-object and QuadratureParams. All cores are compiled with cache=True: note that numba's
-cache is invalidated by edits to this file only, not by edits to pbem/greens.py (whose
-remainder_eval is compiled into the periodic cores) -- delete pbem/__pycache__/kernels*.nbi
-/ .nbc after changing greens.py.
+object and QuadratureParams. All cores are compiled with cache=True. Numba invalidates
+that cache only when this file changes, not when pbem/greens.py (whose remainder_eval is
+compiled into the periodic cores) does, so `_drop_stale_cache` below removes this module's
+cache files whenever the source of greens.py or kernels.py differs from the one they were
+compiled from.
 """
 
 from __future__ import annotations
@@ -33,6 +34,31 @@ from numba import njit, prange
 
 from pbem import quadrature as qd
 from pbem.greens import remainder_eval
+
+
+def _drop_stale_cache() -> None:
+    """Delete this module's numba cache files if greens.py or kernels.py changed since."""
+    import hashlib
+    from pathlib import Path
+
+    here = Path(__file__).resolve()
+    cache = here.parent / "__pycache__"
+    digest = hashlib.sha256()
+    for src in (here, here.parent / "greens.py"):
+        digest.update(src.read_bytes())
+    stamp = cache / "kernels.srchash"
+    try:
+        if stamp.is_file() and stamp.read_text() == digest.hexdigest():
+            return
+        for f in cache.glob("kernels.*.nb[ic]"):
+            f.unlink(missing_ok=True)
+        cache.mkdir(exist_ok=True)
+        stamp.write_text(digest.hexdigest())
+    except OSError:
+        pass  # a read-only install: numba then falls back to compiling in memory
+
+
+_drop_stale_cache()
 
 INV8PI = 1.0 / (8.0 * math.pi)
 
