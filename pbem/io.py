@@ -29,11 +29,16 @@ def _tmp(path: Path) -> Path:
     return path.with_name(f".{path.name}.tmp{os.getpid()}")
 
 
-def write_json(path: Path, data: dict[str, Any]) -> None:
-    """Write JSON atomically (a reader never sees a half-written file)."""
+def write_text(path: Path, text: str) -> None:
+    """Write a text file atomically (a reader never sees a half-written file)."""
     tmp = _tmp(path)
-    tmp.write_text(json.dumps(data, indent=2, default=_jsonable) + "\n")
+    tmp.write_text(text)
     os.replace(tmp, path)
+
+
+def write_json(path: Path, data: dict[str, Any]) -> None:
+    """Write JSON atomically."""
+    write_text(path, json.dumps(data, indent=2, default=_jsonable) + "\n")
 
 
 def _jsonable(o):
@@ -109,10 +114,7 @@ def write_fields(out: Path, mesh: SurfaceMesh, traction: np.ndarray,
   </Domain>
 </Xdmf>
 """
-    x = out / "fields.xdmf"
-    tx = _tmp(x)
-    tx.write_text(xdmf)
-    os.replace(tx, x)
+    write_text(out / "fields.xdmf", xdmf)
 
 
 def write_slice(out: Path, x: np.ndarray, y: np.ndarray, z0: float, u: np.ndarray) -> None:
@@ -149,10 +151,7 @@ def write_slice(out: Path, x: np.ndarray, y: np.ndarray, z0: float, u: np.ndarra
   </Domain>
 </Xdmf>
 """
-    x_ = out / "slice.xdmf"
-    tx = _tmp(x_)
-    tx.write_text(xdmf)
-    os.replace(tx, x_)
+    write_text(out / "slice.xdmf", xdmf)
 
 
 def plot_slice(out: Path, x: np.ndarray, y: np.ndarray, z0: float, u: np.ndarray) -> None:

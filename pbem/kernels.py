@@ -169,6 +169,15 @@ def _shift_correction(x, e, tris, nodes, verts, lam, areas, ne, box, dg):
     return any_diff
 
 
+@njit(cache=True)
+def _quadrature_remainder(far, xs, verts, e, far_b, far_w, mid_b, mid_w, scale, vals, h, buf, acc):
+    """Add R integrated with the far rule (far elements) or the mid rule (others) to acc."""
+    if far:
+        _apply_remainder(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, vals, h, buf, acc)
+    else:
+        _apply_remainder(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, vals, h, buf, acc)
+
+
 # --------------------------------------------------------------------------- operator rows
 @njit(parallel=True, cache=True)
 def _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
@@ -221,10 +230,8 @@ def _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, r
                     far = True
                     _apply_rule(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, acc)
             if rmode == 2:
-                if far:
-                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, vals, h, buf, acc)
-                else:
-                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, vals, h, buf, acc)
+                _quadrature_remainder(far, xs, verts, e, far_b, far_w, mid_b, mid_w, scale, vals, h,
+                                      buf, acc)
             for m in range(3):
                 _scatter_block(out, a, 3 * tris[e, m], acc[m], 1.0)
             if rmode == 1:
@@ -431,10 +438,8 @@ def _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, 
                 far = True
                 _apply_rule(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, acc)
             if rmode == 2:
-                if far:
-                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, vals, h, buf, acc)
-                else:
-                    _apply_remainder(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, vals, h, buf, acc)
+                _quadrature_remainder(far, xs, verts, e, far_b, far_w, mid_b, mid_w, scale, vals, h,
+                                      buf, acc)
             for m in range(3):
                 j = tris[e, m]
                 fx = f[j, 0]
