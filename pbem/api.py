@@ -31,6 +31,10 @@ def log(msg: str) -> None:
     print(f"pbem: {msg}", file=sys.stderr, flush=True)
 
 
+def _quiet(msg: str) -> None:
+    pass
+
+
 def build_green(scene: Scene):
     """Return the Green's function the scene needs (free space, or Ewald for a box)."""
     from .greens import make_green
@@ -135,8 +139,10 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
         info["mesh"] = {"nodes": 0, "elements": 0}
         return Solution(scene, None, None, np.zeros((0, 3)), np.zeros((0, 3)), quad, info)
 
-    from .operator import WallOperator
+    from .operator import WallOperator, _petsc
 
+    if _petsc().COMM_WORLD.getRank() != 0:
+        progress = _quiet  # one voice under mpiexec
     stats: dict[str, Any] = {}
     ta = time.perf_counter()
     mesh = _mesh_on_rank0_first(scene, mesh_dir, stats)
@@ -223,6 +229,21 @@ def _mesh_on_rank0_first(scene: Scene, mesh_dir, stats) -> SurfaceMesh:
     if comm.getRank() != 0:
         mesh = build_mesh(scene, mesh_dir, stats)
     return mesh
+
+
+def plane_grid(sol: Solution, z0: float, spacing: float | None = None):
+    """Return (x (nx,), y (ny,), points (ny*nx, 3)) covering the plane z = z0 of the scene."""
+    h = spacing or min(1.0, sol.scene.mesh_size)
+    if sol.scene.box is not None:
+        lo, hi = np.zeros(2), np.asarray(sol.scene.box[:2], float)
+    else:
+        v = sol.mesh.nodes[:, :2]
+        c, ext = 0.5 * (v.min(0) + v.max(0)), (v.max(0) - v.min(0))
+        lo, hi = c - 1.5 * ext, c + 1.5 * ext
+    nx, ny = (np.maximum(2, np.ceil((hi - lo) / h)).astype(int) + 1)
+    x, y = np.linspace(lo[0], hi[0], nx), np.linspace(lo[1], hi[1], ny)
+    X, Y = np.meshgrid(x, y)
+    return x, y, np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z0)])
 
 
 def summary_dict(sol: Solution) -> dict[str, Any]:

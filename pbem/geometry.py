@@ -14,6 +14,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import math
 import os
 import threading
 import time
@@ -48,6 +49,10 @@ MESH_ALGORITHM = 6
 # The count moves in jumps (number of segments on the rims and vertical edges), so the
 # value sits in the middle of the ~1920 plateau, where round-off cannot tip it over a jump.
 PAPER_MESH_SIZE = 1.95
+
+# Corner grading (mesh.corner_size): when mesh.corner_distance is not given, the size grows
+# from corner_size at a square pillar's vertical edge to mesh.size over this many mesh.size.
+CORNER_DISTANCE_FACTOR = 4.0
 
 _GMSH_LOCK = threading.Lock()  # gmsh keeps global state: one session at a time
 
@@ -112,13 +117,43 @@ def _gmsh_model(name: str):
                     gmsh.model.remove()
 
 
-def _set_size(size: float) -> None:
-    """Ask gmsh for a uniform target edge length `size` with the chosen 2D algorithm."""
-    gmsh.option.setNumber("Mesh.MeshSizeMin", size)
+def _set_size(size: float, min_size: float | None = None) -> None:
+    """Ask gmsh for target edge lengths in [min_size, size] (default uniform `size`)."""
+    gmsh.option.setNumber("Mesh.MeshSizeMin", size if min_size is None else min_size)
     gmsh.option.setNumber("Mesh.MeshSizeMax", size)
     gmsh.option.setNumber("Mesh.MeshSizeFromCurvature", 0)
     gmsh.option.setNumber("Mesh.MeshSizeFromPoints", 0)
     gmsh.option.setNumber("Mesh.Algorithm", MESH_ALGORITHM)
+
+
+def grading_distance(size: float, corner_size: float | None,
+                    distance: float | None = None) -> float | None:
+    """Return the grading distance (units of a) used for `corner_size`, or None if ungraded."""
+    if corner_size is None:
+        return None
+    return float(distance) if distance is not None else CORNER_DISTANCE_FACTOR * float(size)
+
+
+def _grade_towards(curves: list[int], size: float, corner_size: float, distance: float,
+                   length: float) -> None:
+    """Make the mesh size grow linearly from corner_size on `curves` to size at `distance`."""
+    field = gmsh.model.mesh.field
+    dist = field.add("Distance")
+    field.setNumbers(dist, "CurvesList", curves)
+    # The distance is taken to points sampled along each curve; a spacing of a quarter of
+    # corner_size keeps the sampling error (<= spacing / 2 at the edge) well below the size.
+    field.setNumber(dist, "Sampling", int(math.ceil(4.0 * length / corner_size)) + 1)
+    thr = field.add("Threshold")
+    field.setNumber(thr, "InField", dist)
+    field.setNumber(thr, "SizeMin", corner_size)
+    field.setNumber(thr, "SizeMax", size)
+    field.setNumber(thr, "DistMin", 0.0)
+    field.setNumber(thr, "DistMax", distance)
+    field.setNumber(thr, "Sigmoid", 0)  # linear ramp between DistMin and DistMax
+    field.setAsBackgroundMesh(thr)
+    # Sizes come from the field alone: interpolating the rims' sizes into the side faces
+    # would shrink elements far from the edges in the middle of each face.
+    gmsh.option.setNumber("Mesh.MeshSizeExtendFromBoundary", 0)
 
 
 def _triangles() -> tuple[np.ndarray, np.ndarray, dict[int, int]]:
@@ -158,9 +193,19 @@ def _lz(box: Sequence[float] | None) -> float:
     return float(box[2])
 
 
-def _pillar_raw(body: Any, box: Sequence[float], size: float) -> _RawMesh:
-    """Mesh an open tube z in [0, Lz] with periodic rims; return the unmerged raw mesh."""
+def _pillar_raw(body: Any, box: Sequence[float], size: float,
+                corner_size: float | None = None,
+                corner_dist: float | None = None) -> _RawMesh:
+    """Mesh an open tube z in [0, Lz] with periodic rims; return the unmerged raw mesh.
+
+    For a square section, `corner_size` (units of a) grades the mesh towards the four
+    vertical edges over `corner_dist` (default CORNER_DISTANCE_FACTOR * size); circles
+    ignore both.
+    """
     lz = _lz(box)
+    graded = body.section == "square" and corner_size is not None
+    if graded:
+        corner_dist = grading_distance(size, corner_size, corner_dist)
     cx, cy = (float(c) for c in body.center[:2])
     section = body.section
     with _gmsh_model("pillar"):
@@ -187,7 +232,15 @@ def _pillar_raw(body: Any, box: Sequence[float], size: float) -> _RawMesh:
         geo.synchronize()
         translate = [1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, lz, 0, 0, 0, 1]
         gmsh.model.mesh.setPeriodic(1, top, bottom, translate)
-        _set_size(size)
+        if graded:
+            # The traction is singular at the convex vertical edges (uniform meshes converge
+            # the drag slowly); the rims are graded too and the top rim still copies
+            # the bottom one node for node (setPeriodic above).
+            edges = sorted({abs(out[4 * i + k][1]) for i in range(len(bottom)) for k in (2, 3)})
+            _grade_towards(edges, size, corner_size, corner_dist, lz)
+            _set_size(size, min_size=corner_size)
+        else:
+            _set_size(size)
         gmsh.model.mesh.generate(2)
         points, tris, index = _triangles()
         partner = np.full(len(points), -1, dtype=np.int64)
@@ -251,9 +304,14 @@ def _check_rims(raw: _RawMesh) -> None:
         raise RuntimeError("pillar rims do not match node for node")
 
 
-def pillar_mesh(body: Any, box: Sequence[float], size: float) -> SurfaceMesh:
-    """Return an open z-periodic tube (rims merged) of target edge length `size`, normals outward."""
-    return _from_raw(_pillar_raw(body, box, size), body.name)
+def pillar_mesh(body: Any, box: Sequence[float], size: float, corner_size: float | None = None,
+                corner_distance: float | None = None) -> SurfaceMesh:
+    """Return an open z-periodic tube (rims merged) of target edge length `size`, normals outward.
+
+    `corner_size` / `corner_distance` (units of a) grade a square section towards its
+    vertical edges (see _pillar_raw).
+    """
+    return _from_raw(_pillar_raw(body, box, size, corner_size, corner_distance), body.name)
 
 
 def sphere_mesh(body: Any, size: float) -> SurfaceMesh:
@@ -365,7 +423,13 @@ def import_mesh(body: Any, key: str | None = None) -> SurfaceMesh:
 # --------------------------------------------------------------------------- cache
 
 
-def cache_key(body: Any, box: Sequence[float] | None, size: float) -> str:
+def _graded(body: Any, corner_size: float | None) -> bool:
+    """Return True when corner grading applies to the body (square pillars only)."""
+    return corner_size is not None and body.kind == "pillar" and body.section == "square"
+
+
+def cache_key(body: Any, box: Sequence[float] | None, size: float,
+              corner_size: float | None = None, corner_distance: float | None = None) -> str:
     """Return the hex hash of everything that determines a generated body mesh."""
     spec: dict[str, Any] = {"kind": body.kind, "size": float(size),
                             "center": [float(c) for c in body.center],
@@ -376,6 +440,10 @@ def cache_key(body: Any, box: Sequence[float] | None, size: float) -> str:
         spec["box"] = [float(b) for b in box]
         if body.section == "square":
             spec["side"] = float(body.side)
+            if _graded(body, corner_size):
+                # Only graded meshes carry these entries, so uniform meshes keep their keys.
+                spec["corner_size"] = float(corner_size)
+                spec["corner_distance"] = grading_distance(size, corner_size, corner_distance)
         else:
             spec["radius"] = float(body.radius)
     else:
@@ -410,16 +478,22 @@ def _read_raw(path: Path, lz: float) -> _RawMesh | None:
         return None
 
 
-def _generate(body: Any, box: Sequence[float] | None, size: float) -> _RawMesh:
+def _generate(body: Any, box: Sequence[float] | None, size: float,
+              corner_size: float | None = None, corner_distance: float | None = None) -> _RawMesh:
     """Mesh one pillar or sphere with gmsh."""
     if body.kind == "pillar":
-        return _pillar_raw(body, box, size)
+        return _pillar_raw(body, box, size, corner_size, corner_distance)
     return _sphere_raw(body, size)
 
 
 def build_mesh(bodies: Sequence[Any], box: Sequence[float] | None, size: float,
-               cache_dir: Path | None = None, stats: dict | None = None) -> SurfaceMesh:
+               cache_dir: Path | None = None, stats: dict | None = None,
+               corner_size: float | None = None,
+               corner_distance: float | None = None) -> SurfaceMesh:
     """Mesh every body in order and merge them; reuse cached gmsh meshes from `cache_dir`.
+
+    `corner_size` / `corner_distance` (units of a) grade square pillars towards their
+    vertical edges; circular pillars and spheres ignore them.
 
     `stats`, if given, is filled with cache_hits, generated, imported (counts) and mesh_s
     (wall seconds spent here).
@@ -441,13 +515,14 @@ def build_mesh(bodies: Sequence[Any], box: Sequence[float] | None, size: float,
         raw = None
         path = None
         if cache_dir is not None:
-            path = Path(cache_dir) / f"{body.kind}-{cache_key(body, box, size)}.vtu"
+            key = cache_key(body, box, size, corner_size, corner_distance)
+            path = Path(cache_dir) / f"{body.kind}-{key}.vtu"
             if path.is_file():
                 raw = _read_raw(path, lz)
         if raw is not None:
             hits += 1
         else:
-            raw = _generate(body, box, size)
+            raw = _generate(body, box, size, corner_size, corner_distance)
             generated += 1
             if path is not None:
                 _write_raw(raw, path)

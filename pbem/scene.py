@@ -18,7 +18,7 @@ from .errors import InputError
 # Allowed keys per section; anything else is an error (typos must not pass silently).
 _DOMAIN_KEYS = {"box", "flow"}
 _EWALD_KEYS = {"tol", "xi", "images"}
-_MESH_KEYS = {"size"}
+_MESH_KEYS = {"size", "corner_size", "corner_distance"}
 _BODY_KEYS = {
     "pillar": {"kind", "name", "section", "center", "side", "radius"},
     "sphere": {"kind", "name", "center", "radius"},
@@ -70,6 +70,8 @@ class Scene:
     bodies: list[Body]
     raw: dict[str, Any] = field(repr=False, default_factory=dict)
     base_dir: Path = Path(".")
+    mesh_corner_size: float | None = None      # edge size at square pillars' vertical edges
+    mesh_corner_distance: float | None = None  # distance over which it grows to mesh_size
 
     @property
     def periodic(self) -> bool:
@@ -163,6 +165,16 @@ def parse_scene(raw: dict[str, Any], base_dir: str | Path = ".") -> Scene:
     msh = _table(raw.get("mesh", {}), "mesh")
     _check_keys(msh, _MESH_KEYS, "mesh.")
     size = _num(msh.get("size", DEFAULT_SIZE), "mesh.size", positive=True)
+    corner_size = corner_dist = None
+    if "corner_size" in msh:
+        corner_size = _num(msh["corner_size"], "mesh.corner_size", positive=True)
+        if corner_size > size:
+            raise InputError("mesh.corner_size", f"must be <= mesh.size ({size:g}), got {corner_size:g}")
+    if "corner_distance" in msh:
+        if corner_size is None:
+            # Alone it would do nothing: most likely corner_size was forgotten or misspelt.
+            raise InputError("mesh.corner_distance", "needs mesh.corner_size")
+        corner_dist = _num(msh["corner_distance"], "mesh.corner_distance", positive=True)
 
     bl = raw.get("bodies", [])
     if not isinstance(bl, list):
@@ -178,7 +190,8 @@ def parse_scene(raw: dict[str, Any], base_dir: str | Path = ".") -> Scene:
                 raise InputError("mesh.size", f"{size} is too coarse for the box (must be <= min(box)/4)")
     _check_overlaps(bodies, box)
     return Scene(box=box, flow=flow, ewald=ewald, mesh_size=size, bodies=bodies,
-                 raw=copy.deepcopy(raw), base_dir=base_dir)
+                 raw=copy.deepcopy(raw), base_dir=base_dir, mesh_corner_size=corner_size,
+                 mesh_corner_distance=corner_dist)
 
 
 def _parse_body(b: Any, i: int, box, base_dir: Path) -> Body:

@@ -274,3 +274,129 @@ def test_gmsh_is_silent_and_finalized(capfd):
         pillar_mesh(SimpleNamespace(kind="pillar", name="bad", section="hexagon",
                                     center=(0.0, 0.0)), BOX, 1.0)
     assert not geometry.gmsh.isInitialized()  # finalized on the error path too
+
+
+# --------------------------------------------------------------------------- corner grading
+
+
+def edge_distance(points, center=(20.0, 25.0), side=8.0):
+    """Return the xy distance (P,) of points on a square tube to its nearest vertical edge."""
+    dx = np.abs(points[:, 0] - center[0]) - side / 2
+    dy = np.abs(points[:, 1] - center[1]) - side / 2
+    return np.hypot(dx, dy)  # one of dx, dy is 0 on the tube's faces
+
+
+def edge_lengths(m):
+    """Return the mean edge length (E,) of every triangle."""
+    v = m.verts
+    return np.linalg.norm(v[:, [1, 2, 0]] - v, axis=2).mean(axis=1)
+
+
+def test_graded_square_keeps_rims_topology_and_exact_area():
+    side = 8.0
+    body = square(side=side)
+    raw = geometry._pillar_raw(body, BOX, 2.0, 0.4, 3.0)  # checks the rims itself, too
+    top = raw.partner >= 0
+    bottom = np.abs(raw.points[:, 2]) < 1e-12
+    assert top.sum() == bottom.sum() > 4 * side / 2.0  # rims graded: more than uniform
+    assert np.array_equal(np.sort(raw.partner[top]), np.flatnonzero(bottom))
+    m = pillar_mesh(body, BOX, 2.0, corner_size=0.4, corner_distance=3.0)
+    chi, counts = euler(m)
+    assert chi == 0 and np.all(counts == 2)
+    assert m.n_nodes * 2 == m.n_elements
+    assert m.areas.sum() == pytest.approx(4 * side * LZ, rel=1e-12)
+    x = m.centroids - np.array([20.0, 25.0, 0.0])
+    x[:, 2] = 0.0
+    assert np.all(np.einsum("ij,ij->i", x, m.normals) > 0)  # still outward
+    assert np.sum(np.einsum("ij,ij->i", x, m.normals) * m.areas) == pytest.approx(
+        2 * side**2 * LZ, rel=1e-12)
+
+
+def test_graded_sizes_follow_the_linear_ramp():
+    size, corner, dist = 2.0, 0.4, 3.0
+    side = 16.0  # faces wide enough for an ungraded middle (d up to 8)
+    m = pillar_mesh(square(side=side), BOX, size, corner_size=corner, corner_distance=dist)
+    d = edge_distance(m.centroids, side=side)
+    h = edge_lengths(m)
+    near, far = h[d < 0.5 * corner], h[d > dist + size]
+    print(f"graded: {m.n_nodes} nodes, edge length {near.mean():.3f} at the edges, "
+          f"{far.mean():.3f} beyond corner_distance")
+    assert near.mean() == pytest.approx(corner, rel=0.25)
+    assert far.mean() == pytest.approx(size, rel=0.15)
+    # Everywhere the size tracks the ramp min(size, corner + (size - corner) d / dist), taken
+    # at each triangle's vertex nearest to an edge (a triangle reaches down to it); binned
+    # means over d stay within 20% of it.
+    dv = edge_distance(m.verts.reshape(-1, 3), side=side).reshape(-1, 3).min(axis=1)
+    ratio = h / np.minimum(size, corner + (size - corner) * dv / dist)
+    for lo in np.arange(0.0, side / 2, 0.5):
+        sel = (d > lo) & (d < lo + 0.5)
+        assert 0.8 < ratio[sel].mean() < 1.2, lo
+    # The vertical edges themselves are split into ~Lz / corner_size segments.
+    on_edge = np.sum(edge_distance(m.nodes, side=side) < 1e-9)
+    assert on_edge == pytest.approx(4 * LZ / corner, rel=0.1)
+
+
+def test_grading_default_distance_and_what_ignores_it():
+    body = square()
+    a = pillar_mesh(body, BOX, 2.0, corner_size=0.5)
+    b = pillar_mesh(body, BOX, 2.0, corner_size=0.5,
+                    corner_distance=geometry.CORNER_DISTANCE_FACTOR * 2.0)
+    assert np.array_equal(a.nodes, b.nodes) and np.array_equal(a.tris, b.tris)
+    # Circular pillars and spheres ignore the keys (same mesh, same cache key).
+    c0 = pillar_mesh(circle(), BOX, 1.5)
+    c1 = pillar_mesh(circle(), BOX, 1.5, corner_size=0.3, corner_distance=2.0)
+    assert np.array_equal(c0.nodes, c1.nodes) and np.array_equal(c0.tris, c1.tris)
+    s0 = build_mesh([sphere()], BOX, 1.0)
+    s1 = build_mesh([sphere()], BOX, 1.0, corner_size=0.3)
+    assert np.array_equal(s0.nodes, s1.nodes)
+    for other in (circle(), sphere()):
+        assert geometry.cache_key(other, BOX, 1.5, 0.3, 2.0) == geometry.cache_key(other, BOX, 1.5)
+
+
+def test_cache_key_of_graded_square():
+    base = geometry.cache_key(square(), BOX, 1.5)
+    graded = geometry.cache_key(square(), BOX, 1.5, 0.5)
+    assert graded != base
+    assert geometry.cache_key(square(), BOX, 1.5, 0.4) != graded
+    assert geometry.cache_key(square(), BOX, 1.5, 0.5, 3.0) != graded
+    # The default distance is resolved before hashing: spelling it out hits the same file.
+    assert geometry.cache_key(square(), BOX, 1.5, 0.5,
+                              geometry.CORNER_DISTANCE_FACTOR * 1.5) == graded
+
+
+def test_scene_corner_keys_reach_the_mesh(tmp_path):
+    from pbem.api import build_mesh as scene_mesh
+    from pbem.scene import parse_scene
+
+    raw = {"domain": {"box": list(BOX)}, "mesh": {"size": 2.0},
+           "bodies": [{"kind": "pillar", "section": "square", "center": [20.0, 25.0],
+                       "side": 8.0}]}
+    uniform = parse_scene(raw)
+    assert uniform.mesh_corner_size is None and uniform.mesh_corner_distance is None
+    raw["mesh"].update(corner_size=0.5, corner_distance=3.0)
+    graded = parse_scene(raw)
+    assert (graded.mesh_corner_size, graded.mesh_corner_distance) == (0.5, 3.0)
+    mu = scene_mesh(uniform, cache_dir=tmp_path)
+    mg = scene_mesh(graded, cache_dir=tmp_path)
+    assert mg.n_nodes > 2 * mu.n_nodes
+    assert len(list(tmp_path.glob("*.vtu"))) == 2  # two cache entries, one per setting
+    ref = pillar_mesh(square(side=8.0), BOX, 2.0, corner_size=0.5, corner_distance=3.0)
+    assert np.array_equal(mg.nodes, ref.nodes)
+
+
+@pytest.mark.parametrize("mesh, key", [
+    ({"size": 2.0, "corner_size": 0.0}, "mesh.corner_size"),
+    ({"size": 2.0, "corner_size": -1.0}, "mesh.corner_size"),
+    ({"size": 2.0, "corner_size": "fine"}, "mesh.corner_size"),
+    ({"size": 2.0, "corner_size": 2.5}, "mesh.corner_size"),       # larger than mesh.size
+    ({"size": 2.0, "corner_size": 0.5, "corner_distance": 0}, "mesh.corner_distance"),
+    ({"size": 2.0, "corner_size": 0.5, "corner_distance": True}, "mesh.corner_distance"),
+    ({"size": 2.0, "corner_distance": 3.0}, "mesh.corner_distance"),  # without corner_size
+])
+def test_scene_corner_keys_validated(mesh, key):
+    from pbem.scene import parse_scene
+
+    raw = {"domain": {"box": list(BOX)}, "mesh": mesh, "bodies": []}
+    with pytest.raises(InputError) as err:
+        parse_scene(raw)
+    assert err.value.key == key
