@@ -35,14 +35,19 @@ def _quiet(msg: str) -> None:
     pass
 
 
-def build_green(scene: Scene):
-    """Return the Green's function the scene needs (free space, or Ewald for a box)."""
+def build_green(scene: Scene, max_diameter: float = 0.0):
+    """Return the Green's function the scene needs (free space, or Ewald for a box).
+
+    The remainder table must reach every quadrature point of the nearest image of an
+    element, i.e. half a box plus an element diameter beyond the origin.
+    """
     from .greens import make_green
 
     if scene.box is None:
         return make_green(None)
     e = scene.ewald
-    return make_green(scene.box, tol=e.tol, xi=e.xi, images=e.images)
+    margin = min(max(0.125 * min(scene.box), 1.25 * max_diameter), 0.45 * min(scene.box))
+    return make_green(scene.box, tol=e.tol, xi=e.xi, images=e.images, margin=margin)
 
 
 def build_mesh(scene: Scene, cache_dir: Path | None = None, stats: dict | None = None) -> SurfaceMesh:
@@ -128,7 +133,7 @@ class Solution:
 def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: str = "",
                 mesh_dir: Path | None = None, progress: Callable[[str], None] = log) -> Solution:
     """Solve the wall tractions of a scene for its background flow (eqs 2.1, 2.11)."""
-    quad = quad or QuadratureParams()
+    quad = quad or scene.quad
     t0 = time.perf_counter()
     timings = {"mesh_s": 0.0, "assemble_s": 0.0, "factor_s": 0.0, "solve_s": 0.0}
     info: dict[str, Any] = {"operator": None, "ewald": None, "ranks": 1}
@@ -153,7 +158,7 @@ def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: s
                     "size": scene.mesh_size, **{k: v for k, v in stats.items() if k != "mesh_s"}}
 
     tg = time.perf_counter()
-    green = build_green(scene)
+    green = build_green(scene, float(mesh.diameters.max()))
     if green.periodic:
         info["ewald"] = green.describe() if hasattr(green, "describe") else green.params.to_dict()
         progress(f"Ewald: {info['ewald']} ({time.perf_counter() - tg:.1f} s)")
@@ -259,6 +264,7 @@ def summary_dict(sol: Solution) -> dict[str, Any]:
         "mesh": sol.info.get("mesh"),
         "operator": sol.info.get("operator"),
         "ewald": sol.info.get("ewald"),
+        "quadrature": __import__("dataclasses").asdict(sol.quad),
         "flow": list(sol.scene.flow),
         "box": list(sol.scene.box) if sol.scene.box else None,
         "timings": sol.info.get("timings"),

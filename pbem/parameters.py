@@ -21,7 +21,9 @@ class QuadratureParams:
     mid_ratio: float = 4.0
     mid_degree: int = 5         # degree of the rule on mid elements
     far_degree: int = 2         # degree of the rule on far elements
-    # periodic remainder R = J^E - S: "nodes" evaluates R at node pairs and applies the P1
-    # mass matrix (error ~0.7 (h/L)^2, like the discretisation); "quadrature" evaluates it at
-    # every quadrature point (converges to the Ewald tolerance, 2-3x the assembly time)
-    remainder: str = "nodes"
+    # periodic remainder R = J^E - S: "quadrature" evaluates it at every quadrature point
+    # (converges to the Ewald tolerance); "nodes" evaluates R only at node pairs and applies
+    # the P1 mass matrix: ~2.3x cheaper, but its O(h^2 R'') error is amplified where the
+    # bodies carry large forces (the paper's pillars: 4% drag error at mesh.size 1.95,
+    # docs/accuracy.md), so it is for quick looks only
+    remainder: str = "quadrature"

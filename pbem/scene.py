@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import InputError
+from .parameters import QuadratureParams
 
 # Allowed keys per section; anything else is an error (typos must not pass silently).
 _DOMAIN_KEYS = {"box", "flow"}
@@ -24,7 +25,7 @@ _BODY_KEYS = {
     "sphere": {"kind", "name", "center", "radius"},
     "mesh": {"kind", "name", "file"},
 }
-_TOP_KEYS = {"domain", "ewald", "mesh", "bodies"}
+_TOP_KEYS = {"domain", "ewald", "mesh", "quadrature", "bodies"}
 
 DEFAULT_TOL = 1e-6
 DEFAULT_SIZE = 1.5
@@ -72,6 +73,7 @@ class Scene:
     base_dir: Path = Path(".")
     mesh_corner_size: float | None = None      # edge size at square pillars' vertical edges
     mesh_corner_distance: float | None = None  # distance over which it grows to mesh_size
+    quad: QuadratureParams = field(default_factory=QuadratureParams)
 
     @property
     def periodic(self) -> bool:
@@ -189,9 +191,37 @@ def parse_scene(raw: dict[str, Any], base_dir: str | Path = ".") -> Scene:
             if b.kind != "mesh" and size > 0.25 * min(box):
                 raise InputError("mesh.size", f"{size} is too coarse for the box (must be <= min(box)/4)")
     _check_overlaps(bodies, box)
+    quad = _parse_quadrature(raw.get("quadrature", {}))
     return Scene(box=box, flow=flow, ewald=ewald, mesh_size=size, bodies=bodies,
                  raw=copy.deepcopy(raw), base_dir=base_dir, mesh_corner_size=corner_size,
-                 mesh_corner_distance=corner_dist)
+                 mesh_corner_distance=corner_dist, quad=quad)
+
+
+def _parse_quadrature(q: Any) -> QuadratureParams:
+    """Validate [quadrature]: any field of QuadratureParams (docs/scene.md)."""
+    import dataclasses
+
+    q = _table(q, "quadrature")
+    fields = {f.name: f for f in dataclasses.fields(QuadratureParams)}
+    _check_keys(q, set(fields), "quadrature.")
+    vals = {}
+    for k, v in q.items():
+        key = f"quadrature.{k}"
+        default = getattr(QuadratureParams(), k)
+        if isinstance(default, str):
+            allowed = ("nodes", "quadrature")
+            if v not in allowed:
+                raise InputError(key, f"must be one of {', '.join(allowed)}, got {v!r}")
+            vals[k] = v
+        elif isinstance(default, int):
+            if isinstance(v, bool) or not isinstance(v, int) or not (1 <= v <= 32):
+                raise InputError(key, f"must be a whole number in [1, 32], got {v!r}")
+            vals[k] = v
+        else:
+            vals[k] = _num(v, key, positive=True)
+    if vals.get("near_levels", 1) > 4:
+        raise InputError("quadrature.near_levels", "must be <= 4 (4^levels sub-triangles)")
+    return QuadratureParams(**vals)
 
 
 def _parse_body(b: Any, i: int, box, base_dir: Path) -> Body:
@@ -303,8 +333,9 @@ def override(scene: Scene, key: str, value: Any) -> Scene:
     """Return the scene re-validated with one dotted key (e.g. 'mesh.size') set to value."""
     raw = copy.deepcopy(scene.raw)
     parts = key.split(".")
-    if len(parts) != 2 or parts[0] not in ("domain", "ewald", "mesh"):
-        raise InputError(key, "can only vary domain.*, ewald.* or mesh.* keys (e.g. mesh.size)")
+    if len(parts) != 2 or parts[0] not in ("domain", "ewald", "mesh", "quadrature"):
+        raise InputError(key, "can only vary domain.*, ewald.*, mesh.* or quadrature.* keys "
+                              "(e.g. mesh.size)")
     sec = raw.setdefault(parts[0], {})
     if parts[0] == "ewald" and parts[1] == "tol":
         sec.pop("images", None)

@@ -138,29 +138,42 @@ def test_pillar_traction_is_z_invariant():
     assert abs(mt[0] / mb[0] - 1) < 0.01, (mt, mb)
 
 
-class TestFluxThroughPlaneIsMeanFlow(ConvergenceCase):
-    """Periodic box, k = 0 omitted: the flux through every x-plane is U Ly Lz (continuity).
+def _plane_flux_error(size, remainder):
+    """Return |mean u_x - U| over a y-z plane between the images of a z-spanning pillar."""
+    from pbem.parameters import QuadratureParams
 
-    Sampled on a plane between the pillar's images, where u is smooth, with the periodic
-    trapezoid rule (spectrally accurate); the error left is the discretisation's, O(h^2).
+    Ly = Lz = 12.0
+    raw = {"domain": {"box": [20.0, Ly, Lz]}, "mesh": {"size": size}, "ewald": {"tol": 1e-7},
+           "bodies": [{"kind": "pillar", "section": "circle", "center": [10.0, 6.0],
+                       "radius": 3.0}]}
+    sol = solve_scene(parse_scene(raw), quad=QuadratureParams(remainder=remainder))
+    n = 24  # periodic trapezoid rule in y and z: spectrally accurate for the smooth integrand
+    y, z = np.meshgrid((np.arange(n) + 0.5) * Ly / n, (np.arange(n) + 0.5) * Lz / n)
+    pts = np.column_stack([np.full(y.size, 3.0), y.ravel(), z.ravel()])
+    u = sol.velocity(pts)
+    # (the plane averages of u_y, u_z are not fixed: the x-modes keep those components)
+    return abs(u[:, 0].mean() - 1.0)
+
+
+@pytest.mark.parametrize("size", [0.8, 0.55])
+def test_flux_through_any_plane_is_the_mean_flow(size):
+    """k = 0 omitted: the plane average of u_x is U for ANY wall traction (continuity).
+
+    Only the wave vectors along x survive a y-z plane average, and their Stokeslet
+    projector (I - k k / k^2) removes the x component; what is left is the Ewald error.
     """
+    assert _plane_flux_error(size, "quadrature") < 1e-6
+
+
+class TestNodePairRemainderFluxError(ConvergenceCase):
+    """remainder = "nodes" breaks that exact property by its O(h^2) interpolation error."""
 
     expected_rate = 2.0
     tolerance = 0.3
     sizes = (0.8, 0.55, 0.4)
 
     def error(self, size):
-        Ly = Lz = 12.0
-        raw = {"domain": {"box": [20.0, Ly, Lz]}, "mesh": {"size": size}, "ewald": {"tol": 1e-6},
-               "bodies": [{"kind": "pillar", "section": "circle", "center": [10.0, 6.0],
-                           "radius": 3.0}]}
-        sol = solve_scene(parse_scene(raw))
-        n = 24
-        y, z = np.meshgrid((np.arange(n) + 0.5) * Ly / n, (np.arange(n) + 0.5) * Lz / n)
-        pts = np.column_stack([np.full(y.size, 3.0), y.ravel(), z.ravel()])
-        u = sol.velocity(pts)
-        assert abs(u[:, 1].mean()) < 1e-3 and abs(u[:, 2].mean()) < 1e-3
-        return abs(u[:, 0].mean() - 1.0)
+        return _plane_flux_error(size, "nodes")
 
 
 def test_velocity_on_the_wall_is_no_slip():
