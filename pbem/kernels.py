@@ -9,12 +9,16 @@ fluid on the wall (P1 nodal), and
 Periodic G is J^E = S + R (design.md). S, the free-space Stokeslet of the image of each
 element nearest the target, is integrated per (target, element) with tiered quadrature:
 Duffy at a vertex the target sits on, a subdivided rule for near elements, a mid and a far
-rule. R is smooth on the scale of the box, so it is used in P1-interpolated form: its
+rule. R is smooth on the scale of the box, so remainder="nodes" uses it P1-interpolated: its
 values at node pairs R(x_i - y_j - s_ij) (s_ij the minimum-image shift of the pair)
 contracted with the consistent mass matrix. That differs from 'R of the element's image'
 only on the rare (target, element) pairs where a vertex's minimum image is not the
 element's image; those pairs get the exact correction G(r - s_ij) - G(r - s_e) (computed
-in the S loop, where the element's shift is known).
+in the S loop, where the element's shift is known). remainder="quadrature" instead evaluates R
+at every quadrature point of the element's image; "edges" does so on near and mid elements and
+integrates R on far elements by the edge-midpoint rule (degree 2), from one value per unique
+mesh edge and target (half the look-ups of three points per element), corrected in the same
+way where a midpoint's minimum image is not the element's.
 
 The numba cores see arrays only; the Python wrappers below unpack SurfaceMesh, the Green
 object and QuadratureParams. All cores are compiled with cache=True. Numba invalidates
@@ -178,16 +182,60 @@ def _quadrature_remainder(far, xs, verts, e, far_b, far_w, mid_b, mid_w, scale, 
         _apply_remainder(xs[0], xs[1], xs[2], verts, e, mid_b, mid_w, scale, vals, h, buf, acc)
 
 
+@njit(cache=True)
+def _edge_values(x, periodic, box, vals, h, mids, rbuf):
+    """Fill rbuf (G, 6) with R(x - m_g - t_g L) at every edge midpoint m_g (t_g its minimum image)."""
+    for g in range(mids.shape[0]):
+        rx = x[0] - mids[g, 0]
+        ry = x[1] - mids[g, 1]
+        rz = x[2] - mids[g, 2]
+        if periodic:
+            rx -= box[0] * _nint(rx / box[0])
+            ry -= box[1] * _nint(ry / box[1])
+            rz -= box[2] * _nint(rz / box[2])
+        remainder_eval(vals, h, rx, ry, rz, rbuf[g])
+
+
+@njit(cache=True)
+def _edge_remainder(x, e, ne, box, mids, eids, moff, rbuf, scale, acc):
+    """Add R of element e's image ne, by the edge-midpoint rule (w 1/3, phi 1/2, 1/2, 0), to acc."""
+    c6 = scale / 6.0  # weight 1/3 times phi 1/2, for both vertices k, k+1 of edge k
+    for k in range(3):
+        k1 = (k + 1) % 3
+        g = eids[e, k]
+        for c in range(6):
+            acc[k, c] += c6 * rbuf[g, c]
+            acc[k1, c] += c6 * rbuf[g, c]
+        # the midpoint of this element's edge k is m_g + moff L; rbuf holds R for its minimum
+        # image t, which in this element's frame is the image t - moff
+        dx = x[0] - mids[g, 0] - moff[e, k, 0] * box[0]
+        dy = x[1] - mids[g, 1] - moff[e, k, 1] * box[1]
+        dz = x[2] - mids[g, 2] - moff[e, k, 2] * box[2]
+        t0 = _nint(dx / box[0])
+        t1 = _nint(dy / box[1])
+        t2 = _nint(dz / box[2])
+        if t0 != ne[0] or t1 != ne[1] or t2 != ne[2]:
+            # R of image ne = R(r - tL) + G(r - tL) - G(r - ne L): J^E is the same either way
+            ga = _g6(dx - t0 * box[0], dy - t1 * box[1], dz - t2 * box[2])
+            gb = _g6(dx - ne[0] * box[0], dy - ne[1] * box[1], dz - ne[2] * box[2])
+            for c in range(6):
+                acc[k, c] += c6 * (ga[c] - gb[c])
+                acc[k1, c] += c6 * (ga[c] - gb[c])
+
+
 # --------------------------------------------------------------------------- operator rows
 @njit(parallel=True, cache=True)
 def _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
-                       duffy_b, duffy_w, near_b, near_w, mid_b, mid_w, far_b, far_w,
+                       mids, eids, moff, duffy_b, duffy_w, near_b, near_w, mid_b, mid_w, far_b, far_w,
                        near2, mid2, i0, i1, out, ncorr):
     """Add the S part of rows i0..i1 to out (3(i1-i0), 3N), plus the per-element R work of rmode.
 
     rmode 1 (node pairs): add the image-shift corrections; ncorr (i1-i0,) receives the number
     of corrected (target, element) pairs per row. rmode 2 (quadrature): add R integrated at
-    the far rule on far elements and the mid rule on all others. rmode 0: free space.
+    the far rule on far elements and the mid rule on all others. rmode 3 (edges): as 2, but R
+    on far elements by the edge-midpoint rule, from one evaluation per unique edge midpoint
+    (mids (G, 3), eids (E, 3) edge k = vertices k, k+1, moff (E, 3, 3) lattice offsets).
+    rmode 0: free space.
     """
     n_el = tris.shape[0]
     for a in prange(i1 - i0):
@@ -198,8 +246,12 @@ def _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, r
         acc = np.empty((3, 6))
         dg = np.empty((3, 6))
         buf = np.empty(6)
+        # per-target midpoint values: allocated per row, so each thread owns its buffer
+        rbuf = np.empty((mids.shape[0] if rmode == 3 else 1, 6))
         for k in range(3):
             x[k] = nodes[i, k]
+        if rmode == 3:
+            _edge_values(x, periodic, box, vals, h, mids, rbuf)
         nc = 0
         for e in range(n_el):
             kv = -1
@@ -229,9 +281,11 @@ def _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, r
                 else:
                     far = True
                     _apply_rule(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, acc)
-            if rmode == 2:
+            if rmode == 2 or (rmode == 3 and not far):
                 _quadrature_remainder(far, xs, verts, e, far_b, far_w, mid_b, mid_w, scale, vals, h,
                                       buf, acc)
+            elif rmode == 3:
+                _edge_remainder(x, e, ne, box, mids, eids, moff, rbuf, scale, acc)
             for m in range(3):
                 _scatter_block(out, a, 3 * tris[e, m], acc[m], 1.0)
             if rmode == 1:
@@ -401,7 +455,7 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
 
 @njit(parallel=True, cache=True)
 def _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
-                f, mfe, gs, gw, grading, mid_b, mid_w, far_b, far_w, near2, mid2, u):
+                mids, eids, moff, f, mfe, gs, gw, grading, mid_b, mid_w, far_b, far_w, near2, mid2, u):
     """Add -(1/8pi) int G(x-y) f(y) dS (S part + the per-element R work of rmode) to u (P, 3).
 
     mfe (E, 3, 3): element mass matrix applied to the element's nodal f (for corrections).
@@ -415,8 +469,11 @@ def _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, 
         acc = np.empty((3, 6))
         dg = np.empty((3, 6))
         buf = np.empty(6)
+        rbuf = np.empty((mids.shape[0] if rmode == 3 else 1, 6))
         for k in range(3):
             x[k] = points[p, k]
+        if rmode == 3:
+            _edge_values(x, periodic, box, vals, h, mids, rbuf)
         ux = 0.0
         uy = 0.0
         uz = 0.0
@@ -437,9 +494,11 @@ def _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, 
             else:
                 far = True
                 _apply_rule(xs[0], xs[1], xs[2], verts, e, far_b, far_w, scale, acc)
-            if rmode == 2:
+            if rmode == 2 or (rmode == 3 and not far):
                 _quadrature_remainder(far, xs, verts, e, far_b, far_w, mid_b, mid_w, scale, vals, h,
                                       buf, acc)
+            elif rmode == 3:
+                _edge_remainder(x, e, ne, box, mids, eids, moff, rbuf, scale, acc)
             for m in range(3):
                 j = tris[e, m]
                 fx = f[j, 0]
@@ -502,7 +561,40 @@ def _mesh_arrays(mesh, box):
             np.ascontiguousarray(mesh.diameters ** 2), lam)
 
 
-REMAINDER_MODES = {"nodes": 1, "quadrature": 2}
+REMAINDER_MODES = {"nodes": 1, "quadrature": 2, "edges": 3}
+
+
+def _edge_arrays(mesh, box, lam, build: bool):
+    """Return (mids (G, 3), eids (E, 3), moff (E, 3, 3)) of the unique edges, or dummies unless build.
+
+    Edge k of element e joins its vertices k and k+1. Two elements share an edge when they share
+    its node pair and the lattice offset between its two nodes (a coarse periodic mesh could
+    join the same pair twice, in different images). mids holds the midpoint from the unwrapped
+    verts of the first owning element; moff[e, k] is element e's midpoint minus it, in units
+    of L (nonzero across a periodic seam). Edges are numbered in order of first appearance so
+    the element pass reads the midpoint buffer nearly in order.
+    """
+    if not build:
+        return np.zeros((1, 3)), np.zeros((1, 3), dtype=np.int64), np.zeros((1, 3, 3))
+    tris = np.asarray(mesh.tris, dtype=np.int64)
+    verts = np.asarray(mesh.verts, dtype=np.float64)
+    nxt = [1, 2, 0]
+    a, b = tris, tris[:, nxt]
+    la, lb = lam.astype(np.int64), lam[:, nxt].astype(np.int64)
+    swap = (a > b)[..., None]
+    lo, hi = np.minimum(a, b), np.maximum(a, b)
+    dl = np.where(swap, la - lb, lb - la)  # lam(hi) - lam(lo): the pair's image offset
+    key = np.column_stack([lo.reshape(-1), hi.reshape(-1), dl.reshape(-1, 3)])
+    _, first, inv = np.unique(key, axis=0, return_index=True, return_inverse=True)
+    inv = inv.reshape(-1)
+    rank = np.empty(len(first), dtype=np.int64)
+    rank[np.argsort(first)] = np.arange(len(first))
+    eflat = rank[inv]
+    emid = 0.5 * (verts + verts[:, nxt]).reshape(-1, 3)  # (3E, 3), row 3e+k
+    mids = emid[np.sort(first)]  # from the first owner; the offsets below are relative to it
+    moff = np.rint((emid - mids[eflat]) / box)
+    return (np.ascontiguousarray(mids), np.ascontiguousarray(eflat.reshape(-1, 3)),
+            np.ascontiguousarray(moff.reshape(-1, 3, 3)))
 
 
 def _green_arrays(green):
@@ -515,16 +607,16 @@ def _green_arrays(green):
 
 
 def _remainder_mode(green, mesh, remainder: str) -> int:
-    """Return the core's rmode (0 free space, 1 node pairs, 2 quadrature) and check the table reach."""
+    """Return the core's rmode (0 free space, 1 node pairs, 2 quadrature, 3 edges); check the table reach."""
     if not getattr(green, "periodic", False):
         return 0
     if remainder not in REMAINDER_MODES:
         raise ValueError(f"remainder must be one of {sorted(REMAINDER_MODES)}, got {remainder!r}")
     mode = REMAINDER_MODES[remainder]
     margin = np.min(getattr(green.table, "margin", 0.125 * np.min(green.box)))
-    if mode == 2 and mesh.n_elements and mesh.diameters.max() >= margin:
+    if mode >= 2 and mesh.n_elements and mesh.diameters.max() >= margin:
         # quadrature points of the centroid-nearest image reach |r_k| <= L_k/2 + diameter
-        raise ValueError(f"remainder='quadrature' needs element diameters < table margin {margin:g}")
+        raise ValueError(f"remainder={remainder!r} needs element diameters < table margin {margin:g}")
     return mode
 
 
@@ -547,7 +639,9 @@ def assemble_rows(mesh, green, quad, i0: int, i1: int, out: np.ndarray | None = 
     no races in any layout (C order is fastest; numba compiles one specialisation per layout).
     Periodic green: remainder="nodes" (default) uses R at node pairs with the P1 mass matrix
     (O(h^2) in R, cost ~N per row); "quadrature" evaluates R at the element quadrature points
-    (converged to the table tolerance, several times slower). With return_corrections also
+    (converged to the table tolerance, several times slower); "edges" is "quadrature" with R on
+    far elements at the edge midpoints, evaluated once per unique edge (about half the
+    look-ups). With return_corrections also
     return the number of (target, element) pairs that received an image-shift correction.
     """
     n = mesh.n_nodes
@@ -562,9 +656,10 @@ def assemble_rows(mesh, green, quad, i0: int, i1: int, out: np.ndarray | None = 
     periodic, box, vals, h = _green_arrays(green)
     nodes, tris, verts, areas, cents, diam2, lam = _mesh_arrays(mesh, box)
     rules = operator_rules(quad)
+    edges = _edge_arrays(mesh, box, lam, rmode == 3)
     ncorr = np.zeros(i1 - i0, dtype=np.int64)
     _single_layer_rows(nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
-                       *rules, quad.near_ratio ** 2, quad.mid_ratio ** 2, i0, i1, out, ncorr)
+                       *edges, *rules, quad.near_ratio ** 2, quad.mid_ratio ** 2, i0, i1, out, ncorr)
     if rmode == 1:
         M = mesh.mass_matrix().tocsr()
         M.sort_indices()
@@ -599,8 +694,9 @@ def velocity(points, mesh, f, green, quad, *, remainder: str = "nodes",
     fe = f[tris]  # (E, 3, 3)
     mfe = np.ascontiguousarray((areas / 12.0)[:, None, None] * (fe + fe.sum(axis=1, keepdims=True)))
     u = np.zeros_like(points)
+    edges = _edge_arrays(mesh, box, lam, rmode == 3)
     _velocity_s(points, nodes, tris, verts, areas, cents, diam2, lam, periodic, rmode, box, vals, h,
-                f, mfe, gs, gw, grading, mb, mw, fb, fw, quad.near_ratio ** 2, quad.mid_ratio ** 2, u)
+                *edges, f, mfe, gs, gw, grading, mb, mw, fb, fw, quad.near_ratio ** 2, quad.mid_ratio ** 2, u)
     if rmode == 1:
         mf = np.ascontiguousarray(mesh.mass_matrix() @ f)
         _velocity_r(points, nodes, box, vals, h, mf, u)

@@ -209,7 +209,7 @@ def _parse_quadrature(q: Any) -> QuadratureParams:
         key = f"quadrature.{k}"
         default = getattr(QuadratureParams(), k)
         if isinstance(default, str):
-            allowed = ("nodes", "quadrature")
+            allowed = ("nodes", "quadrature", "edges")
             if v not in allowed:
                 raise InputError(key, f"must be one of {', '.join(allowed)}, got {v!r}")
             vals[k] = v

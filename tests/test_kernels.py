@@ -213,17 +213,47 @@ def periodic_green():
     return make_green(BOX, tol=1e-6)
 
 
-def test_periodic_quadrature_mode_equals_brute_force(periodic_green):
-    # R at the quadrature points: the S + R split with per-element images must reproduce J^E
-    # evaluated by the direct Ewald sum at every quadrature point, to the table tolerance
+@pytest.fixture(scope="module")
+def periodic_brute(periodic_green):
+    """Return (mesh, rows, reference rows) with J^E by the direct Ewald sum at every quadrature point."""
     m = periodic_sphere(5, BOX, CENTER, 1.3)  # 252 nodes; extent 2.6 > L/2
     rows = list(range(0, m.n_nodes, 31))
-    ref = brute_rows(m, periodic_green.direct, rows, BOX)
-    A = kernels.assemble(m, periodic_green, OVERKILL, remainder="quadrature")
+    return m, rows, brute_rows(m, periodic_green.direct, rows, BOX)
+
+
+# measured (tol 1e-6), quadrature / edges: entries 2.2e-8 / 8.6e-6, A f 3.9e-7 / 1.1e-6
+@pytest.mark.parametrize("mode, entry_tol", [("quadrature", 1e-7), ("edges", 2e-5)])
+def test_periodic_quadrature_modes_equal_brute_force(periodic_green, periodic_brute, mode, entry_tol):
+    # R at the quadrature points: the S + R split with per-element images must reproduce J^E
+    # evaluated by the direct Ewald sum at every quadrature point, to the table tolerance.
+    # "edges" integrates R on far elements by the degree-2 edge-midpoint rule whatever the far
+    # degree: single entries carry that rule's error, but applied to a smooth traction (what
+    # the solution sees) it is at the Ewald tolerance like "quadrature"
+    m, rows, ref = periodic_brute
+    A = kernels.assemble(m, periodic_green, OVERKILL, remainder=mode)
     A = A.reshape(m.n_nodes, 3, -1)[rows].reshape(ref.shape)
     err = np.abs(A - ref).max() / np.abs(ref).max()
-    print("periodic quadrature-mode vs brute force, max rel entry error", err)
-    assert err < 1e-7
+    f = np.column_stack([1.5 + np.sin(m.verts[:, :, 1].mean() + m.nodes[:, 1]), m.nodes[:, 2] - 2,
+                         np.cos(m.nodes[:, 0])]).ravel()
+    ferr = np.sqrt(np.mean(((A - ref) @ f) ** 2) / np.mean((ref @ f) ** 2))
+    print(f"periodic {mode}-mode vs brute force: max rel entry error {err:.2e}, rms A f {ferr:.2e}")
+    assert err < entry_tol
+    assert ferr < 2e-6
+
+
+def test_periodic_edges_mode_is_lattice_invariant(periodic_green):
+    # elements moved by random lattice vectors: edges are shared across seams (nonzero midpoint
+    # offsets) and the midpoint images differ from the elements'; J^E is periodic, so the
+    # operator must not change
+    m = periodic_sphere(5, BOX, CENTER, 1.3)
+    sh = np.random.default_rng(3).integers(-1, 2, size=(m.n_elements, 3)) * BOX
+    ms = SurfaceMesh(m.nodes, m.tris, m.verts + sh[:, None, :], m.body, m.body_names, m.body_closed)
+    mids, eids, moff = kernels._edge_arrays(ms, BOX, kernels._mesh_arrays(ms, BOX)[6], True)
+    assert len(mids) == 3 * m.n_elements // 2 and np.abs(moff).max() > 0
+    assert np.bincount(eids.ravel()).min() == 2  # a closed surface: every edge has two owners
+    A0 = kernels.assemble(m, periodic_green, QuadratureParams(), remainder="edges")
+    A1 = kernels.assemble(ms, periodic_green, QuadratureParams(), remainder="edges")
+    assert np.abs(A1 - A0).max() < 1e-12 * np.abs(A0).max()
 
 
 def test_periodic_nodes_mode_converges_to_brute_force(periodic_green):
@@ -258,7 +288,8 @@ def test_periodic_shift_correction_is_needed_and_exact(periodic_green):
     periodic, box, vals, h = kernels._green_arrays(periodic_green)
     arr = kernels._mesh_arrays(m, box)
     A_0 = np.zeros_like(A_n)
-    kernels._single_layer_rows(*arr, True, 0, box, vals, h, *kernels.operator_rules(q),
+    kernels._single_layer_rows(*arr, True, 0, box, vals, h, *kernels._edge_arrays(m, box, arr[6], False),
+                               *kernels.operator_rules(q),
                                q.near_ratio ** 2, q.mid_ratio ** 2, 0, m.n_nodes, A_0,
                                np.zeros(m.n_nodes, np.int64))
     M = m.mass_matrix().tocsr()
@@ -273,7 +304,7 @@ def test_periodic_shift_correction_is_needed_and_exact(periodic_green):
 def test_periodic_velocity_matches_operator_rows(periodic_green):
     m = periodic_sphere(5, BOX, CENTER, 1.3)
     f = np.column_stack([1.5 + np.sin(m.verts[:, 0].mean() + 0 * m.nodes[:, 0]), m.nodes[:, 2] - 2, 0 * m.nodes[:, 0]])
-    for mode in ("nodes", "quadrature"):
+    for mode in ("nodes", "quadrature", "edges"):
         A = kernels.assemble(m, periodic_green, QuadratureParams(), remainder=mode)
         u = kernels.velocity(m.nodes, m, f, periodic_green, QuadratureParams(), remainder=mode)
         assert np.abs(u + (A @ f.ravel()).reshape(-1, 3)).max() < 1e-5 * np.abs(u).max(), mode
