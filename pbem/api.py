@@ -224,9 +224,9 @@ def _solver_description(op) -> dict[str, Any]:
 
 def _mesh_on_rank0_first(scene: Scene, mesh_dir, stats) -> SurfaceMesh:
     """Mesh on rank 0 first (it fills the cache), then on the other ranks (cache hits)."""
-    from petsc4py import PETSc
+    from .operator import _petsc  # petsc4py is imported in the operator module only
 
-    comm = PETSc.COMM_WORLD
+    comm = _petsc().COMM_WORLD
     if comm.getSize() == 1:
         return build_mesh(scene, mesh_dir, stats)
     mesh = build_mesh(scene, mesh_dir, stats) if comm.getRank() == 0 else None
