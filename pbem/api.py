@@ -130,82 +130,130 @@ class Solution:
                             remainder=self.quad.remainder)
 
 
+class WallSolver:
+    """The factored wall operator of a scene, kept for many right-hand sides (eq. 2.11).
+
+    Owns PETSc objects: call destroy() (or use it as a context manager). The base traction
+    `traction0` (N, 3) solves the scene's background flow; `solve(rhs)` returns the traction
+    for any other wall velocity rhs (N, 3) reusing the LU factors (only the right-hand side
+    changes from one time step to the next).
+    """
+
+    def __init__(self, scene: Scene, *, quad: QuadratureParams | None = None, prefix: str = "",
+                 mesh_dir: Path | None = None, progress: Callable[[str], None] = log,
+                 condition: bool = True):
+        from .operator import WallOperator, _petsc, mean_diagonal
+
+        self.scene = scene
+        self.quad = quad = quad or scene.quad
+        t0 = time.perf_counter()
+        timings = {"mesh_s": 0.0, "assemble_s": 0.0, "factor_s": 0.0, "solve_s": 0.0}
+        self.info: dict[str, Any] = {"operator": None, "ewald": None, "ranks": 1}
+        self.op = None
+        if _petsc().COMM_WORLD.getRank() != 0:
+            progress = _quiet  # one voice under mpiexec
+        self.progress = progress
+        stats: dict[str, Any] = {}
+        ta = time.perf_counter()
+        mesh = self.mesh = _mesh_on_rank0_first(scene, mesh_dir, stats)
+        timings["mesh_s"] = time.perf_counter() - ta
+        progress(f"mesh: {mesh.n_nodes} nodes, {mesh.n_elements} triangles "
+                 f"({stats.get('cache_hits', 0)} from cache) in {timings['mesh_s']:.1f} s")
+        self.info["mesh"] = {"nodes": mesh.n_nodes, "elements": mesh.n_elements,
+                             "size": scene.mesh_size,
+                             **{k: v for k, v in stats.items() if k != "mesh_s"}}
+        tg = time.perf_counter()
+        green = self.green = build_green(scene, float(mesh.diameters.max()))
+        if green.periodic:
+            self.info["ewald"] = (green.describe() if hasattr(green, "describe")
+                                  else green.params.to_dict())
+            progress(f"Ewald: {self.info['ewald']} ({time.perf_counter() - tg:.1f} s)")
+        timings["green_s"] = time.perf_counter() - tg
+
+        from .kernels import assemble_rows
+
+        ticker = _Progress(progress, "assembly")
+
+        def fill(i0: int, i1: int, out: np.ndarray) -> None:
+            assemble_rows(mesh, green, quad, i0, i1, out, remainder=quad.remainder)
+            ticker.advance(i1 - i0)
+
+        # u_c scaled like the operator's diagonal keeps the augmented matrix's conditioning
+        scale = mean_diagonal(mesh.n_nodes, fill)
+        cons = [(scale * u, w) for u, w in null_space_constraints(mesh)]
+        op = self.op = WallOperator(mesh.n_nodes, fill, constraints=cons, prefix=prefix)
+        lo, hi = op.node_range
+        ticker.reset(hi - lo, quiet=op.comm.getRank() != 0)
+        try:
+            progress(f"assembling the {3 * mesh.n_nodes}x{3 * mesh.n_nodes} wall operator "
+                     f"on {op.ranks} rank(s)")
+            op.assemble()
+            n = op.n
+            progress(f"factoring ({op.mat_type}, 2/3 n^3 = {2 * n ** 3 / 3e9:.0f} GF: "
+                     f"~{2 * n ** 3 / 3e11:.0f} s at 100 GF/s)")
+            op.factor()
+            rhs = np.tile(np.asarray(scene.flow, float), mesh.n_nodes)
+            x = op.solve(rhs)
+            desc = _solver_description(op)  # iterations of this solve, not the estimate's
+            timings.update({k: float(v) for k, v in op.timings.items() if k in timings})
+            cond = None
+            if condition:
+                tc = time.perf_counter()
+                cond = float(op.condition_estimate())  # ~10 more solves; timed on its own
+                timings["condition_s"] = time.perf_counter() - tc
+            self.info["operator"] = {"n": op.n, "mat_type": op.mat_type,
+                                     "condition_estimate": cond, **desc}
+            self.info["ranks"] = op.ranks
+            self.info["rank"] = op.comm.getRank()
+        except BaseException:
+            self.destroy()
+            raise
+        self.traction0 = x.reshape(-1, 3)
+        self.forces0 = mesh.integrate(self.traction0)
+        timings["total_s"] = time.perf_counter() - t0
+        self.info["timings"] = timings
+        self.n_solves = 0
+        self.solve_s = 0.0
+
+    def solve(self, rhs: np.ndarray) -> np.ndarray:
+        """Return the traction (N, 3) whose single layer equals the wall velocity rhs (N, 3)."""
+        t0 = time.perf_counter()
+        x = self.op.solve(np.ascontiguousarray(rhs, dtype=float).reshape(-1))
+        self.solve_s += time.perf_counter() - t0
+        self.n_solves += 1
+        return x.reshape(-1, 3)
+
+    def solution(self) -> "Solution":
+        """Return the background-flow Solution (tractions, body forces) of this solver."""
+        return Solution(self.scene, self.mesh, self.green, self.traction0, self.forces0,
+                        self.quad, self.info)
+
+    def destroy(self) -> None:
+        """Destroy the PETSc objects (collective); calling it again does nothing."""
+        if self.op is not None:
+            self.op.destroy()
+            self.op = None
+
+    def __enter__(self) -> "WallSolver":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.destroy()
+
+
 def solve_scene(scene: Scene, *, quad: QuadratureParams | None = None, prefix: str = "",
                 mesh_dir: Path | None = None, progress: Callable[[str], None] = log) -> Solution:
     """Solve the wall tractions of a scene for its background flow (eqs 2.1, 2.11)."""
     quad = quad or scene.quad
-    t0 = time.perf_counter()
-    timings = {"mesh_s": 0.0, "assemble_s": 0.0, "factor_s": 0.0, "solve_s": 0.0}
-    info: dict[str, Any] = {"operator": None, "ewald": None, "ranks": 1}
     if not scene.bodies:
         progress("no bodies: the flow is the background flow; nothing to mesh or solve")
-        timings["total_s"] = time.perf_counter() - t0
-        info["timings"] = timings
-        info["mesh"] = {"nodes": 0, "elements": 0}
+        info = {"operator": None, "ewald": None, "ranks": 1,
+                "timings": {"mesh_s": 0.0, "assemble_s": 0.0, "factor_s": 0.0, "solve_s": 0.0,
+                            "total_s": 0.0},
+                "mesh": {"nodes": 0, "elements": 0}}
         return Solution(scene, None, None, np.zeros((0, 3)), np.zeros((0, 3)), quad, info)
-
-    from .operator import WallOperator, _petsc
-
-    if _petsc().COMM_WORLD.getRank() != 0:
-        progress = _quiet  # one voice under mpiexec
-    stats: dict[str, Any] = {}
-    ta = time.perf_counter()
-    mesh = _mesh_on_rank0_first(scene, mesh_dir, stats)
-    timings["mesh_s"] = time.perf_counter() - ta
-    progress(f"mesh: {mesh.n_nodes} nodes, {mesh.n_elements} triangles "
-             f"({stats.get('cache_hits', 0)} from cache) in {timings['mesh_s']:.1f} s")
-    info["mesh"] = {"nodes": mesh.n_nodes, "elements": mesh.n_elements,
-                    "size": scene.mesh_size, **{k: v for k, v in stats.items() if k != "mesh_s"}}
-
-    tg = time.perf_counter()
-    green = build_green(scene, float(mesh.diameters.max()))
-    if green.periodic:
-        info["ewald"] = green.describe() if hasattr(green, "describe") else green.params.to_dict()
-        progress(f"Ewald: {info['ewald']} ({time.perf_counter() - tg:.1f} s)")
-    timings["green_s"] = time.perf_counter() - tg
-
-    from .kernels import assemble_rows
-
-    ticker = _Progress(progress, "assembly")
-
-    def fill(i0: int, i1: int, out: np.ndarray) -> None:
-        assemble_rows(mesh, green, quad, i0, i1, out, remainder=quad.remainder)
-        ticker.advance(i1 - i0)
-
-    from .operator import mean_diagonal
-
-    # u_c scaled like the operator's diagonal keeps the augmented matrix's conditioning
-    scale = mean_diagonal(mesh.n_nodes, fill)
-    cons = [(scale * u, w) for u, w in null_space_constraints(mesh)]
-    op = WallOperator(mesh.n_nodes, fill, constraints=cons, prefix=prefix)
-    lo, hi = op.node_range
-    ticker.reset(hi - lo, quiet=op.comm.getRank() != 0)
-    try:
-        progress(f"assembling the {3 * mesh.n_nodes}x{3 * mesh.n_nodes} wall operator "
-                 f"on {op.ranks} rank(s)")
-        op.assemble()
-        n = op.n
-        progress(f"factoring ({op.mat_type}, 2/3 n^3 = {2 * n ** 3 / 3e9:.0f} GF: "
-                 f"~{2 * n ** 3 / 3e11:.0f} s at 100 GF/s)")
-        op.factor()
-        rhs = np.tile(np.asarray(scene.flow, float), mesh.n_nodes)
-        x = op.solve(rhs)
-        desc = _solver_description(op)  # iterations of this solve, not the estimate's
-        timings.update({k: float(v) for k, v in op.timings.items() if k in timings})
-        tc = time.perf_counter()
-        cond = op.condition_estimate()  # ~10 more solves; timed on its own
-        timings["condition_s"] = time.perf_counter() - tc
-        info["operator"] = {"n": op.n, "mat_type": op.mat_type, "condition_estimate": float(cond),
-                            **desc}
-        info["ranks"] = op.ranks
-        info["rank"] = op.comm.getRank()
-    finally:
-        op.destroy()
-    traction = x.reshape(-1, 3)
-    forces = mesh.integrate(traction)
-    timings["total_s"] = time.perf_counter() - t0
-    info["timings"] = timings
-    return Solution(scene, mesh, green, traction, forces, quad, info)
+    with WallSolver(scene, quad=quad, prefix=prefix, mesh_dir=mesh_dir, progress=progress) as ws:
+        return ws.solution()
 
 
 def _solver_description(op) -> dict[str, Any]:

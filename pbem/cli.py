@@ -36,6 +36,9 @@ def _parser() -> argparse.ArgumentParser:
                         "slice.xdmf, slice.png)")
     r.add_argument("--slice-spacing", type=float, default=None, metavar="H",
                    help="grid spacing of the slice (default: min(1, mesh.size))")
+    r.add_argument("--restart", default=None, metavar="RUN.h5",
+                   help="continue a cell run ([time] in the scene) from the last checkpoint of "
+                        "RUN.h5 (DIR/run.h5 itself, or a copy into a new DIR)")
 
     m = sub.add_parser("mesh", help="mesh the bodies of a scene only",
                        description="Mesh SCENE's bodies and write DIR/mesh.vtu and DIR/mesh.json.",
@@ -51,6 +54,11 @@ def _parser() -> argparse.ArgumentParser:
                    help="pillar rows staggered by half a pitch (default) or aligned")
     s.add_argument("--variant", default="coarse", choices=["coarse", "full"],
                    help="coarse (quick) or full (the paper's resolution)")
+
+    pl = sub.add_parser("plot", help="plot a cell run: streamer length and adherent cells",
+                        description="Draw l_st(t) and N(t) (Fig. 3b) from DIR/run.h5 into "
+                                    "DIR/streamer.png.", allow_abbrev=False)
+    pl.add_argument("dir", metavar="DIR", help="output folder of a cell run")
 
     c = sub.add_parser("converge", help="error against run time for one accuracy knob",
                        description="Solve SCENE once per value of KEY and write "
@@ -87,13 +95,22 @@ def main(argv: list[str] | None = None) -> int:
                 raise InputError(petsc_args[0], "unexpected argument")
             from .scene import paper_scene_toml
 
-            sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant))
+            try:
+                sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant))
+                sys.stdout.flush()
+            except BrokenPipeError:  # e.g. `pbem scene paper | head`
+                sys.stderr.close()
             return 0
         from . import commands
 
         if args.cmd == "run":
             return commands.run(args.scene, args.out, petsc_args, prefix=args.prefix,
-                                slice_z=args.slice, slice_spacing=args.slice_spacing)
+                                slice_z=args.slice, slice_spacing=args.slice_spacing,
+                                restart=args.restart)
+        if args.cmd == "plot":
+            if petsc_args:
+                raise InputError(petsc_args[0], "unexpected argument")
+            return commands.plot(args.dir)
         if args.cmd == "mesh":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

@@ -15,8 +15,9 @@ def _init_petsc(petsc_args: list[str]) -> None:
 
 
 def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
-        slice_z: float | None = None, slice_spacing: float | None = None) -> int:
-    """Solve a scene and write summary.json and fields.h5/.xdmf into out."""
+        slice_z: float | None = None, slice_spacing: float | None = None,
+        restart: str | None = None) -> int:
+    """Solve a scene and write summary.json and fields.h5/.xdmf into out (cells: run.h5)."""
     import math
 
     from .api import log, solve_scene, write_outputs
@@ -24,6 +25,10 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
     from .scene import load_scene
 
     scene = load_scene(scene_path)
+    if scene.dynamic:
+        return _run_dynamic(scene, out, petsc_args, prefix, slice_z, restart)
+    if restart is not None:
+        raise InputError("--restart", "only for cell runs (scenes with [time])")
     if slice_spacing is not None and not (math.isfinite(slice_spacing) and slice_spacing > 0):
         raise InputError("--slice-spacing", f"must be > 0, got {slice_spacing}")
     if slice_z is not None and not math.isfinite(slice_z):
@@ -44,6 +49,52 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
     if sol.info.get("rank", 0) == 0:
         _print_forces(sol)
         log(f"wrote {outp / 'summary.json'}" + (f" and {outp / 'fields.xdmf'}" if sol.mesh else ""))
+    return 0
+
+
+def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> int:
+    """Run the cells of a scene in time (run.h5, run.xdmf, summary.json, streamer.png)."""
+    from .api import log
+    from .io import prepare_out
+    from .simulation import check_restart, run_dynamic, RUN_FILE
+
+    if slice_z is not None:
+        raise InputError("--slice", "not available for cell runs yet (scenes with [time])")
+    outp = Path(out)
+    if restart is not None:
+        check_restart(scene, Path(restart), outp)  # before anything is created
+    elif (outp / RUN_FILE).exists():
+        raise InputError("--out", f"{outp / RUN_FILE} exists: choose a new folder, or continue "
+                                  f"it with --restart {outp / RUN_FILE}")
+    outp = prepare_out(out)
+    if scene.bodies:
+        _init_petsc(petsc_args)
+    elif petsc_args:
+        log("no bodies: PETSc options ignored")
+    try:
+        s = run_dynamic(scene, outp, restart=Path(restart) if restart else None, prefix=prefix)
+    except SolverError as e:
+        print(f"pbem: solver failed: {e}", file=sys.stderr)
+        return 1
+    st = s.get("streamer", {})
+    d = s.get("dynamics", {})
+    if st:
+        print(f"streamer: mean length {st['mean_length']:.3g} a, mean adherent cells "
+              f"{st['mean_adherent']:.3g} over t in [{st['window'][0]:g}, {st['window'][1]:g}]; "
+              f"{d['steps_this_run']} steps, {d['per_step_s'] * 1e3:.1f} ms per step")
+    return 0
+
+
+def plot(run_dir: str) -> int:
+    """Draw DIR/streamer.png from DIR/run.h5."""
+    from .api import log
+    from .runio import plot_run
+
+    d = Path(run_dir)
+    if not (d / "run.h5").is_file():
+        raise InputError("DIR", f"{d / 'run.h5'} not found (not the output folder of a cell run)")
+    p = plot_run(d)
+    log(f"wrote {p}")
     return 0
 
 

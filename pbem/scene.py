@@ -25,7 +25,15 @@ _BODY_KEYS = {
     "sphere": {"kind", "name", "center", "radius"},
     "mesh": {"kind", "name", "file"},
 }
-_TOP_KEYS = {"domain", "ewald", "mesh", "quadrature", "bodies"}
+_TOP_KEYS = {"domain", "ewald", "mesh", "quadrature", "bodies", "cells", "adhesion", "time",
+             "output"}
+_CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_file", "place"}
+_PLACE_KEYS = {"position", "state"}
+_ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall"}
+_TIME_KEYS = {"t_end", "dt", "scheme"}
+_OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
+CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
+SCHEMES = ("rk2", "euler")
 
 DEFAULT_TOL = 1e-6
 DEFAULT_SIZE = 1.5
@@ -60,6 +68,70 @@ class EwaldSpec:
     images: int | None = None
 
 
+@dataclass(frozen=True)
+class PlacedCell:
+    """A cell given explicitly in [[cells.place]]."""
+
+    position: tuple[float, float, float]
+    state: str
+
+
+@dataclass(frozen=True)
+class CellsSpec:
+    """[cells]: point cells of radius a; influx at x = 0; wall-adherent cells (Appendix A.1)."""
+
+    radius: float = 1.0
+    influx_rate: float = 0.0            # cells per unit time through the whole inlet plane
+    seed: int = 0
+    wall_adherent: int = 0              # generate this many by the Appendix A.1 procedure
+    wall_adherent_file: Path | None = None
+    place: tuple[PlacedCell, ...] = ()
+
+
+@dataclass(frozen=True)
+class AdhesionSpec:
+    """[adhesion]: Maxwell bonds (eqs 2.8-2.10) in units of mu, U, a."""
+
+    k: float = 100.0                    # k* = k / (mu U)
+    c: float = 1000.0                   # c* = c / (mu a)
+    r_ad: float = 3.0                   # bonds form below this centre distance (a)
+    r_det: float = 12.0                 # and break beyond this one (a)
+    r_ad_wall: float = 1.0              # Appendix A.1: a flowing cell this close to a wall sticks
+
+
+@dataclass(frozen=True)
+class TimeSpec:
+    """[time]: the run's end time, step and scheme (t* = t U / a)."""
+
+    t_end: float
+    dt: float = 0.05
+    scheme: str = "rk2"
+
+    @property
+    def n_steps(self) -> int:
+        return steps_of(self.t_end, self.dt)
+
+
+@dataclass(frozen=True)
+class OutputSpec:
+    """[output]: snapshot and checkpoint intervals (multiples of dt), averaging window start."""
+
+    every: float
+    checkpoint_every: float
+    average_from: float
+
+    def every_steps(self, dt: float) -> int:
+        return steps_of(self.every, dt)
+
+    def checkpoint_steps(self, dt: float) -> int:
+        return steps_of(self.checkpoint_every, dt)
+
+
+def steps_of(t: float, dt: float) -> int:
+    """Return the whole number of steps dt in t (t is a multiple of dt to 1e-9)."""
+    return int(round(t / dt))
+
+
 @dataclass
 class Scene:
     """A validated scene. `raw` is the parsed TOML, kept for overrides (pbem converge)."""
@@ -74,10 +146,19 @@ class Scene:
     mesh_corner_size: float | None = None      # edge size at square pillars' vertical edges
     mesh_corner_distance: float | None = None  # distance over which it grows to mesh_size
     quad: QuadratureParams = field(default_factory=QuadratureParams)
+    cells: CellsSpec | None = None         # a dynamic run: [time] given (cells default)
+    adhesion: AdhesionSpec | None = None
+    time: TimeSpec | None = None
+    output: OutputSpec | None = None
 
     @property
     def periodic(self) -> bool:
         return self.box is not None
+
+    @property
+    def dynamic(self) -> bool:
+        """Return True when the scene is a time-dependent cell run ([time] given)."""
+        return self.time is not None
 
 
 # --------------------------------------------------------------------------- helpers
@@ -192,9 +273,141 @@ def parse_scene(raw: dict[str, Any], base_dir: str | Path = ".") -> Scene:
                 raise InputError("mesh.size", f"{size} is too coarse for the box (must be <= min(box)/4)")
     _check_overlaps(bodies, box)
     quad = _parse_quadrature(raw.get("quadrature", {}))
-    return Scene(box=box, flow=flow, ewald=ewald, mesh_size=size, bodies=bodies,
-                 raw=copy.deepcopy(raw), base_dir=base_dir, mesh_corner_size=corner_size,
-                 mesh_corner_distance=corner_dist, quad=quad)
+    scene = Scene(box=box, flow=flow, ewald=ewald, mesh_size=size, bodies=bodies,
+                  raw=copy.deepcopy(raw), base_dir=base_dir, mesh_corner_size=corner_size,
+                  mesh_corner_distance=corner_dist, quad=quad)
+    _parse_dynamics(raw, scene)
+    return scene
+
+
+def _int(value: Any, key: str, lo: int = 0) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise InputError(key, f"must be a whole number, got {value!r}")
+    if value < lo:
+        raise InputError(key, f"must be >= {lo}, got {value!r}")
+    return value
+
+
+def _multiple_of(value: float, dt: float, key: str) -> float:
+    n = value / dt
+    if abs(n - round(n)) > 1e-9 * max(1.0, n) or round(n) < 1:
+        raise InputError(key, f"must be a whole multiple of time.dt = {dt:g}, got {value:g}")
+    return value
+
+
+def _parse_dynamics(raw: dict, scene: Scene) -> None:
+    """Validate [cells], [[cells.place]], [adhesion], [time], [output] into scene (docs/scene.md)."""
+    present = [k for k in ("cells", "adhesion", "output") if k in raw]
+    if "time" not in raw:
+        if present:
+            raise InputError("time", f"missing: [{present[0]}] is for time-dependent runs, "
+                                     "which need [time] with t_end (and dt)")
+        return
+    tm = _table(raw["time"], "time")
+    _check_keys(tm, _TIME_KEYS, "time.")
+    if "t_end" not in tm:
+        raise InputError("time.t_end", "missing end time of the run (t* = t U / a)")
+    t_end = _num(tm["t_end"], "time.t_end", positive=True)
+    dt = _num(tm.get("dt", 0.05), "time.dt", positive=True)
+    if dt > t_end:
+        raise InputError("time.dt", f"must be <= time.t_end = {t_end:g}, got {dt:g}")
+    scheme = tm.get("scheme", "rk2")
+    if scheme not in SCHEMES:
+        raise InputError("time.scheme", f"must be one of {', '.join(SCHEMES)}, got {scheme!r}")
+    _multiple_of(t_end, dt, "time.t_end")
+    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme)
+
+    out = _table(raw.get("output", {}), "output")
+    _check_keys(out, _OUTPUT_KEYS, "output.")
+    every = _multiple_of(_num(out["every"], "output.every", positive=True), dt, "output.every") \
+        if "every" in out else dt * max(1, round(1.0 / dt))
+    ck = _multiple_of(_num(out["checkpoint_every"], "output.checkpoint_every", positive=True), dt,
+                      "output.checkpoint_every") \
+        if "checkpoint_every" in out else dt * max(1, round(50.0 / dt))
+    avg = _num(out.get("average_from", 0.25 * t_end), "output.average_from", nonneg=True)
+    if avg >= t_end:
+        raise InputError("output.average_from", f"must be < time.t_end = {t_end:g}, got {avg:g}")
+
+    ad = _table(raw.get("adhesion", {}), "adhesion")
+    _check_keys(ad, _ADHESION_KEYS, "adhesion.")
+    d = AdhesionSpec()
+    k = _num(ad.get("k", d.k), "adhesion.k", positive=True)
+    c = _num(ad.get("c", d.c), "adhesion.c", positive=True)
+    r_ad = _num(ad.get("r_ad", d.r_ad), "adhesion.r_ad", positive=True)
+    r_det = _num(ad.get("r_det", d.r_det), "adhesion.r_det", positive=True)
+    if r_det <= r_ad:
+        raise InputError("adhesion.r_det", f"must be > adhesion.r_ad = {r_ad:g}, got {r_det:g}")
+    r_w = _num(ad.get("r_ad_wall", d.r_ad_wall), "adhesion.r_ad_wall", positive=True)
+
+    ce = _table(raw.get("cells", {}), "cells")
+    _check_keys(ce, _CELLS_KEYS, "cells.")
+    radius = _num(ce.get("radius", 1.0), "cells.radius", positive=True)
+    rate = _num(ce.get("influx_rate", 0.0), "cells.influx_rate", nonneg=True)
+    seed = _int(ce.get("seed", 0), "cells.seed")
+    box = scene.box
+    if rate > 0 and box is None:
+        raise InputError("cells.influx_rate", "needs domain.box (cells enter through the plane "
+                                              "x = 0 of the periodic box)")
+    if "wall_adherent" in ce and "wall_adherent_file" in ce:
+        raise InputError("cells.wall_adherent_file", "give either cells.wall_adherent or "
+                                                     "cells.wall_adherent_file, not both")
+    n_wall = _int(ce.get("wall_adherent", 0), "cells.wall_adherent")
+    if n_wall and (not scene.bodies or rate <= 0):
+        raise InputError("cells.wall_adherent", "generating wall-adherent cells (Appendix A.1) "
+                                                "needs bodies and cells.influx_rate > 0")
+    wfile = None
+    if "wall_adherent_file" in ce:
+        f = ce["wall_adherent_file"]
+        if not isinstance(f, str) or not f:
+            raise InputError("cells.wall_adherent_file", f"must be a file name, got {f!r}")
+        wfile = Path(f) if Path(f).is_absolute() else scene.base_dir / f
+        if not wfile.is_file():
+            raise InputError("cells.wall_adherent_file", f"file not found: {wfile}")
+    pl = ce.get("place", [])
+    if not isinstance(pl, list):
+        raise InputError("cells.place", "must be an array of tables ([[cells.place]])")
+    placed = []
+    for i, p in enumerate(pl):
+        key = f"cells.place[{i}]"
+        p = _table(p, key)
+        _check_keys(p, _PLACE_KEYS, f"{key}.")
+        if "position" not in p:
+            raise InputError(f"{key}.position", "missing (x, y, z) of the cell")
+        pos = _vec(p["position"], f"{key}.position", 3)
+        st = p.get("state", "free")
+        if st not in CELL_STATES:
+            raise InputError(f"{key}.state", f"must be one of {', '.join(CELL_STATES)}, got {st!r}")
+        if box is not None:
+            for a in range(3):
+                if not (0.0 <= pos[a] < box[a]):
+                    raise InputError(f"{key}.position", f"{'xyz'[a]} = {pos[a]:g} is outside the "
+                                                        f"box [0, {box[a]:g})")
+        for b in scene.bodies:
+            if b.kind != "mesh" and body_signed_distance(b, pos, box) < 0.0:
+                raise InputError(f"{key}.position", f"{pos} is inside body {b.name!r}")
+        placed.append(PlacedCell(pos, st))
+    scene.cells = CellsSpec(radius=radius, influx_rate=rate, seed=seed, wall_adherent=n_wall,
+                            wall_adherent_file=wfile, place=tuple(placed))
+    scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w)
+    scene.time = time_spec
+    scene.output = OutputSpec(every=every, checkpoint_every=ck, average_from=avg)
+
+
+def body_signed_distance(b: Body, p, box) -> float:
+    """Return the signed distance (a) from point p (3,) to body b (< 0 inside; periodic images)."""
+    L = box if box is not None else (None, None, None)
+    if b.kind == "sphere":
+        d = math.sqrt(sum(_wrap(p[k] - b.center[k], L[k]) ** 2 for k in range(3)))
+        return d - b.radius
+    dx = abs(_wrap(p[0] - b.center[0], L[0]))
+    dy = abs(_wrap(p[1] - b.center[1], L[1]))
+    if b.section == "circle":
+        return math.hypot(dx, dy) - b.radius
+    h = b.side / 2
+    ox, oy = dx - h, dy - h
+    if ox <= 0 and oy <= 0:
+        return max(ox, oy)
+    return math.hypot(max(ox, 0.0), max(oy, 0.0))
 
 
 def _parse_quadrature(q: Any) -> QuadratureParams:
@@ -333,8 +546,9 @@ def override(scene: Scene, key: str, value: Any) -> Scene:
     """Return the scene re-validated with one dotted key (e.g. 'mesh.size') set to value."""
     raw = copy.deepcopy(scene.raw)
     parts = key.split(".")
-    if len(parts) != 2 or parts[0] not in ("domain", "ewald", "mesh", "quadrature"):
-        raise InputError(key, "can only vary domain.*, ewald.*, mesh.* or quadrature.* keys "
+    sections = ("domain", "ewald", "mesh", "quadrature", "cells", "adhesion", "time", "output")
+    if len(parts) != 2 or parts[0] not in sections:
+        raise InputError(key, f"must be SECTION.KEY with SECTION one of {', '.join(sections)} "
                               "(e.g. mesh.size)")
     sec = raw.setdefault(parts[0], {})
     if parts[0] == "ewald" and parts[1] == "tol":
@@ -402,4 +616,30 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse") -> str:
         lines += ["", "[[bodies]]", f'kind = "pillar"', f'name = "{b["name"]}"',
                   f'section = "square"', f"center = [{b['center'][0]}, {b['center'][1]}]",
                   f"side = {b['side']}"]
+    lines += [
+        "",
+        "# §3.1: the run of Figs 2-3 (docs/dynamics.md gives our readings of the paper)",
+        "[cells]",
+        "radius = 1.0",
+        "influx_rate = 4.0             # cells per unit time through the whole inlet x = 0",
+        "seed = 1",
+        "wall_adherent = 100           # Appendix A.1 pre-run, cached in the mesh folder",
+        "",
+        "[adhesion]",
+        "k = 100.0                     # k* = k / (mu U)",
+        "c = 1000.0                    # c* = c / (mu a)",
+        "r_ad = 3.0",
+        "r_det = 12.0",
+        "r_ad_wall = 1.0               # Appendix A.1",
+        "",
+        "[time]",
+        "t_end = 1600.0",
+        "dt = 0.05",
+        'scheme = "rk2"',
+        "",
+        "[output]",
+        "every = 1.0                   # snapshot and series interval (t*)",
+        "checkpoint_every = 50.0",
+        "average_from = 400.0          # time averages over [400, t_end] (growth phase excluded)",
+    ]
     return "\n".join(lines) + "\n"

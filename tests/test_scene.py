@@ -93,3 +93,55 @@ def test_override_revalidates():
     assert e.value.key == "mesh.size"
     sc2 = override(sc, "ewald.images", 3)
     assert sc2.ewald.images == 3 and sc2.ewald.tol is None
+
+
+def dyn(**kw):
+    s = base()
+    s.update({"cells": {"radius": 1.0, "influx_rate": 1.0,
+                        "place": [{"position": [5.0, 5.0, 5.0], "state": "wall"}]},
+              "adhesion": {"k": 100.0, "c": 1000.0, "r_ad": 3.0, "r_det": 12.0},
+              "time": {"t_end": 10.0, "dt": 0.05}, "output": {"every": 1.0}})
+    s.update(kw)
+    return s
+
+
+@pytest.mark.parametrize("mutate, key", [
+    (lambda s: s["cells"]["place"][0].update(state="stuck"), "cells.place[0].state"),
+    (lambda s: s["adhesion"].update(r_det=3.0), "adhesion.r_det"),
+    (lambda s: s["adhesion"].update(r_det=2.0), "adhesion.r_det"),
+    (lambda s: s["adhesion"].update(k=-1.0), "adhesion.k"),
+    (lambda s: s["adhesion"].update(c=-5.0), "adhesion.c"),
+    (lambda s: s["time"].update(dt=0.0), "time.dt"),
+    (lambda s: s["time"].update(dt=-0.1), "time.dt"),
+    (lambda s: s["time"].update(scheme="rk4"), "time.scheme"),
+    (lambda s: s["cells"]["place"][0].update(position=[25.0, 25.0, 3.0]), "cells.place[0].position"),
+    (lambda s: s["cells"]["place"][0].update(position=[60.0, 5.0, 5.0]), "cells.place[0].position"),
+    (lambda s: s["cells"]["place"][0].update(position=[5.0, -1.0, 5.0]), "cells.place[0].position"),
+    (lambda s: s["cells"]["place"][0].update(colour="red"), "cells.place[0].colour"),
+    (lambda s: s["cells"].update(influx_rate=-1.0), "cells.influx_rate"),
+    (lambda s: s["cells"].update(wall_adherent=10, wall_adherent_file="x.csv"),
+     "cells.wall_adherent_file"),
+    (lambda s: s["cells"].update(wall_adherent_file="missing.csv"), "cells.wall_adherent_file"),
+    (lambda s: s["output"].update(every=0.07), "output.every"),
+    (lambda s: s.pop("time"), "time"),
+    (lambda s: s["time"].pop("t_end"), "time.t_end"),
+])
+def test_bad_dynamics_input_names_key(mutate, key):
+    s = dyn()
+    mutate(s)
+    with pytest.raises(InputError) as e:
+        parse_scene(s)
+    assert e.value.key == key, str(e.value)
+
+
+def test_dynamics_defaults_and_unbounded_scene():
+    """A wall cell and a free cell in uniform flow, no box and no bodies, is a valid scene."""
+    s = parse_scene({"cells": {"place": [{"position": [0.0, 0.0, 0.0], "state": "wall"},
+                                         {"position": [2.0, 0.0, 0.0]}]},
+                     "time": {"t_end": 1.0}})
+    assert s.dynamic and s.box is None and not s.bodies
+    assert [p.state for p in s.cells.place] == ["wall", "free"]
+    assert s.time.dt == 0.05 and s.time.n_steps == 20 and s.output.every == pytest.approx(1.0)
+    with pytest.raises(InputError) as e:
+        parse_scene({"cells": {"influx_rate": 2.0}, "time": {"t_end": 1.0}})
+    assert e.value.key == "cells.influx_rate"

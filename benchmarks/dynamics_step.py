@@ -1,0 +1,157 @@
+"""Time of one coupled time step (RK2, two stages) against the number of cells, with its breakdown.
+
+Usage: .venv/bin/python benchmarks/dynamics_step.py [--variant full|coarse]
+                                                   [--cells 100,250,500,1000,2000]
+                                                   [--bonded 0.2] [--steps 3] [--json FILE]
+
+Scene: the paper's pillars (`pbem scene paper --variant ...`) with 100 wall cells on the
+pillar faces (1a from the wall), a fraction --bonded of the cells in streamers grown from
+them (chains of cells 2.5a apart, so each has 1-2 bonds at r_ad = 3), the rest free and
+uniform in the fluid. Per step: wall solves (2 LU solves when any cell carries force),
+cell-wall sums (cells' Stokeslets at the wall nodes, wall velocity at the cells), cell-cell
+sums, bonds (forces, formation/breaking, connectivity). The baseline is one LU solve of the
+same factored operator, timed in the same run (the machine is noisy: read the ratio).
+Target (issue 3): per step <= 2x the time of the LU solves alone (2 per RK2 step).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def place_cells(scene, n_cells: int, frac_bonded: float, rng) -> tuple[np.ndarray, np.ndarray]:
+    """Return (positions (n, 3), state codes (n,)): 100 wall cells, streamers, free cells."""
+    from pbem import cells as C
+    from pbem.walls import nearest_wall
+
+    box = np.array(scene.box)
+    pillars = [b for b in scene.bodies if b.kind == "pillar"]
+    pos, st = [], []
+    for i in range(100):  # wall cells on random pillar faces, centre 1a from the face
+        b = pillars[i % len(pillars)]
+        h = b.side / 2 + 1.0
+        face = rng.integers(4)
+        s = rng.uniform(-b.side / 2, b.side / 2)
+        off = [(h, s), (-h, s), (s, h), (s, -h)][face]
+        pos.append([b.center[0] + off[0], (b.center[1] + off[1]) % box[1], rng.uniform(0, box[2])])
+        st.append(C.WALL)
+    n_b = int(frac_bonded * n_cells)
+    k = 0
+    while k < n_b:  # chains grown from wall cells, steps of 2.5a outward-ish
+        x = np.array(pos[rng.integers(100)], float)
+        for _ in range(rng.integers(3, 12)):
+            for _try in range(20):
+                y = x + 2.5 * _unit(rng)
+                y[1:] %= box[1:]
+                if nearest_wall(pillars, y, scene.box)[0][0] >= 1.0 and 0 <= y[0] < box[0]:
+                    break
+            pos.append(y)
+            st.append(C.BONDED)
+            x = y
+            k += 1
+            if k >= n_b:
+                break
+    while len(pos) < 100 + n_cells:
+        y = rng.uniform(0, 1, 3) * box
+        if nearest_wall(pillars, y, scene.box)[0][0] >= 1.0:
+            pos.append(y)
+            st.append(C.FREE)
+    return np.array(pos), np.array(st, np.int8)
+
+
+def _unit(rng):
+    v = rng.standard_normal(3)
+    return v / np.linalg.norm(v)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--variant", default="full", choices=["full", "coarse"])
+    ap.add_argument("--cells", default="100,250,500,1000,2000")
+    ap.add_argument("--bonded", type=float, default=0.2)
+    ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--json", default=None)
+    args = ap.parse_args()
+
+    from pbem import cells as C
+    from pbem.dynamics import Dynamics, RunState
+    from pbem.operator import init_petsc
+    from pbem.scene import load_scene, paper_scene_toml
+    from pbem.simulation import build_flow
+
+    init_petsc([])
+    tmp = Path("/tmp/pbem_bench_dyn.toml")
+    tmp.write_text(paper_scene_toml(variant=args.variant))
+    scene = load_scene(tmp)
+    t0 = time.perf_counter()
+    solver, flow = build_flow(scene, progress=lambda m: None)
+    setup = time.perf_counter() - t0
+    rng = np.random.default_rng(7)
+    n3 = 3 * solver.mesh.n_nodes
+    lu = []
+    for _ in range(5):
+        r = rng.standard_normal((solver.mesh.n_nodes, 3))
+        ta = time.perf_counter()
+        solver.solve(r)
+        lu.append(time.perf_counter() - ta)
+    t_lu = float(np.median(lu))
+    cpu = subprocess.run(["sh", "-c", "grep -m1 'model name' /proc/cpuinfo | cut -d: -f2"],
+                         capture_output=True, text=True).stdout.strip()
+    print(f"# dynamics_step.py  {time.strftime('%Y-%m-%d %H:%M')}  {platform.node()}  "
+          f"{os.cpu_count()} cores  {cpu}")
+    print(f"# paper scene, variant {args.variant}: {solver.mesh.n_nodes} nodes (n = {n3}); "
+          f"set-up (mesh, assembly, LU, sums) {setup:.1f} s; one LU solve {t_lu * 1e3:.1f} ms "
+          f"(median of 5)")
+    print(f"# {args.steps} RK2 steps per row after one warm-up step; times per step in ms")
+    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} "
+           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'step/2LU':>8}")
+    print(hdr)
+    rows = []
+    for n in [int(v) for v in args.cells.split(",")]:
+        pos, states = place_cells(scene, n, args.bonded, rng)
+        cs = C.CellSet()
+        cs.add(pos, states)
+        st = RunState(0, cs, C.BondSet(), np.random.default_rng(1))
+        pairs, rest = C.new_bonds(cs, st.bonds, scene.adhesion.r_ad, scene.box)
+        st.bonds.add(pairs, rest)
+        C.update_states(cs, st.bonds)
+        dyn = Dynamics(scene, flow)
+        dyn.advance(st)  # warm-up (numba compile on the first row)
+        flow.timers.clear()
+        dyn.timers.clear()
+        ta = time.perf_counter()
+        for _ in range(args.steps):
+            dyn.advance(st)
+            st.step += 1
+            dyn.events(st)
+        per = (time.perf_counter() - ta) / args.steps
+        tm = {k: v / args.steps for k, v in {**flow.timers, **dyn.timers}.items()}
+        other = per - sum(tm.values())
+        row = {"cells": n, "bonded": int((cs.state == C.BONDED).sum()), "bonds": st.bonds.m,
+               "step_s": per, "lu_solve_s": t_lu, **tm, "other_s": other,
+               "ratio_to_2lu": per / (2 * t_lu)}
+        rows.append(row)
+        print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
+              f"{tm.get('wall_solve_s', 0) * 1e3:8.1f} {tm.get('cell_wall_s', 0) * 1e3:8.1f} "
+              f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {tm.get('bonds_s', 0) * 1e3:7.1f} "
+              f"{other * 1e3:7.1f} {row['ratio_to_2lu']:8.2f}", flush=True)
+    solver.destroy()
+    if args.json:
+        Path(args.json).write_text(json.dumps({"variant": args.variant, "rows": rows,
+                                               "lu_solve_s": t_lu}, indent=1))
+
+
+if __name__ == "__main__":
+    main()

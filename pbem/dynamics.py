@@ -1,0 +1,289 @@
+"""Coupled cell-flow dynamics: the velocity of eq. 2.12 and second-order Runge-Kutta steps.
+
+Per stage (docs/dynamics.md):
+1. bond tensions and net forces F^i from the stage positions and dashpot extensions;
+2. if any cell carries force: the cells' Stokeslets at the wall nodes, v_cell, and one solve
+   of eq. 2.11 with the LU factors of the core (only the right-hand side changes); the wall
+   traction is f = f0 + f_c with f0 the base traction, solved once;
+3. the velocity of every mobile cell: v_inf + wall term + F^i / (6 pi mu a) + the periodic
+   Stokeslets of the force-carrying cells (their own periodic images included).
+Positions and dashpot extensions advance together (Heun's RK2, or Euler for tests); bonds
+form and break, cells enter and leave between steps, with the topology frozen in a step.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections import defaultdict
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from . import cells as C
+from .scene import Scene
+from .walls import downstream_face, nearest_wall, push_out
+
+INV8PI = 1.0 / (8.0 * math.pi)
+
+
+class CoupledFlow:
+    """Velocity of eq. 2.12 at target points for given cell forces (solves eq. 2.11 as needed).
+
+    solver: api.WallSolver or None (no bodies); wallflow: evaluator of -(1/8pi) int G f dS at
+    points (wallflow.WallFlow); sums: a callable (n_src, n_tgt) -> point-sum object with
+    evaluate(src, F, tgt, self_index) = sum J^E F (pointsums).
+    """
+
+    def __init__(self, scene: Scene, solver=None, wallflow=None, sums=None):
+        self.flow = np.asarray(scene.flow, float)
+        self.solver = solver
+        self.wallflow = wallflow
+        self.sums = sums
+        self.nodes = solver.mesh.nodes if solver is not None else None
+        self.timers: dict[str, float] = defaultdict(float)
+        self.counts: dict[str, int] = defaultdict(int)
+
+    def velocity(self, tgt: np.ndarray, src: np.ndarray, F: np.ndarray,
+                 self_index: np.ndarray | None = None) -> np.ndarray:
+        """Return the fluid velocity (P, 3) at tgt (P, 3) with point forces F (M, 3) at src (M, 3).
+
+        self_index (P,): row of src that target p is (its own Stokeslet is left out, its
+        periodic images kept), or -1. The self-mobility F/(6 pi a) is the caller's.
+        """
+        P, M = len(tgt), len(src)
+        u = np.tile(self.flow, (P, 1))
+        if self.solver is not None:
+            f = self.solver.traction0
+            if M:
+                t0 = time.perf_counter()
+                vn = INV8PI * self.sums(M, len(self.nodes)).evaluate(src, F, self.nodes)
+                t1 = time.perf_counter()
+                f = f + self.solver.solve(vn)
+                t2 = time.perf_counter()
+                self.timers["cell_wall_s"] += t1 - t0
+                self.timers["wall_solve_s"] += t2 - t1
+                self.counts["solves"] += 1
+            if P:
+                t0 = time.perf_counter()
+                u += self.wallflow.velocity(tgt, f)
+                self.timers["cell_wall_s"] += time.perf_counter() - t0
+        if M and P:
+            t0 = time.perf_counter()
+            u += INV8PI * self.sums(M, P).evaluate(src, F, tgt, self_index)
+            self.timers["cell_cell_s"] += time.perf_counter() - t0
+        self.counts["stages"] += 1
+        return u
+
+
+@dataclass
+class RunState:
+    """Everything a step depends on (a checkpoint stores exactly this)."""
+
+    step: int
+    cells: C.CellSet
+    bonds: C.BondSet
+    rng: np.random.Generator
+    n_entered: int = 0          # influx cells so far; the k-th enters at t = k / influx_rate
+    n_detachments: int = 0      # bonds broken beyond r_det, cumulative
+    n_shed: int = 0             # cells that lost their connection to the wall, cumulative
+    n_left: int = 0             # cells that left through x = Lx, cumulative
+    n_pushed: int = 0           # cell centres moved out of a body, cumulative
+    connected: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ids
+
+    def arrays(self) -> tuple[dict, dict]:
+        """Return (arrays, attrs) for a checkpoint."""
+        arrays = {"ids": self.cells.ids, "pos": self.cells.pos, "state": self.cells.state,
+                  "pairs": self.bonds.pairs, "rest": self.bonds.rest,
+                  "damper": self.bonds.damper, "connected": self.connected}
+        attrs = {"step": self.step, "next_id": self.cells.next_id, "n_entered": self.n_entered,
+                 "n_detachments": self.n_detachments, "n_shed": self.n_shed,
+                 "n_left": self.n_left, "n_pushed": self.n_pushed,
+                 "rng_state": json.dumps(self.rng.bit_generator.state)}
+        return arrays, attrs
+
+    @classmethod
+    def from_arrays(cls, arrays: dict, attrs: dict) -> "RunState":
+        """Rebuild a state written by arrays() (bit for bit)."""
+        rng = np.random.default_rng()
+        rng.bit_generator.state = json.loads(attrs["rng_state"])
+        cells = C.CellSet(np.asarray(arrays["ids"], np.int64), np.asarray(arrays["pos"], float),
+                          np.asarray(arrays["state"], np.int8), int(attrs["next_id"]))
+        bonds = C.BondSet(np.asarray(arrays["pairs"], np.int64).reshape(-1, 2),
+                          np.asarray(arrays["rest"], float), np.asarray(arrays["damper"], float))
+        return cls(int(attrs["step"]), cells, bonds, rng, int(attrs["n_entered"]),
+                   int(attrs["n_detachments"]), int(attrs["n_shed"]), int(attrs["n_left"]),
+                   int(attrs["n_pushed"]), np.asarray(arrays["connected"], np.int64))
+
+
+class Dynamics:
+    """Bond forces, the coupled velocity and one time step of the cells (eqs 2.8-2.12)."""
+
+    def __init__(self, scene: Scene, flow: CoupledFlow, wall_adhesion: bool = False):
+        self.scene = scene
+        self.flow = flow
+        self.box = scene.box
+        self.dt = scene.time.dt
+        self.ad = scene.adhesion
+        self.radius = scene.cells.radius
+        self.mobility = 1.0 / (6.0 * math.pi * self.radius)
+        self.analytic = [b for b in scene.bodies if b.kind in ("pillar", "sphere")]
+        self.wall_adhesion = wall_adhesion  # Appendix A.1 pre-run: stick to walls, no bonds
+        face = downstream_face(scene.bodies, scene.box)
+        self.x_face = face
+        self.timers: dict[str, float] = defaultdict(float)
+
+    # ------------------------------------------------------------------ rates
+    def rates(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
+              rows: np.ndarray, mob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (velocity (len(mob), 3) of the mobile rows, dashpot rates (m,)) at a stage."""
+        t0 = time.perf_counter()
+        d, r = C.bond_geometry(pos, rows, self.box)
+        f = C.tension(r, bonds.rest, damper, self.ad.k)
+        F = C.net_forces(cells.n, rows, d, r, f)
+        car = np.flatnonzero(cells.state == C.BONDED)
+        where = np.full(cells.n, -1, np.int64)
+        where[car] = np.arange(len(car))
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob])
+        v += self.mobility * F[mob]
+        return v, f / self.ad.c
+
+    def advance(self, st: RunState) -> None:
+        """Move positions and dashpots over one step dt with the topology frozen (RK2 or Euler)."""
+        cells, bonds, dt = st.cells, st.bonds, self.dt
+        mob = np.flatnonzero(cells.state != C.WALL)
+        rows = cells.rows(bonds.pairs)
+        x0, s0 = cells.pos, bonds.damper
+        v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
+        x1 = x0.copy()
+        x1[mob] += dt * v0
+        s1 = s0 + dt * g0
+        if self.scene.time.scheme == "rk2":  # Heun: the trapezoid of the two stage rates
+            v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)
+            x1 = x0.copy()
+            x1[mob] += (0.5 * dt) * (v0 + v1)
+            s1 = s0 + (0.5 * dt) * (g0 + g1)
+        cells.pos, bonds.damper = x1, s1
+
+    # ------------------------------------------------------------------ events
+    def events(self, st: RunState) -> dict:
+        """Apply the between-step events at the new time; return their counts."""
+        t0 = time.perf_counter()
+        cells, bonds, box = st.cells, st.bonds, self.box
+        ev = {"pushed": 0, "left": 0, "broken": 0, "formed": 0, "entered": 0, "stuck": 0}
+        mob = cells.state != C.WALL
+        if self.analytic and mob.any():
+            p, k = push_out(self.analytic, cells.pos[mob], box, self.radius)
+            cells.pos[mob] = p
+            ev["pushed"] = k
+            st.n_pushed += k
+        if box is not None:
+            for a in (1, 2):
+                cells.pos[:, a] = np.mod(cells.pos[:, a], box[a])
+            gone = (cells.pos[:, 0] >= box[0]) & (cells.state != C.WALL)
+            if gone.any():
+                gone_ids = cells.ids[gone]
+                cells.keep(~gone)
+                if bonds.m:
+                    bonds.keep(~np.isin(bonds.pairs, gone_ids).any(axis=1))
+                ev["left"] = int(gone.sum())
+                st.n_left += ev["left"]
+        if self.wall_adhesion:
+            free = np.flatnonzero(cells.state == C.FREE)
+            if len(free) and self.analytic:
+                d, _ = nearest_wall(self.analytic, cells.pos[free], box)
+                stick = free[d <= self.ad.r_ad_wall]
+                cells.state[stick] = C.WALL
+                ev["stuck"] = len(stick)
+        else:
+            if bonds.m:
+                _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
+                keep = r <= self.ad.r_det
+                ev["broken"] = int((~keep).sum())
+                st.n_detachments += ev["broken"]
+                bonds.keep(keep)
+            C.update_states(cells, bonds)
+            pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box)
+            if len(pairs):
+                bonds.add(pairs, rest)
+                ev["formed"] = len(pairs)
+            C.update_states(cells, bonds)
+        ev["entered"] = self.influx(st)
+        conn = C.wall_connected(cells, bonds)
+        now = cells.ids[conn]
+        lost = np.setdiff1d(st.connected, now, assume_unique=True)
+        # a cell that left through the outlet while connected was not shed from the wall
+        st.n_shed += int(np.isin(lost, cells.ids).sum())
+        st.connected = now
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return ev
+
+    def influx(self, st: RunState) -> int:
+        """Add the cells due by the current time at x = 0, uniform in (y, z) outside bodies."""
+        rate = self.scene.cells.influx_rate
+        if rate <= 0 or self.box is None:
+            return 0
+        t = st.step * self.dt
+        k = 0
+        while st.n_entered / rate <= t * (1 + 1e-12) + 1e-12:
+            p = self._inlet_point(st.rng)
+            st.cells.add(p[None, :], C.FREE)
+            st.n_entered += 1
+            k += 1
+        return k
+
+    def _inlet_point(self, rng: np.random.Generator) -> np.ndarray:
+        box = self.box
+        for _ in range(10000):
+            y, z = rng.random(2) * np.array(box[1:])
+            p = np.array([0.0, y, z])
+            if not self.analytic or nearest_wall(self.analytic, p, box)[0][0] >= self.radius:
+                return p
+        raise RuntimeError("no room at the inlet x = 0: the bodies cover it")
+
+    # ------------------------------------------------------------------ metrics
+    def metrics(self, st: RunState) -> dict:
+        """Return the series row at the current step (Fig. 3: l_st, N, counts)."""
+        cells = st.cells
+        conn = np.isin(cells.ids, st.connected)
+        face = self.x_face
+        if face is None:
+            wall = cells.state == C.WALL
+            face = float(cells.pos[wall, 0].max()) if wall.any() else 0.0
+        lst = float(max(0.0, cells.pos[conn, 0].max() - face)) if conn.any() else 0.0
+        return {"t": st.step * self.dt, "streamer_length": lst, "n_adherent": int(conn.sum()),
+                "n_cells": cells.n, "n_bonds": st.bonds.m, "n_detachments": st.n_detachments,
+                "n_shed": st.n_shed, "n_wall": int((cells.state == C.WALL).sum()),
+                "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left}
+
+    def snapshot_extras(self, st: RunState) -> tuple[dict, dict]:
+        """Return per-cell and per-bond extra fields for a snapshot (force, tension)."""
+        cells, bonds = st.cells, st.bonds
+        rows = cells.rows(bonds.pairs)
+        d, r = C.bond_geometry(cells.pos, rows, self.box)
+        f = C.tension(r, bonds.rest, bonds.damper, self.ad.k)
+        F = C.net_forces(cells.n, rows, d, r, f)
+        conn = np.isin(cells.ids, st.connected).astype(np.int8)
+        return {"force": F, "connected": conn}, {"tension": f, "length": r}
+
+
+def initial_state(scene: Scene, wall_positions: np.ndarray | None, dyn: Dynamics) -> RunState:
+    """Return the state at t = 0: placed cells (ids in file order), wall-adherent cells, bonds."""
+    cs = scene.cells
+    cells = C.CellSet()
+    codes = {n: i for i, n in enumerate(C.STATE_NAMES)}
+    if cs.place:
+        cells.add(np.array([p.position for p in cs.place]),
+                  np.array([codes[p.state] for p in cs.place], np.int8))
+    if wall_positions is not None and len(wall_positions):
+        cells.add(wall_positions, C.WALL)
+    st = RunState(0, cells, C.BondSet(), np.random.default_rng(cs.seed))
+    pairs, rest = C.new_bonds(cells, st.bonds, scene.adhesion.r_ad, scene.box)
+    if len(pairs):
+        st.bonds.add(pairs, rest)
+    C.update_states(cells, st.bonds)
+    dyn.influx(st)
+    st.connected = cells.ids[C.wall_connected(cells, st.bonds)]
+    return st

@@ -1,0 +1,386 @@
+"""A time-dependent cell run: set-up, the step loop, output, checkpoints and restart.
+
+The loop is deterministic given the scene and the checkpoint, so a run resumed with
+--restart from its last checkpoint reproduces the run that was never stopped bit for bit
+(on one rank; tests/test_dynamics.py).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import shutil
+import sys
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from . import cells as C
+from .dynamics import CoupledFlow, Dynamics, RunState, initial_state
+from .errors import InputError
+from .scene import Scene
+
+RUN_FILE = "run.h5"
+
+
+def scene_key(scene: Scene) -> str:
+    """Return the scene as canonical JSON without time.t_end (a restart may extend a run)."""
+    raw = json.loads(json.dumps(scene.raw, default=str))
+    raw.get("time", {}).pop("t_end", None)
+    return json.dumps(raw, sort_keys=True)
+
+
+# ---------------------------------------------------------------------------- set-up
+class PointSums:
+    """Pick and keep the point-sum objects (direct or Ewald mesh) by problem size.
+
+    pointsums.make_point_sum decides; the Ewald-mesh objects (whose grid depends on the
+    sizes) are kept per power-of-two size class so set-up is paid once per class.
+    """
+
+    def __init__(self, green, tol: float):
+        self.green, self.tol = green, tol
+        self._cache: dict[Any, Any] = {}
+
+    def __call__(self, n_src: int, n_tgt: int):
+        """Return the point-sum object to use for n_src sources and n_tgt targets."""
+        from . import pointsums as ps
+
+        g = self.green
+        direct = (not g.periodic) or (float(n_src) * n_tgt < ps.CROSSOVER_PAIRS
+                                      and g.table.tol <= self.tol)
+        if direct:
+            key = "direct"
+            if key not in self._cache:
+                self._cache[key] = ps.DirectSum(g)
+            return self._cache[key]
+        key = ("mesh", int(round(math.log2(max(n_src, 1)))), int(round(math.log2(max(n_tgt, 1)))))
+        if key not in self._cache:
+            self._cache[key] = ps.EwaldMeshSum(g.box, self.tol, n_src_hint=n_src, n_tgt_hint=n_tgt)
+        return self._cache[key]
+
+    def describe(self) -> dict:
+        return {str(k): v.describe() for k, v in self._cache.items()}
+
+
+def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] | None = None,
+               mesh_dir: Path | None = None):
+    """Return (solver or None, CoupledFlow) for a scene: factored wall operator, sums, wall flow."""
+    from .api import build_green, log
+
+    progress = progress or log
+    tol = scene.ewald.tol if (scene.ewald and scene.ewald.tol) else 1e-6
+    solver = None
+    wallflow = None
+    if scene.bodies:
+        from .api import WallSolver
+        from .wallflow import WallFlow
+
+        solver = WallSolver(scene, prefix=prefix, mesh_dir=mesh_dir, progress=progress,
+                            condition=False)
+        green = solver.green
+        sums = PointSums(green, tol)
+        wallflow = WallFlow(solver.mesh, green, solver.quad,
+                            sums(3 * solver.mesh.n_elements, 1000))
+    else:
+        green = build_green(scene)
+        sums = PointSums(green, tol)
+    return solver, CoupledFlow(scene, solver, wallflow, sums)
+
+
+def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
+               cache_dir: Path) -> tuple[np.ndarray | None, str]:
+    """Return (positions (k, 3) of the wall-adherent cells, where they came from)."""
+    cs = scene.cells
+    if cs.wall_adherent_file is not None:
+        p = read_cell_file(cs.wall_adherent_file)
+        return p, str(cs.wall_adherent_file)
+    if not cs.wall_adherent:
+        return None, "none"
+    key = {k: scene.raw.get(k) for k in ("domain", "ewald", "mesh", "quadrature", "bodies")}
+    key["cells"] = {"radius": cs.radius, "influx_rate": cs.influx_rate, "seed": cs.seed,
+                    "wall_adherent": cs.wall_adherent}
+    key["r_ad_wall"] = scene.adhesion.r_ad_wall
+    key["time"] = [scene.time.dt, scene.time.scheme]
+    h = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:20]
+    path = cache_dir / f"wallcells-{h}.csv"
+    if path.is_file():
+        progress(f"wall-adherent cells: {path} (cached)")
+        return read_cell_file(path), str(path)
+    p = generate_wall_cells(scene, flow, progress)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    write_cell_file(path, p, f"{cs.wall_adherent} wall-adherent cells (Appendix A.1), scene "
+                             f"hash {h}")
+    return p, str(path)
+
+
+def generate_wall_cells(scene: Scene, flow: CoupledFlow, progress) -> np.ndarray:
+    """Run the Appendix A.1 procedure: flowing cells stick within r_ad_wall of a wall, no bonds."""
+    n_target = scene.cells.wall_adherent
+    dyn = Dynamics(scene, flow, wall_adhesion=True)
+    st = RunState(0, C.CellSet(), C.BondSet(),
+                  np.random.default_rng([scene.cells.seed, 1]))  # its own stream
+    dyn.influx(st)
+    t_max = 50.0 * scene.box[0] / max(abs(scene.flow[0]), 1e-12)
+    n_max = int(math.ceil(t_max / scene.time.dt))
+    progress(f"wall-adherent cells: Appendix A.1 pre-run until {n_target} stick "
+             f"(r_ad_wall = {scene.adhesion.r_ad_wall:g})")
+    bar = Progress(progress, n_max, "A.1")
+    while st.step < n_max:
+        dyn.advance(st)
+        st.step += 1
+        dyn.events(st)
+        n_wall = int((st.cells.state == C.WALL).sum())
+        bar.update(st.step, f"t={st.step * scene.time.dt:.1f} wall {n_wall}/{n_target} "
+                            f"cells {st.cells.n}")
+        if n_wall >= n_target:
+            break
+    bar.close()
+    wall = st.cells.state == C.WALL
+    if wall.sum() < n_target:
+        raise InputError("cells.wall_adherent", f"only {int(wall.sum())} of {n_target} cells "
+                                                f"stuck to a wall by t = {t_max:g}")
+    return st.cells.pos[np.flatnonzero(wall)[:n_target]]
+
+
+def read_cell_file(path: Path) -> np.ndarray:
+    """Read cell centres (k, 3) from a text file of x y z rows ('#' comments, commas allowed)."""
+    try:
+        txt = Path(path).read_text().replace(",", " ")
+        rows = [ln.split("#")[0].split() for ln in txt.splitlines()]
+        p = np.array([[float(v) for v in r] for r in rows if r], float).reshape(-1, 3)
+    except (ValueError, OSError) as e:
+        raise InputError("cells.wall_adherent_file", f"{path}: not rows of x y z ({e})") from None
+    return p
+
+
+def write_cell_file(path: Path, p: np.ndarray, comment: str) -> None:
+    """Write cell centres (k, 3) as a CSV that read_cell_file reads back exactly."""
+    from .io import write_text
+
+    lines = [f"# {comment}", "# x, y, z (units of a)"]
+    lines += [f"{x!r}, {y!r}, {z!r}" for x, y, z in np.asarray(p, float)]
+    write_text(Path(path), "\n".join(lines) + "\n")
+
+
+# ---------------------------------------------------------------------------- progress
+class Progress:
+    """A progress bar on a terminal, plain log lines every 30 s otherwise."""
+
+    def __init__(self, progress: Callable[[str], None], total: int, what: str,
+                 start: int = 0, stream=None):
+        self.progress, self.total, self.what = progress, max(total, 1), what
+        self.stream = stream or sys.stderr
+        self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
+        self.t0 = self.last = time.perf_counter()
+        self.start = start
+        self.every = 0.5 if self.tty else 30.0
+
+    def update(self, done: int, text: str) -> None:
+        now = time.perf_counter()
+        if now - self.last < self.every and done < self.total:
+            return
+        self.last = now
+        frac = done / self.total
+        rate = (done - self.start) / max(now - self.t0, 1e-9)
+        eta = (self.total - done) / rate if rate > 0 else float("inf")
+        eta_s = f"{eta:.0f} s" if math.isfinite(eta) else "?"
+        if self.tty:
+            w = 24
+            bar = "#" * int(w * frac) + "-" * (w - int(w * frac))
+            self.stream.write(f"\r{self.what} [{bar}] {100 * frac:5.1f}% {text} ETA {eta_s}   ")
+            self.stream.flush()
+        else:
+            self.progress(f"{self.what} {100 * frac:.1f}% {text}, ETA {eta_s}")
+
+    def close(self) -> None:
+        if self.tty:
+            self.stream.write("\n")
+            self.stream.flush()
+
+
+# ---------------------------------------------------------------------------- the run
+def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, dict, dict]:
+    """Validate a restart request; return (run file to write, in place?, arrays, attrs). Writes nothing."""
+    from .runio import read_checkpoint, read_root_attrs
+
+    if not restart.is_file():
+        raise InputError("--restart", f"{restart}: file not found")
+    root = read_root_attrs(restart)
+    arrays, attrs = read_checkpoint(restart)
+    if root.get("scene_key") != scene_key(scene):
+        raise InputError("--restart", f"{restart} was written for a different scene (only "
+                                      "time.t_end may change on a restart)")
+    t_ck = int(attrs["step"]) * scene.time.dt
+    if t_ck > scene.time.t_end + 1e-9:
+        raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "
+                                       f"t = {t_ck:g}")
+    target = out / RUN_FILE
+    in_place = target.exists() and os.path.samefile(target, restart)
+    if target.exists() and not in_place:
+        raise InputError("--out", f"{target} exists and is not the restart file; choose a new "
+                                  "folder")
+    return target, in_place, arrays, attrs
+
+
+def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix: str = "",
+                progress: Callable[[str], None] | None = None) -> dict:
+    """Run the cells of a scene to time.t_end; write run.h5/.xdmf, summary.json, streamer.png."""
+    from .api import default_mesh_dir, log
+    from .runio import RunFile, plot_run, write_xdmf
+
+    progress = progress or log
+    target = out / RUN_FILE
+    ck = None
+    if restart is not None:
+        target, in_place, arrays, attrs = check_restart(scene, Path(restart), out)
+        ck = (arrays, attrs)
+    elif target.exists():
+        raise InputError("--out", f"{target} exists: choose a new folder, or continue it with "
+                                  f"--restart {target}")
+    t_setup = time.perf_counter()
+    solver, flow = build_flow(scene, prefix=prefix, progress=progress)
+    rank0 = solver is None or solver.info.get("rank", 0) == 0
+    if not rank0:
+        progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
+    try:
+        dyn = Dynamics(scene, flow)
+        if ck is None:
+            wpos, wsrc = wall_cells(scene, flow, progress, default_mesh_dir())
+            st = initial_state(scene, wpos, dyn)
+        else:
+            st = RunState.from_arrays(*ck)
+            wsrc = "checkpoint"
+        setup_s = time.perf_counter() - t_setup
+        rf = _open_run_file(scene, target, restart, st, rank0)
+        try:
+            summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None)
+        finally:
+            if rf is not None:
+                rf.close()
+        if rank0:
+            write_xdmf(target)
+            plot = plot_run(out)
+            summary = _summary(scene, solver, flow, dyn, summary, target, setup_s, wsrc)
+            from .io import write_json
+
+            write_json(out / "summary.json", summary)
+            if ck is None and wpos is not None:
+                write_cell_file(out / "wall_cells.csv", wpos, f"wall-adherent cells ({wsrc})")
+            progress(f"wrote {target}, {target.with_suffix('.xdmf')}, {plot} and "
+                     f"{out / 'summary.json'}")
+        return summary
+    finally:
+        if solver is not None:
+            solver.destroy()
+
+
+def _open_run_file(scene: Scene, target: Path, restart, st: RunState, rank0: bool):
+    """Create run.h5 (fresh), or continue the restart file truncated to its checkpoint."""
+    from .runio import RunFile
+
+    if not rank0:
+        return None
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if restart is None:
+        import pbem
+
+        return RunFile.create(target, {"pbem_version": pbem.__version__,
+                                       "scene_toml": json.dumps(scene.raw, default=str),
+                                       "scene_key": scene_key(scene),
+                                       "seed": scene.cells.seed})
+    restart = Path(restart)
+    if not (target.exists() and os.path.samefile(target, restart)):
+        tmp = target.with_name(target.name + ".tmp")
+        shutil.copyfile(restart, tmp)
+        tmp.replace(target)
+    rf = RunFile.open_for_restart(target)
+    rf.truncate_after(st.step * scene.time.dt)
+    return rf
+
+
+def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool) -> dict:
+    """Step to t_end, writing series rows and snapshots every output.every, checkpoints."""
+    dt = scene.time.dt
+    n_end = scene.time.n_steps
+    n_out = scene.output.every_steps(dt)
+    n_ck = scene.output.checkpoint_steps(dt)
+
+    def output():
+        if rf is None:
+            return
+        rf.append_series(dyn.metrics(st))
+        ec, eb = dyn.snapshot_extras(st)
+        rf.write_snapshot(st.step * dt, st.cells.ids, st.cells.pos, st.cells.state,
+                          st.bonds.pairs, extra_cells=ec, extra_bonds=eb)
+
+    def checkpoint():
+        if rf is not None:
+            rf.write_checkpoint(*st.arrays())
+            rf.flush()
+
+    if fresh:
+        output()
+        checkpoint()
+    bar = Progress(progress, n_end, "run", start=st.step)
+    t0 = time.perf_counter()
+    n0 = st.step
+    max_cells = st.cells.n
+    while st.step < n_end:
+        dyn.advance(st)
+        st.step += 1
+        dyn.events(st)
+        max_cells = max(max_cells, st.cells.n)
+        if st.step % n_out == 0:
+            output()
+        if st.step % n_ck == 0 or st.step == n_end:
+            checkpoint()
+        m = dyn.metrics(st) if bar.tty or st.step % 50 == 0 else None
+        if m is not None:
+            bar.update(st.step, f"t={st.step * dt:.2f} cells {st.cells.n} bonds {st.bonds.m} "
+                                f"N {m['n_adherent']} l_st {m['streamer_length']:.1f}")
+    bar.close()
+    wall_s = time.perf_counter() - t0
+    return {"steps": st.step - n0, "loop_s": wall_s, "max_cells": max_cells,
+            "final": dyn.metrics(st)}
+
+
+def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float, wsrc: str) -> dict:
+    """Return summary.json: the static solve's fields plus `streamer` and `dynamics`."""
+    from .api import summary_dict
+    from .runio import read_series
+
+    s = summary_dict(solver.solution()) if solver is not None else {
+        "pbem_version": __import__("pbem").__version__, "bodies": [], "box": scene.box,
+        "flow": list(scene.flow)}
+    ser = read_series(target)
+    t = np.asarray(ser.get("t", []), float)
+    t0, t1 = scene.output.average_from, scene.time.t_end
+    sel = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
+    mean = lambda k: float(np.mean(np.asarray(ser[k])[sel])) if sel.any() else None  # noqa: E731
+    s["streamer"] = {
+        "mean_length": mean("streamer_length"), "mean_adherent": mean("n_adherent"),
+        "window": [t0, float(t[sel].max()) if sel.any() else t1], "rows_averaged": int(sel.sum()),
+        "max_length": float(np.max(ser["streamer_length"])) if len(t) else None,
+        "units": "length a; N = cells joined to a wall cell through bonds",
+        "downstream_face_x": dyn.x_face,
+    }
+    steps = max(loop["steps"], 1)
+    tm = {k: v for k, v in flow.timers.items()}
+    tm.update({k: v for k, v in dyn.timers.items()})
+    s["dynamics"] = {
+        "scheme": scene.time.scheme, "dt": scene.time.dt, "t_end": scene.time.t_end,
+        "steps_this_run": loop["steps"], "loop_s": loop["loop_s"], "setup_s": setup_s,
+        "per_step_s": loop["loop_s"] / steps,
+        "per_step_breakdown_s": {k: v / steps for k, v in sorted(tm.items())},
+        "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
+        "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
+        "point_sums": flow.sums.describe() if flow.sums else None,
+        "influx_density_per_area": (scene.cells.influx_rate / (scene.box[1] * scene.box[2])
+                                    if scene.box else None),
+    }
+    return s

@@ -1,0 +1,236 @@
+"""Cells and Maxwell bonds against analytic answers and exact properties (docs/dynamics.md)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pbem import cells as C
+from pbem.converge import observed_order
+from pbem.dynamics import CoupledFlow, Dynamics, initial_state
+from pbem.scene import parse_scene
+from pbem.simulation import PointSums, run_dynamic
+
+
+def bond_scene(k=10.0, c=20.0, r0=2.5, r_ad=3.0, r_det=12.0, dt=0.01, t_end=1.0,
+               scheme="rk2", every=None, extra_cells=()):
+    """A wall cell at the origin and a cell r0 downstream in uniform flow U = 1 (unbounded)."""
+    place = [{"position": [0.0, 0.0, 0.0], "state": "wall"},
+             {"position": [r0, 0.0, 0.0], "state": "free"}, *extra_cells]
+    raw = {"domain": {"flow": [1.0, 0.0, 0.0]},
+           "cells": {"radius": 1.0, "place": place},
+           "adhesion": {"k": k, "c": c, "r_ad": r_ad, "r_det": r_det},
+           "time": {"t_end": t_end, "dt": dt, "scheme": scheme},
+           "output": {"every": every or t_end, "checkpoint_every": t_end}}
+    return parse_scene(raw)
+
+
+def single_bond_exact(t, k, c, r0, a=1.0, U=1.0):
+    """Return r(t) of the cell held by one Maxwell bond in uniform flow (two linear ODEs).
+
+    s = r - L0 - x2 obeys ds/dt = U - k s (1/(6 pi a) + 1/c), and dr/dt = U - k s/(6 pi a).
+    """
+    m = 1.0 / (6 * math.pi * a)
+    tau = 1.0 / (k * (m + 1.0 / c))
+    s_inf = U * tau
+    return r0 + U * t - k * m * s_inf * (t - tau * (1.0 - np.exp(-t / tau)))
+
+
+def make(scene):
+    from pbem.api import build_green
+
+    flow = CoupledFlow(scene, sums=PointSums(build_green(scene), 1e-8))
+    dyn = Dynamics(scene, flow)
+    return dyn, initial_state(scene, None, dyn)
+
+
+def run_steps(dyn, st, n):
+    for _ in range(n):
+        dyn.advance(st)
+        st.step += 1
+        dyn.events(st)
+
+
+def cell_x(st, cid):
+    return st.cells.pos[st.cells.rows(np.array([cid]))[0], 0]
+
+
+class TestSingleBond:
+    """A cell held by one bond to a wall cell: creep and break time from the two ODEs."""
+
+    k, c, r0 = 10.0, 20.0, 2.5
+
+    def test_bond_forms_at_start(self):
+        dyn, st = make(bond_scene(self.k, self.c, self.r0))
+        assert st.bonds.m == 1 and st.bonds.rest[0] == pytest.approx(self.r0)
+        assert list(st.cells.state) == [C.WALL, C.BONDED]
+
+    def test_creep_matches_exact(self):
+        dt, T = 0.01, 4.0
+        dyn, st = make(bond_scene(self.k, self.c, self.r0, dt=dt, t_end=T))
+        errs = []
+        for _ in range(4):
+            run_steps(dyn, st, 100)
+            errs.append(abs(cell_x(st, 1) - single_bond_exact(st.step * dt, self.k, self.c, self.r0)))
+        # RK2 at dt = 0.01 with tau = 1.59: error ~ (dt/tau)^2 * r ~ 1e-5
+        assert max(errs) < 2e-5, errs
+        # the dashpot extension: x2 = r - L0 - f/k with f/k -> U tau
+        m = 1 / (6 * math.pi)
+        tau = 1 / (self.k * (m + 1 / self.c))
+        s = cell_x(st, 1) - self.r0 - st.bonds.damper[0]
+        assert s == pytest.approx(tau * (1 - math.exp(-T / tau)), rel=1e-4)
+
+    def test_break_time(self):
+        from scipy.optimize import brentq
+
+        r_det, dt = 12.0, 0.01
+        t_b = brentq(lambda t: single_bond_exact(t, self.k, self.c, self.r0) - r_det, 0.0, 200.0)
+        dyn, st = make(bond_scene(self.k, self.c, self.r0, r_det=r_det, dt=dt, t_end=100.0))
+        while st.bonds.m and st.step < 10000:
+            run_steps(dyn, st, 1)
+        t_seen = st.step * dt
+        # the break is detected at the end of the first step with r > r_det
+        assert t_b <= t_seen + 1e-9 < t_b + dt + 1e-9, (t_b, t_seen)
+        assert st.n_detachments == 1 and list(st.cells.state) == [C.WALL, C.FREE]
+
+
+class TestRK2Order:
+    """Observed order of the time stepping against the exact single-bond trajectory."""
+
+    def _error(self, scheme, dt, T=3.0, k=10.0, c=20.0, r0=2.5):
+        dyn, st = make(bond_scene(k, c, r0, dt=dt, t_end=T, scheme=scheme))
+        run_steps(dyn, st, int(round(T / dt)))
+        return abs(cell_x(st, 1) - single_bond_exact(T, k, c, r0))
+
+    @pytest.mark.parametrize("scheme, expected", [("rk2", 2.0), ("euler", 1.0)])
+    def test_order(self, scheme, expected):
+        dts = np.array([0.2, 0.1, 0.05])
+        errs = np.array([self._error(scheme, dt) for dt in dts])
+        rate = observed_order(dts, errs)
+        print(f"{scheme}: dt {dts} errors {errs} observed order {rate:.2f}")
+        assert abs(rate - expected) < 0.2, f"observed order {rate:.2f}, expected {expected}"
+
+
+class TestThresholds:
+    """Bonds form strictly below r_ad (one of the pair producing EPS) and break beyond r_det."""
+
+    @pytest.mark.parametrize("r0, bonded", [(2.999, True), (3.001, False)])
+    def test_formation_radius(self, r0, bonded):
+        dyn, st = make(bond_scene(r0=r0, r_ad=3.0))
+        assert (st.bonds.m == 1) == bonded
+
+    def test_free_and_wall_pairs_do_not_bond(self):
+        extra = [{"position": [0.0, 20.0, 0.0], "state": "free"},
+                 {"position": [1.0, 20.0, 0.0], "state": "free"},
+                 {"position": [0.0, -20.0, 0.0], "state": "wall"},
+                 {"position": [1.0, -20.0, 0.0], "state": "wall"}]
+        dyn, st = make(bond_scene(r0=50.0, extra_cells=extra))
+        assert st.bonds.m == 0
+
+    def test_bonded_cells_recruit(self):
+        # wall - a - b: b is 5 from the wall cell but 2.5 from a. One formation pass per step
+        # with the states before it, so a (recruited at t = 0) recruits b in the next pass
+        extra = [{"position": [5.0, 0.0, 0.0], "state": "free"}]
+        dyn, st = make(bond_scene(r0=2.5, extra_cells=extra))
+        assert st.bonds.m == 1 and list(st.cells.state) == [C.WALL, C.BONDED, C.FREE]
+        dyn.events(st)
+        assert st.bonds.m == 2
+        assert [tuple(p) for p in st.bonds.pairs] == [(0, 1), (1, 2)]
+        assert np.isin(st.connected, [1, 2]).all() and len(st.connected) == 2
+
+    def test_break_beyond_r_det(self):
+        dyn, st = make(bond_scene(r0=2.0, r_ad=3.0, r_det=3.5))
+        st.cells.pos[1, 0] = 3.4999
+        dyn.events(st)
+        assert st.bonds.m == 1
+        st.cells.pos[1, 0] = 3.5001
+        dyn.events(st)
+        assert st.bonds.m == 0 and st.n_detachments == 1 and st.n_shed == 1
+
+
+def box_scene(t_end=20.0, rate=4.0, dt=0.1, bodies=(), place=(), seed=3, box=(20.0, 10.0, 10.0)):
+    raw = {"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]},
+           "ewald": {"tol": 1e-5},
+           "cells": {"radius": 1.0, "influx_rate": rate, "seed": seed, "place": list(place)},
+           "adhesion": {"k": 10.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
+           "time": {"t_end": t_end, "dt": dt},
+           "output": {"every": 1.0, "checkpoint_every": 5.0}}
+    if bodies:
+        raw["bodies"] = list(bodies)
+        raw["mesh"] = {"size": 2.0}
+    return parse_scene(raw)
+
+
+def test_influx_outflow_balance():
+    """Cells enter at the stated rate and leave at x = Lx: n = entered - left, n -> rate Lx / U."""
+    sc = box_scene(t_end=40.0, rate=4.0)
+    dyn, st = make(sc)
+    ns = []
+    for k in range(40):
+        run_steps(dyn, st, 10)
+        t = st.step * sc.time.dt
+        assert st.n_entered == math.floor(t * 4.0 + 1e-9) + 1
+        assert st.cells.n == st.n_entered - st.n_left
+        ns.append(st.cells.n)
+    # no bodies, no bonds: every cell moves at U = 1, so Lx / U * rate are in the box
+    assert np.mean(ns[-10:]) == pytest.approx(80.0, abs=1.0)
+    assert (st.cells.pos[:, 0] < 20.0).all() and (st.cells.pos[:, 0] >= 0).all()
+
+
+def test_no_cell_inside_a_pillar(tmp_path, monkeypatch):
+    """Cells pulled toward a pillar by bonds stay outside it (centre at least a from the wall)."""
+    from pbem.walls import nearest_wall
+
+    p = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path))
+    sc = box_scene(t_end=2.0, rate=0.0, bodies=[p], box=(20.0, 10.0, 10.0),
+                   place=[{"position": [7.0, 5.0, 5.0], "state": "wall"},
+                          {"position": [5.0, 5.3, 5.0], "state": "free"}])
+    from pbem.simulation import build_flow
+
+    solver, flow = build_flow(sc, progress=lambda m: None)
+    try:
+        dyn = Dynamics(sc, flow)
+        st = initial_state(sc, None, dyn)
+        for _ in range(20):
+            run_steps(dyn, st, 1)
+            d, _ = nearest_wall(dyn.analytic, st.cells.pos[st.cells.state != C.WALL], sc.box)
+            assert (d >= 1.0 - 1e-9).all()
+    finally:
+        solver.destroy()
+
+
+def _snapshots(path):
+    import h5py
+
+    out = {}
+    with h5py.File(path, "r") as h:
+        for k in sorted(h["snapshots"]):
+            g = h["snapshots"][k]
+            out[k] = (float(g.attrs["t"]), {n: g[n][()] for n in g})
+        ser = {n: h["series"][n][()] for n in h["series"]}
+    return out, ser
+
+
+def test_restart_is_bit_for_bit(tmp_path):
+    """Stop at t = 10, restart to 20: identical snapshots and series to a run never stopped."""
+    place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
+             {"position": [8.0, 3.0, 4.0], "state": "wall"}]
+    full = tmp_path / "full"
+    half = tmp_path / "half"
+    run_dynamic(box_scene(t_end=20.0, place=place), full, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=10.0, place=place), half, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=20.0, place=place), half, restart=half / "run.h5",
+                progress=lambda m: None)
+    a, sa = _snapshots(full / "run.h5")
+    b, sb = _snapshots(half / "run.h5")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k][0] == b[k][0]
+        for n in a[k][1]:
+            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
+    for n in sa:
+        assert np.array_equal(sa[n], sb[n]), n
+    assert sa["n_bonds"].max() > 0  # the run did exercise bonds

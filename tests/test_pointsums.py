@@ -1,0 +1,218 @@
+"""Checks of pbem.pointsums (DirectSum, EwaldMeshSum) against direct Beenakker sums.
+
+u_p = sum_m J^E(t_p - s_m) F_m without 1/(8 pi). The accuracy contract is
+max_p |u_p - u_ref_p| <= tol * max_p |u_ref_p|, u_ref from greens.ewald_direct with
+choose_ewald(box, 1e-12) over all pairs (remainder_direct's R(0) for self pairs).
+"""
+
+import json
+
+import numba
+import numpy as np
+import pytest
+
+from pbem import greens
+from pbem import pointsums as ps
+
+CUBE = (20.0, 20.0, 20.0)
+PAPER_BOX = (175.0, 50.0, 50.0)
+
+
+def _ref(src, F, tgt, box, self_index=None, skip=None):
+    """Return u_ref (P,3): ewald_direct(1e-12) summed over all pairs; R(0) for self pairs, 0 for `skip` pairs."""
+    p = greens.choose_ewald(box, 1e-12)
+    r = (tgt[:, None, :] - src[None, :, :]).reshape(-1, 3)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        J = greens.ewald_direct(r, p).reshape(len(tgt), len(src), 3, 3)
+    if self_index is not None:
+        R0 = greens.remainder_direct(np.zeros(3), p)
+        for q, m in enumerate(self_index):
+            if m >= 0:
+                J[q, m] = R0
+    for q, m in (skip or []):
+        J[q, m] = 0.0
+    return np.einsum("pmij,mj->pi", J, F)
+
+
+def _err(u, ref):
+    """Return max |u - ref| / max |ref|."""
+    return float(np.max(np.abs(u - ref)) / np.max(np.abs(ref)))
+
+
+def _config(box, m, n, seed, spread=True):
+    """Return (src (m,3), F (m,3), tgt (n,3)); with spread the points lie in [-1.5 L, 2.5 L) (wrapping)."""
+    rng = np.random.default_rng(seed)
+    L = np.asarray(box)
+    lo, hi = (-1.5, 2.5) if spread else (0.0, 1.0)
+    return (rng.uniform(lo, hi, (m, 3)) * L, rng.normal(size=(m, 3)), rng.uniform(lo, hi, (n, 3)) * L)
+
+
+_GREENS = {}
+
+
+def _green(box, tol):
+    """Return make_green(box, tol), built once per (box, tol) for the module."""
+    if (box, tol) not in _GREENS:
+        _GREENS[(box, tol)] = greens.make_green(box, tol)
+    return _GREENS[(box, tol)]
+
+
+_CASES = [(CUBE, 1e-4), (CUBE, 1e-7), (PAPER_BOX, 1e-4), (PAPER_BOX, 1e-7)]
+
+
+# ---------------------------------------------------------------- accuracy contract
+@pytest.mark.parametrize("box,tol", _CASES)
+def test_both_methods_meet_tol_against_ewald_direct(box, tol):
+    """Random sources / targets (anywhere, wrapped internally): error <= tol vs ewald_direct(1e-12)."""
+    src, F, tgt = _config(box, 150, 100, seed=int(-np.log10(tol)) + len(str(box)))
+    ref = _ref(src, F, tgt, box)
+    e_mesh = _err(ps.EwaldMeshSum(box, tol).evaluate(src, F, tgt), ref)
+    assert e_mesh <= tol, f"EwaldMeshSum error {e_mesh:.2e} > tol {tol:g} (reference ewald_direct 1e-12)"
+    e_dir = _err(ps.DirectSum(_green(box, tol)).evaluate(src, F, tgt), ref)
+    assert e_dir <= tol, f"DirectSum error {e_dir:.2e} > tol {tol:g} (reference ewald_direct 1e-12)"
+
+
+@pytest.mark.parametrize("box", [CUBE, PAPER_BOX])
+def test_mesh_meets_tol_for_coherent_forces(box):
+    """Equal forces on all sources (net force != 0): error <= tol vs ewald_direct(1e-12).
+
+    This exercises the mean correction of the real-space truncation (the k = 0 mode of the
+    truncated J^I, coherent when all forces point the same way).
+    """
+    tol = 1e-5
+    src, _, tgt = _config(box, 200, 80, seed=5, spread=False)
+    F = np.tile([1.0, 0.3, -0.2], (200, 1))
+    ref = _ref(src, F, tgt, box)
+    e = _err(ps.EwaldMeshSum(box, tol).evaluate(src, F, tgt), ref)
+    assert e <= tol, f"EwaldMeshSum error {e:.2e} > tol {tol:g} for coherent forces (ewald_direct 1e-12)"
+
+
+# ---------------------------------------------------------------- self pairs
+@pytest.mark.parametrize("box,tol", [(CUBE, 1e-4), (PAPER_BOX, 1e-7)])
+def test_self_index_against_remainder_limit(box, tol):
+    """Targets = sources with self_index: the self pair gives R(0) F (remainder_direct), error <= tol."""
+    src, F, _ = _config(box, 120, 0, seed=11)
+    si = np.arange(120)
+    ref = _ref(src, F, src, box, si)
+    for method in (ps.EwaldMeshSum(box, tol), ps.DirectSum(_green(box, tol))):
+        e = _err(method.evaluate(src, F, src, si), ref)
+        assert e <= tol, f"{type(method).__name__} self-pair error {e:.2e} > tol {tol:g} (ewald_direct + R(0))"
+
+
+@pytest.mark.parametrize("box", [CUBE, PAPER_BOX])
+def test_single_self_pair_is_exact_R0(box):
+    """One point alone: u = R(0) F, R(0) = remainder_direct(0) at 1e-13 (mesh: to 1e-12; table: to tol)."""
+    x = np.array([[3.3, -7.1, 12.9]])
+    F = np.array([[0.4, -1.0, 2.0]])
+    R0 = greens.remainder_direct(np.zeros(3), greens.choose_ewald(box, 1e-13))
+    exact = R0 @ F[0]
+    u = ps.EwaldMeshSum(box, 1e-4).evaluate(x, F, x, np.array([0]))[0]
+    assert np.max(np.abs(u - exact)) <= 1e-12 * np.max(np.abs(exact)), \
+        f"mesh self response {u} != R(0) F = {exact} (remainder_direct)"
+    u = ps.DirectSum(_green(box, 1e-4)).evaluate(x, F, x, np.array([0]))[0]
+    assert np.max(np.abs(u - exact)) <= 1e-4 * np.max(np.abs(exact)), \
+        f"DirectSum self response {u} != R(0) F = {exact} (remainder_direct)"
+
+
+def test_coincident_non_self_pair_is_skipped():
+    """A source at a target's position, not declared self, contributes nothing (reference drops the pair)."""
+    box, tol = CUBE, 1e-5
+    src, F, tgt = _config(box, 60, 30, seed=3, spread=False)
+    src[7] = tgt[4]                        # coincident, not declared
+    ref = _ref(src, F, tgt, box, skip=[(4, 7)])
+    for method in (ps.EwaldMeshSum(box, tol), ps.DirectSum(_green(CUBE, 1e-7))):
+        e = _err(method.evaluate(src, F, tgt), ref)
+        assert e <= tol, f"{type(method).__name__}: coincident pair not skipped, error {e:.2e} (ewald_direct w/o pair)"
+
+
+def test_self_index_must_be_coincident():
+    """self_index naming a source away from the target raises ValueError."""
+    src, F, tgt = _config(CUBE, 5, 5, seed=1)
+    with pytest.raises(ValueError, match="coincident"):
+        ps.EwaldMeshSum(CUBE, 1e-4).evaluate(src, F, tgt, np.arange(5))
+    with pytest.raises(ValueError, match="coincident"):
+        ps.DirectSum(_green(CUBE, 1e-4)).evaluate(src, F, tgt, np.arange(5))
+
+
+# ---------------------------------------------------------------- exact properties
+def test_lattice_shift_invariance():
+    """Moving each point by its own lattice vector changes u only by rounding (J^E is periodic)."""
+    box = PAPER_BOX
+    L = np.asarray(box)
+    rng = np.random.default_rng(8)
+    src, F, tgt = _config(box, 300, 200, seed=8, spread=False)
+    s2 = src + rng.integers(-3, 4, src.shape) * L
+    t2 = tgt + rng.integers(-3, 4, tgt.shape) * L
+    for method in (ps.EwaldMeshSum(box, 1e-6), ps.DirectSum(_green(box, 1e-4))):
+        u1 = method.evaluate(src, F, tgt)
+        u2 = method.evaluate(s2, F, t2)
+        d = _err(u2, u1)
+        assert d <= 1e-11, f"{type(method).__name__}: lattice shift changed u by {d:.2e} (rounding only expected)"
+
+
+def test_linearity_in_forces():
+    """u(a F1 + b F2) = a u(F1) + b u(F2) to rounding for both methods."""
+    box = CUBE
+    src, F1, tgt = _config(box, 200, 150, seed=9)
+    F2 = np.random.default_rng(10).normal(size=F1.shape)
+    for method in (ps.EwaldMeshSum(box, 1e-6), ps.DirectSum(_green(box, 1e-4))):
+        lhs = method.evaluate(src, 2.5 * F1 - 0.7 * F2, tgt)
+        rhs = 2.5 * method.evaluate(src, F1, tgt) - 0.7 * method.evaluate(src, F2, tgt)
+        d = _err(lhs, rhs)
+        assert d <= 1e-12, f"{type(method).__name__}: not linear, relative difference {d:.2e}"
+
+
+def test_deterministic_bit_identical_and_thread_independent():
+    """Two calls give bit-identical u; so do 1 and all numba threads (no order-dependent reductions)."""
+    box = PAPER_BOX
+    src, F, tgt = _config(box, 2000, 500, seed=12)
+    si = np.full(500, -1)
+    si[:100] = np.arange(100)
+    tgt[:100] = src[:100]
+    mesh = ps.EwaldMeshSum(box, 1e-6, n_src_hint=2000, n_tgt_hint=500)
+    direct = ps.DirectSum(_green(box, 1e-4))
+    threads = numba.get_num_threads()
+    for method in (mesh, direct):
+        a = method.evaluate(src, F, tgt, si)
+        b = method.evaluate(src, F, tgt, si)
+        assert np.array_equal(a, b), f"{type(method).__name__}: two calls differ"
+        numba.set_num_threads(1)
+        try:
+            c = method.evaluate(src, F, tgt, si)
+        finally:
+            numba.set_num_threads(threads)
+        assert np.array_equal(a, c), f"{type(method).__name__}: result depends on the thread count"
+
+
+def test_free_space_direct_sum_matches_stokeslet_sum():
+    """DirectSum(FreeSpace) equals sum_m stokeslet(t - s_m) F_m; self pairs add 0 (R = 0 unbounded)."""
+    rng = np.random.default_rng(13)
+    src = rng.uniform(-10, 10, (80, 3))
+    F = rng.normal(size=(80, 3))
+    tgt = np.vstack([rng.uniform(-10, 10, (40, 3)), src[:10]])
+    si = np.concatenate([np.full(40, -1), np.arange(10)])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        S = greens.stokeslet(tgt[:, None, :] - src[None, :, :])
+    for q in range(10):
+        S[40 + q, q] = 0.0
+    ref = np.einsum("pmij,mj->pi", S, F)
+    u = ps.DirectSum(greens.FreeSpace()).evaluate(src, F, tgt, si)
+    assert _err(u, ref) <= 1e-13, f"free-space DirectSum differs from the numpy Stokeslet sum by {_err(u, ref):.2e}"
+
+
+# ---------------------------------------------------------------- choice, description
+def test_make_point_sum_choice_and_describe():
+    """Small sizes -> DirectSum, large -> EwaldMeshSum, FreeSpace -> DirectSum; describe() is JSON."""
+    g = _green(CUBE, 1e-4)
+    small = ps.make_point_sum(g, 1e-4, 50, 50)
+    large = ps.make_point_sum(g, 1e-4, 4000, 4000)
+    coarse_table = ps.make_point_sum(g, 1e-7, 50, 50)       # table (1e-4) too coarse for 1e-7
+    assert isinstance(small, ps.DirectSum), "50 x 50 pairs should use DirectSum (below CROSSOVER_PAIRS)"
+    assert isinstance(large, ps.EwaldMeshSum), "4000 x 4000 pairs should use EwaldMeshSum"
+    assert isinstance(coarse_table, ps.EwaldMeshSum), "a 1e-4 table cannot serve tol 1e-7"
+    assert isinstance(ps.make_point_sum(greens.FreeSpace(), 1e-4, 4000, 4000), ps.DirectSum)
+    for m in (small, large):
+        d = json.loads(json.dumps(m.describe()))
+        assert d["method"] in ("direct", "ewald_mesh")
+    d = large.describe()
+    assert d["rc"] <= 0.5 * min(CUBE) and d["support"] >= 3 and d["tol"] == 1e-4
