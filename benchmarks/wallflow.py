@@ -63,6 +63,8 @@ def main() -> None:
     ap.add_argument("--tol", type=float, default=1e-6, help="EwaldMeshSum tolerance")
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--quick", action="store_true", help="coarse paper variant, small sizes")
+    ap.add_argument("--tols", type=float, nargs="+", default=[1e-4, 1e-5, 1e-6],
+                    help="tolerances of the time-loop section (normal and base path)")
     args = ap.parse_args()
 
     from pbem import kernels
@@ -200,6 +202,44 @@ def main() -> None:
                 print(f"{'':>17}(EwaldMeshSum split, ms: " + ", ".join(
                     f"{k[:-2]} {1e3 * v:.0f}" for k, v in lt.items() if k != "total_s") + ")")
         sys.stdout.flush()
+
+    # the time loop's two calls: velocity(x, f) with the same sources every call (plan cache
+    # off = the previous behaviour / on), and velocity_base(x) after set_base(f) (prepared grid
+    # of the same sum, or of a separate fixed_sources=True sum)
+    if pointsums is not None:
+        print(f"\ntime-loop paths (ms per call, best of {args.repeat}); err vs kernels.velocity edges / quadrature")
+        print(f"{'tol':>6} {'path':>26} " + " ".join(f"{'P=' + n:>24}" for n, _ in sets))
+        for tol in args.tols:
+            ps_n = pointsums.EwaldMeshSum(box, tol, n_src_hint=len(src), n_tgt_hint=1000)
+            t = time.perf_counter()
+            ps_f = pointsums.EwaldMeshSum(box, tol, n_src_hint=len(src), n_tgt_hint=1000, fixed_sources=True)
+            tf = time.perf_counter() - t
+            wf = WallFlow(mesh, green, quad, ps_n)
+            wf.velocity(sets[0][1][:4], f)
+            pn, pf = ps_n.params, ps_f.params
+            print(f"{'':>6} normal sum: xi {pn.xi:.3f} rc {pn.rc:.1f} grid {pn.grid} P {pn.support}; "
+                  f"fixed-sources sum: xi {pf.xi:.3f} rc {pf.rc:.1f} grid {pf.grid} P {pf.support}, set-up {tf:.2f} s")
+            rows = {}
+            ps_n._PLAN_CACHE = 0
+            rows["velocity, no plan cache"] = [best(lambda: wf.velocity(x, f), args.repeat) for _, x in sets]
+            ps_n._PLAN_CACHE = 2
+            rows["velocity, plan cache"] = [best(lambda: wf.velocity(x, f), args.repeat) for _, x in sets]
+            t = time.perf_counter()
+            wf.set_base(f)
+            t1 = time.perf_counter()
+            rows["velocity_base, same sum"] = [best(lambda: wf.velocity_base(x), args.repeat) for _, x in sets]
+            wf.set_base(f, point_sum=ps_f)
+            t2 = time.perf_counter()
+            rows["velocity_base, fixed sum"] = [best(lambda: wf.velocity_base(x), args.repeat) for _, x in sets]
+            for label, res in rows.items():
+                cells = []
+                for (name, _), (u, tv, _) in zip(sets, res):
+                    re, rq, _, _ = refs[name]
+                    cells.append(f"{1e3 * tv:7.1f} {err(u, re):7.1e} {err(u, rq):7.1e}")
+                print(f"{tol:6.0e} {label:>26} " + " ".join(f"{c:>24}" for c in cells))
+            print(f"{'':>6} set_base: same sum {1e3 * (t1 - t):.0f} ms, fixed sum {1e3 * (t2 - t1):.0f} ms "
+                  f"(prepare: spread + FFTs, once per f0)")
+            sys.stdout.flush()
 
     # variants of the local correction: time of the local part alone, error with the direct sum
     name, x = sets[-1] if len(sets) > 1 else sets[0]

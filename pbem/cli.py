@@ -59,6 +59,9 @@ def _parser() -> argparse.ArgumentParser:
                         description="Draw l_st(t) and N(t) (Fig. 3b) from DIR/run.h5 into "
                                     "DIR/streamer.png.", allow_abbrev=False)
     pl.add_argument("dir", metavar="DIR", help="output folder of a cell run")
+    pl.add_argument("--snapshots", default=None, metavar="T1,T2,...",
+                    help="also draw the snapshots nearest these times (Fig. 2: side and top "
+                         "view) into DIR/snapshot_t<T>.png")
 
     c = sub.add_parser("converge", help="error against run time for one accuracy knob",
                        description="Solve SCENE once per value of KEY and write "
@@ -110,7 +113,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "plot":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
-            return commands.plot(args.dir)
+            return commands.plot(args.dir, args.snapshots)
         if args.cmd == "mesh":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

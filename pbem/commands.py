@@ -85,16 +85,27 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
     return 0
 
 
-def plot(run_dir: str) -> int:
-    """Draw DIR/streamer.png from DIR/run.h5."""
+def plot(run_dir: str, snapshots: str | None = None) -> int:
+    """Draw DIR/streamer.png from DIR/run.h5 (and snapshot pictures at the given times)."""
     from .api import log
     from .runio import plot_run
 
     d = Path(run_dir)
     if not (d / "run.h5").is_file():
         raise InputError("DIR", f"{d / 'run.h5'} not found (not the output folder of a cell run)")
+    times = []
+    if snapshots:
+        try:
+            times = [float(v) for v in snapshots.split(",") if v.strip()]
+        except ValueError:
+            raise InputError("--snapshots", f"must be numbers like 120,240,400, got {snapshots!r}") from None
     p = plot_run(d)
     log(f"wrote {p}")
+    if times:
+        from .figures import plot_snapshot
+
+        for t in times:
+            log(f"wrote {plot_snapshot(d, t)}")
     return 0
 
 

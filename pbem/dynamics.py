@@ -120,11 +120,14 @@ class RunState:
 class Dynamics:
     """Bond forces, the coupled velocity and one time step of the cells (eqs 2.8-2.12)."""
 
-    def __init__(self, scene: Scene, flow: CoupledFlow, wall_adhesion: bool = False):
+    def __init__(self, scene: Scene, flow: CoupledFlow, wall_adhesion: bool = False,
+                 dt: float | None = None, warn=None):
         self.scene = scene
         self.flow = flow
         self.box = scene.box
-        self.dt = scene.time.dt
+        self.dt = dt or scene.time.dt
+        self.warn = warn
+        self.stiff_warned = False
         self.ad = scene.adhesion
         self.radius = scene.cells.radius
         self.mobility = 1.0 / (6.0 * math.pi * self.radius)
@@ -211,6 +214,8 @@ class Dynamics:
                 ev["formed"] = len(pairs)
             C.update_states(cells, bonds)
         ev["entered"] = self.influx(st)
+        if bonds.m and self.warn is not None and not self.stiff_warned:
+            self._check_stiffness(st)
         conn = C.wall_connected(cells, bonds)
         now = cells.ids[conn]
         lost = np.setdiff1d(st.connected, now, assume_unique=True)
@@ -219,6 +224,21 @@ class Dynamics:
         st.connected = now
         self.timers["bonds_s"] += time.perf_counter() - t0
         return ev
+
+    def _check_stiffness(self, st: RunState) -> None:
+        """Warn once when dt exceeds the explicit scheme's stability limit for the densest cell.
+
+        A cell with q bonds relaxes at about lambda = q k / (6 pi a) + k / c; Heun's method
+        (and Euler) are stable on the negative real axis for lambda dt <= 2.
+        """
+        q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
+        q[st.cells.state == C.WALL] = 0
+        lam = q.max() * self.ad.k * self.mobility + self.ad.k / self.ad.c
+        if lam * self.dt > 2.0:
+            self.stiff_warned = True
+            self.warn(f"warning: at t = {st.step * self.dt:g} a cell has {q.max()} bonds: "
+                      f"lambda dt = {lam * self.dt:.2f} > 2, beyond the stability limit of the "
+                      f"explicit scheme; reduce time.dt below {2.0 / lam:.3g}")
 
     def influx(self, st: RunState) -> int:
         """Add the cells due by the current time at x = 0, uniform in (y, z) outside bodies."""

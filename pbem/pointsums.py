@@ -42,6 +42,15 @@ so escape RMS estimates are removed exactly: the self pair's mesh response is re
 not zero) is subtracted (tau). xi and the grid oversampling are then chosen by a cost model for
 the hinted numbers of sources and targets.
 
+Repeated sums over fixed sources (the wall's far-rule points in the time loop): evaluate()
+keeps, for the two most recent source sets, everything that depends on the points alone (the
+wrapped points, the cell list, the window weights and the spreading order), recognised by
+equal values (or the identical read-only array); prepare(src, F) also fixes the forces and
+keeps the transformed velocity grid, so evaluate_prepared(prep, tgt) costs only the real-space
+sum and the gather. EwaldMeshSum(..., fixed_sources=True) tunes xi for that use (spreading and
+FFTs are not counted: smaller rc, finer grid, capped at 2^21 nodes). Both give the same bits
+as a plain evaluate() with the same parameters.
+
 Determinism: every kernel writes each output element from one thread, in a summation order
 fixed by the inputs (targets in prange, sources in input / cell-sorted order; the spreading
 loop is parallel over grid planes, each plane summing its points in bucket order), and the
@@ -681,13 +690,25 @@ class _MeshParams:
     n_tgt_hint: int
 
 
-def cost_parts(box, rc: float, grid, P: int, n_src: int, n_tgt: int) -> tuple[float, float, float]:
-    """Return the cost model's (real space, window, FFT) times (s) for uniform points (see the constants)."""
+def cost_parts(box, rc: float, grid, P: int, n_src: int, n_tgt: int, counts=None,
+               fixed_sources: bool = False) -> tuple[float, float, float]:
+    """Return the cost model's (real space, window, FFT) times (s) (see the constants).
+
+    counts: None for uniform points, else (candidates, pairs) per target measured for this rc
+    (scaled to n_src sources). fixed_sources: the sources' spreading and the FFTs are paid once
+    (EwaldMeshSum.prepare), so only the targets' real space and gather count.
+    """
     L = np.asarray(box, dtype=float)
     V = float(np.prod(L))
     nc = np.maximum(np.floor(L / rc), 1)
-    cand = float(np.prod(3 * L / nc))           # 27 cells are visited
-    real = _C_TGT * n_tgt + n_src * n_tgt / V * (_C_CAND * cand + _C_PAIR * 4 * math.pi / 3 * rc ** 3)
+    if counts is None:
+        cand = n_src / V * float(np.prod(3 * L / nc))      # 27 cells are visited
+        pairs = n_src / V * 4 * math.pi / 3 * rc ** 3
+    else:
+        cand, pairs = counts
+    real = n_tgt * (_C_TGT + _C_CAND * cand + _C_PAIR * pairs)
+    if fixed_sources:
+        return real, _C_WIN * 3 * n_tgt * (P ** 3 + _WIN_OVERHEAD), 0.0
     window = _C_WIN * 3 * (n_src + n_tgt) * (P ** 3 + _WIN_OVERHEAD)
     ntot = float(np.prod(np.asarray(grid, dtype=float)))
     return real, window, _C_FFT * 6 * ntot * math.log2(ntot)
@@ -701,8 +722,14 @@ def _grid_size(kc: float, L: float, P: int, over: float = 1.0) -> int:
 
 def _mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
                  support: int | None = None, over: float | None = None,
-                 parts: tuple | None = None) -> _MeshParams:
-    """Return the mesh parameters meeting tol: xi and oversampling by the cost model unless given."""
+                 parts: tuple | None = None, counts=None, fixed_sources: bool = False,
+                 max_grid: float = 2 ** 27) -> _MeshParams:
+    """Return the mesh parameters meeting tol: xi and oversampling by the cost model unless given.
+
+    counts: None, or a callable rc -> (candidates, pairs) per target measured on representative
+    points (cost_parts); fixed_sources: cost of prepared sums (see cost_parts); max_grid: node cap.
+    """
+    counter = counts
     L = np.asarray(box, dtype=float)
     V = float(np.prod(L))
     sigma2 = periodic_rms2_cached(L)
@@ -722,8 +749,12 @@ def _mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
             P, a, E = _window_choice(L / n, xi_, kc, pw * tol, P)
         return alpha, beta, rc, kc, tuple(int(v) for v in n), P, a, E
 
+    memo: dict = {}
+
     def cost(rc, n, P):
-        return sum(cost_parts(L, rc, n, P, n_src, n_tgt))
+        if counter is not None and rc not in memo:
+            memo[rc] = counter(rc)
+        return sum(cost_parts(L, rc, n, P, n_src, n_tgt, memo.get(rc), fixed_sources))
 
     overs = _OVERSAMPLING if over is None else (float(over),)
     if xi is None:
@@ -737,14 +768,14 @@ def _mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
         for xi_ in xis:
             s = setup(float(xi_), ov)
             rc, n, P = s[2], s[4], s[5]
-            if rc > 0.5 * float(L.min()) or np.prod(np.asarray(n, float)) > 2 ** 27:
+            if rc > 0.5 * float(L.min()) or np.prod(np.asarray(n, float)) > max_grid:
                 continue
             c = cost(rc, n, P)
             if best is None or c < best[0]:
                 best = (c, float(xi_), ov, s)
     if best is None:
         raise ValueError(f"EwaldMeshSum: no feasible parameters for box {tuple(L)}, tol {tol}, xi {xi} "
-                         "(rc must be <= min(L)/2 and the grid below 2^27 nodes)")
+                         f"(rc must be <= min(L)/2 and the grid below {max_grid:g} nodes)")
     c, xi, ov, (alpha, beta, rc, kc, n, P, a, E) = best
     hmin = float(np.min(L / np.asarray(n)))
     er = math.sqrt(4 * math.pi * math.exp(_interp(lir, x, alpha)) / (xi * V * sigma2))
@@ -795,16 +826,61 @@ def _wave_diag0(box: np.ndarray, xi: float, kc: float) -> np.ndarray:
 # --------------------------------------------------------------------------------------
 # spectral Ewald sum
 # --------------------------------------------------------------------------------------
+@dataclass(eq=False)
+class _SourcePlan:
+    """What EwaldMeshSum derives from the source points alone (reused while they do not change)."""
+
+    src: np.ndarray        # private copy of the (unwrapped) points, the cache key
+    obj: object            # the caller's array when read-only (identity short cut), else None
+    order: np.ndarray      # cell-list order (int64); the real-space kernel's idx
+    cstart: np.ndarray     # cell ranges
+    sx: np.ndarray         # wrapped points in cell order, per axis
+    sy: np.ndarray
+    sz: np.ndarray
+    start: np.ndarray      # window first nodes (M,3) in spreading order
+    w: np.ndarray          # window weights (M,3,P) in spreading order
+    morder: np.ndarray     # spreading order (by first x node)
+    bucket: np.ndarray     # (nx+1) ranges of the spreading order per first x node
+
+
+@dataclass(eq=False)
+class PreparedSum:
+    """EwaldMeshSum.prepare(src, F): fixed sources and forces with their velocity grid (see evaluate_prepared)."""
+
+    owner: object
+    plan: _SourcePlan
+    F: np.ndarray          # forces in input order (copy)
+    Fr: np.ndarray         # forces in cell-list order
+    grid: np.ndarray       # velocity grid (3,nx,ny,nz) after the inverse FFT
+    mean: np.ndarray       # tau sum F / V
+    setup_s: float
+
+    def evaluate(self, tgt, self_index=None) -> np.ndarray:
+        """Return owner.evaluate_prepared(self, tgt, self_index)."""
+        return self.owner.evaluate_prepared(self, tgt, self_index)
+
+
 class EwaldMeshSum:
-    """Beenakker split J^E = J^I (cell list, r < rc) + J^II (Gaussian spectral Ewald on an FFT grid)."""
+    """Beenakker split J^E = J^I (cell list, r < rc) + J^II (Gaussian spectral Ewald on an FFT grid).
+
+    Repeated calls with the same source points (new forces) reuse the per-source work (window
+    weights, spreading order, cell list); prepare(src, F) fixes the forces too, after which
+    evaluate_prepared(prep, tgt) costs only the real-space sum and the gather.
+    """
+
+    _PLAN_CACHE = 2      # source sets whose plans are kept
 
     def __init__(self, box, tol: float, xi: float | None = None, *, n_src_hint: int = 1000,
                  n_tgt_hint: int = 1000, support: int | None = None, over: float | None = None,
-                 parts: tuple | None = None):
+                 parts: tuple | None = None, fixed_sources: bool = False,
+                 max_grid: float | None = None):
         """Choose xi (cost model for the hinted sizes), rc, kc, grid and window for tol; precompute k-space weights.
 
         support, over and parts override the window support P, the grid oversampling and
         the (real, wave, window) shares of tol (calibration and benchmarks only).
+        fixed_sources=True: tune for prepare() / evaluate_prepared (spreading and FFTs
+        paid once: small rc, fine grid, capped at max_grid nodes, default 2^21 = 50 MB of
+        velocity grid; else 2^27).
         """
         t0 = time.perf_counter()
         if not (0 < tol < 1):
@@ -812,7 +888,10 @@ class EwaldMeshSum:
         self.box = np.asarray(box, dtype=np.float64).reshape(3).copy()
         if np.any(self.box <= 0):
             raise ValueError(f"box must be 3 positive lengths, got {box!r}")
-        p = _mesh_params(self.box, tol, xi, int(n_src_hint), int(n_tgt_hint), support, over, parts)
+        if max_grid is None:
+            max_grid = 2 ** 21 if fixed_sources else 2 ** 27
+        p = _mesh_params(self.box, tol, xi, int(n_src_hint), int(n_tgt_hint), support, over, parts,
+                         None, bool(fixed_sources), float(max_grid))
         self.params = p
         L = self.box
         V = float(np.prod(L))
@@ -857,11 +936,68 @@ class EwaldMeshSum:
         # planes in an interleaved order so that the static prange chunks share clustered work
         self._plane_order = np.ascontiguousarray(
             np.argsort(np.arange(n[0]) % 16, kind="stable").astype(np.int64))
+        self._plans: list = []
+        self.cache_hits = 0
+        self._spread_time = 0.0
         self.setup_time = time.perf_counter() - t0
         self.last_timings: dict = {}
 
+    # ------------------------------------------------------------------ source plans
+    def _plan(self, src: np.ndarray) -> "_SourcePlan":
+        """Return the per-source work for src (wrapped points, cell-list and window order), cached.
+
+        A plan is reused while src has the same shape and the same values (np.array_equal
+        against a private copy, ~0.1 ms for 35 000 points; a read-only array that is the
+        cached object itself skips the comparison). The _PLAN_CACHE most recent source
+        sets are kept. Plans are pure functions of src, so results are bit-identical with
+        and without a cache hit.
+        """
+        for i, pl in enumerate(self._plans):
+            if pl.src.shape != src.shape:
+                continue
+            if (src is pl.obj and not src.flags.writeable) or np.array_equal(pl.src, src):
+                if i:
+                    self._plans.insert(0, self._plans.pop(i))
+                self.cache_hits += 1
+                return pl
+        pl = self._make_plan(src)
+        self._plans.insert(0, pl)
+        del self._plans[self._PLAN_CACHE:]
+        return pl
+
+    def _make_plan(self, src: np.ndarray) -> "_SourcePlan":
+        L = self.box
+        P = self.params.support
+        n = self._n
+        sw = _wrap(src, L)
+        c = np.floor(sw / self._cl).astype(np.int64)
+        c = np.minimum(c, self._nc - 1)
+        cell = (c[:, 0] * self._nc[1] + c[:, 1]) * self._nc[2] + c[:, 2]
+        order = np.argsort(cell, kind="stable").astype(np.int64)
+        cstart = np.zeros(int(np.prod(self._nc)) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(cell, minlength=len(cstart) - 1), out=cstart[1:])
+        ss = sw[order]
+        start = np.empty((len(sw), 3), dtype=np.int64)
+        w = np.empty((len(sw), 3, P))
+        _window_kernel(sw, self._h, n, self.params.a, start, w)
+        morder = np.argsort(start[:, 0], kind="stable")
+        start = np.ascontiguousarray(start[morder])
+        w = np.ascontiguousarray(w[morder])
+        bucket = np.zeros(int(n[0]) + 1, dtype=np.int64)
+        np.cumsum(np.bincount(start[:, 0], minlength=int(n[0])), out=bucket[1:])
+        obj = src if not src.flags.writeable else None
+        return _SourcePlan(src=src.copy(), obj=obj, order=np.ascontiguousarray(order), cstart=cstart,
+                           sx=np.ascontiguousarray(ss[:, 0]), sy=np.ascontiguousarray(ss[:, 1]),
+                           sz=np.ascontiguousarray(ss[:, 2]), start=start, w=w, morder=morder,
+                           bucket=bucket)
+
+    # ------------------------------------------------------------------ evaluation
     def evaluate(self, src, F, tgt, self_index=None) -> np.ndarray:
-        """Return u (P,3) = sum_m J^E(t_p - s_m) F_m for sources src (M,3), forces F (M,3), targets tgt (P,3)."""
+        """Return u (P,3) = sum_m J^E(t_p - s_m) F_m for sources src (M,3), forces F (M,3), targets tgt (P,3).
+
+        Work that depends only on src is cached (see _plan): repeated calls with the same
+        source points and new forces skip it.
+        """
         t0 = time.perf_counter()
         src = _points(src, "src")
         F = _points(F, "F")
@@ -870,67 +1006,101 @@ class EwaldMeshSum:
             raise ValueError(f"F {F.shape} must match src {src.shape}")
         s = _self_array(self_index, len(tgt), len(src))
         _check_self_coincident(src, tgt, s, self.box)
-        p = self.params
-        L = self.box
         out = np.zeros((len(tgt), 3))
         if len(src) == 0 or len(tgt) == 0:
             return out
-        sw = _wrap(src, L)
-        tw = _wrap(tgt, L)
-        # real space
-        c = np.floor(sw / self._cl).astype(np.int64)
-        c = np.minimum(c, self._nc - 1)
-        cell = (c[:, 0] * self._nc[1] + c[:, 1]) * self._nc[2] + c[:, 2]
-        order = np.argsort(cell, kind="stable")
-        cstart = np.zeros(int(np.prod(self._nc)) + 1, dtype=np.int64)
-        np.cumsum(np.bincount(cell, minlength=len(cstart) - 1), out=cstart[1:])
+        pl = self._plan(src)
+        tw = _wrap(tgt, self.box)
         t1 = time.perf_counter()
-        ss = sw[order]
-        _real_kernel(tw, np.ascontiguousarray(ss[:, 0]), np.ascontiguousarray(ss[:, 1]),
-                     np.ascontiguousarray(ss[:, 2]), np.ascontiguousarray(F[order]),
-                     np.ascontiguousarray(order.astype(np.int64)), cstart, self._nc, self._cl,
-                     L, p.xi, p.rc ** 2, s, self._d0, self._jtab, _JTAB_INV_DX, out)
+        Fr = np.ascontiguousarray(F[pl.order])
+        self._real(pl, Fr, tw, s, out)
         t2 = time.perf_counter()
-        # wave space: spread, FFT, multiply, inverse FFT, gather
-        u2 = self._mesh(sw, F, tw, s)
+        grid = self._spread_fft(pl, F)
         t3 = time.perf_counter()
-        out += u2
-        out += self._tau * F.sum(axis=0) / float(np.prod(L))
-        sp, ff, ga = self._mesh_times
-        self.last_timings = {"real_s": t2 - t1, "spread_s": sp, "fft_s": ff, "gather_s": ga,
-                             "mesh_s": t3 - t2, "total_s": time.perf_counter() - t0}
+        out += self._gather(grid, tw, s, F)
+        t4 = time.perf_counter()
+        out += self._tau * F.sum(axis=0) / float(np.prod(self.box))
+        self.last_timings = {"plan_s": t1 - t0, "real_s": t2 - t1, "spread_s": self._spread_time,
+                             "fft_s": t3 - t2 - self._spread_time, "gather_s": t4 - t3,
+                             "mesh_s": t4 - t2, "total_s": time.perf_counter() - t0}
         return out
 
-    def _mesh(self, sw: np.ndarray, F: np.ndarray, tw: np.ndarray, s: np.ndarray) -> np.ndarray:
-        """Return the wave-space part (P,3) at wrapped targets tw of wrapped sources sw with forces F.
+    def prepare(self, src, F) -> "PreparedSum":
+        """Return a PreparedSum for fixed sources src (M,3) and forces F (M,3): spread, FFT'd, multiplied.
 
-        For self pairs (s[p] >= 0) the mesh's own response is replaced by the exact R(0).
+        evaluate_prepared(prep, tgt, self_index) then equals evaluate(src, F, tgt, self_index)
+        bit for bit, at the cost of the real-space sum and the gather only. The velocity grid
+        (3 x grid nodes float64) is held by the returned object.
         """
         t0 = time.perf_counter()
-        P = self.params.support
-        n = self._n
-        start = np.empty((len(sw), 3), dtype=np.int64)
-        w = np.empty((len(sw), 3, P))
-        _window_kernel(sw, self._h, n, self.params.a, start, w)
-        order = np.argsort(start[:, 0], kind="stable")
-        start = np.ascontiguousarray(start[order])
-        w = np.ascontiguousarray(w[order])
-        Fs = np.ascontiguousarray(F[order])
-        bucket = np.zeros(int(n[0]) + 1, dtype=np.int64)
-        np.cumsum(np.bincount(start[:, 0], minlength=int(n[0])), out=bucket[1:])
-        grid = np.zeros((3, int(n[0]), int(n[1]), int(n[2])))
-        _spread_kernel(start, w, Fs, bucket, self._plane_order, grid)
+        src = _points(src, "src")
+        F = _points(F, "F")
+        if F.shape != src.shape:
+            raise ValueError(f"F {F.shape} must match src {src.shape}")
+        pl = self._plan(src)
+        if len(src):
+            grid = self._spread_fft(pl, F)
+        else:
+            grid = np.zeros((3,) + tuple(int(v) for v in self._n))
+        prep = PreparedSum(owner=self, plan=pl, F=F.copy(), Fr=np.ascontiguousarray(F[pl.order]),
+                           grid=grid, mean=self._tau * F.sum(axis=0) / float(np.prod(self.box)),
+                           setup_s=0.0)
+        prep.setup_s = time.perf_counter() - t0
+        return prep
+
+    def evaluate_prepared(self, prep: "PreparedSum", tgt, self_index=None) -> np.ndarray:
+        """Return evaluate(src, F, tgt, self_index) for prep = prepare(src, F): real space + gather only."""
+        if prep.owner is not self:
+            raise ValueError("evaluate_prepared: prep was made by another EwaldMeshSum")
+        t0 = time.perf_counter()
+        tgt = _points(tgt, "tgt")
+        pl, F = prep.plan, prep.F
+        s = _self_array(self_index, len(tgt), len(F))
+        _check_self_coincident(pl.src, tgt, s, self.box)
+        out = np.zeros((len(tgt), 3))
+        if len(F) == 0 or len(tgt) == 0:
+            return out
+        tw = _wrap(tgt, self.box)
         t1 = time.perf_counter()
+        self._real(pl, prep.Fr, tw, s, out)
+        t2 = time.perf_counter()
+        out += self._gather(prep.grid, tw, s, F)
+        t3 = time.perf_counter()
+        out += prep.mean
+        self.last_timings = {"plan_s": t1 - t0, "real_s": t2 - t1, "spread_s": 0.0, "fft_s": 0.0,
+                             "gather_s": t3 - t2, "mesh_s": t3 - t2, "total_s": time.perf_counter() - t0}
+        return out
+
+    def _real(self, pl: "_SourcePlan", Fr: np.ndarray, tw: np.ndarray, s: np.ndarray, out: np.ndarray) -> None:
+        """Write the real-space sum at wrapped targets tw into out (forces Fr in the plan's cell order)."""
+        p = self.params
+        _real_kernel(tw, pl.sx, pl.sy, pl.sz, Fr, pl.order, pl.cstart, self._nc, self._cl,
+                     self.box, p.xi, p.rc ** 2, s, self._d0, self._jtab, _JTAB_INV_DX, out)
+
+    def _spread_fft(self, pl: "_SourcePlan", F: np.ndarray) -> np.ndarray:
+        """Return the velocity grid (3,nx,ny,nz): F spread with the plan's windows, FFT, k-space tensor, inverse FFT."""
+        t0 = time.perf_counter()
+        n = self._n
+        Fs = np.ascontiguousarray(F[pl.morder])
+        grid = np.zeros((3, int(n[0]), int(n[1]), int(n[2])))
+        _spread_kernel(pl.start, pl.w, Fs, pl.bucket, self._plane_order, grid)
+        self._spread_time = time.perf_counter() - t0
         # workers=1: pocketfft's result must not depend on how lines are split among threads
         hh = sfft.rfftn(grid, axes=(1, 2, 3), workers=1)
         del grid
         _kmul_kernel(hh, self._wk, self._kx, self._ky, self._kz)
         grid = np.ascontiguousarray(sfft.irfftn(hh, s=tuple(int(v) for v in n), axes=(1, 2, 3), workers=1))
-        del hh
-        t2 = time.perf_counter()
+        return grid
+
+    def _gather(self, grid: np.ndarray, tw: np.ndarray, s: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """Return the mesh part (P,3) at wrapped targets tw from the velocity grid.
+
+        For self pairs (s[p] >= 0) the mesh's own response is replaced by the exact R(0).
+        """
+        P = self.params.support
         tstart = np.empty((len(tw), 3), dtype=np.int64)
         tw_w = np.empty((len(tw), 3, P))
-        _window_kernel(tw, self._h, n, self.params.a, tstart, tw_w)
+        _window_kernel(tw, self._h, self._n, self.params.a, tstart, tw_w)
         out = np.empty((len(tw), 3))
         _gather_kernel(tstart, tw_w, grid, out)
         if np.any(s >= 0):
@@ -938,7 +1108,6 @@ class EwaldMeshSum:
             # pair, whose images are summed exactly in r0_diag
             cdiag = self.r0_diag - self._tau / float(np.prod(self.box))
             _self_kernel(s, tw_w, self._kdiag, cdiag, F, out)
-        self._mesh_times = (t1 - t0, t2 - t1, time.perf_counter() - t2)
         return out
 
     def describe(self) -> dict:

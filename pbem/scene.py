@@ -27,7 +27,8 @@ _BODY_KEYS = {
 }
 _TOP_KEYS = {"domain", "ewald", "mesh", "quadrature", "bodies", "cells", "adhesion", "time",
              "output"}
-_CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_file", "place"}
+_CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_file",
+               "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall"}
 _TIME_KEYS = {"t_end", "dt", "scheme"}
@@ -85,6 +86,7 @@ class CellsSpec:
     seed: int = 0
     wall_adherent: int = 0              # generate this many by the Appendix A.1 procedure
     wall_adherent_file: Path | None = None
+    wall_adherent_dt: float | None = None  # time step of the A.1 pre-run (default time.dt)
     place: tuple[PlacedCell, ...] = ()
 
 
@@ -355,6 +357,9 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if n_wall and (not scene.bodies or rate <= 0):
         raise InputError("cells.wall_adherent", "generating wall-adherent cells (Appendix A.1) "
                                                 "needs bodies and cells.influx_rate > 0")
+    w_dt = None
+    if "wall_adherent_dt" in ce:
+        w_dt = _num(ce["wall_adherent_dt"], "cells.wall_adherent_dt", positive=True)
     wfile = None
     if "wall_adherent_file" in ce:
         f = ce["wall_adherent_file"]
@@ -387,7 +392,8 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
                 raise InputError(f"{key}.position", f"{pos} is inside body {b.name!r}")
         placed.append(PlacedCell(pos, st))
     scene.cells = CellsSpec(radius=radius, influx_rate=rate, seed=seed, wall_adherent=n_wall,
-                            wall_adherent_file=wfile, place=tuple(placed))
+                            wall_adherent_file=wfile, wall_adherent_dt=w_dt,
+                            place=tuple(placed))
     scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w)
     scene.time = time_spec
     scene.output = OutputSpec(every=every, checkpoint_every=ck, average_from=avg)
@@ -624,6 +630,7 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse") -> str:
         "influx_rate = 4.0             # cells per unit time through the whole inlet x = 0",
         "seed = 1",
         "wall_adherent = 100           # Appendix A.1 pre-run, cached in the mesh folder",
+        "wall_adherent_dt = 0.25       # its time step: tracers in the steady base flow",
         "",
         "[adhesion]",
         "k = 100.0                     # k* = k / (mu U)",

@@ -105,7 +105,7 @@ def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
     key["cells"] = {"radius": cs.radius, "influx_rate": cs.influx_rate, "seed": cs.seed,
                     "wall_adherent": cs.wall_adherent}
     key["r_ad_wall"] = scene.adhesion.r_ad_wall
-    key["time"] = [scene.time.dt, scene.time.scheme]
+    key["time"] = [cs.wall_adherent_dt or scene.time.dt, scene.time.scheme]
     h = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:20]
     path = cache_dir / f"wallcells-{h}.csv"
     if path.is_file():
@@ -121,22 +121,23 @@ def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
 def generate_wall_cells(scene: Scene, flow: CoupledFlow, progress) -> np.ndarray:
     """Run the Appendix A.1 procedure: flowing cells stick within r_ad_wall of a wall, no bonds."""
     n_target = scene.cells.wall_adherent
-    dyn = Dynamics(scene, flow, wall_adhesion=True)
+    dt = scene.cells.wall_adherent_dt or scene.time.dt
+    dyn = Dynamics(scene, flow, wall_adhesion=True, dt=dt)
     st = RunState(0, C.CellSet(), C.BondSet(),
                   np.random.default_rng([scene.cells.seed, 1]))  # its own stream
     dyn.influx(st)
     t_max = 50.0 * scene.box[0] / max(abs(scene.flow[0]), 1e-12)
-    n_max = int(math.ceil(t_max / scene.time.dt))
+    n_max = int(math.ceil(t_max / dt))
     progress(f"wall-adherent cells: Appendix A.1 pre-run until {n_target} stick "
              f"(r_ad_wall = {scene.adhesion.r_ad_wall:g})")
-    bar = Progress(progress, n_max, "A.1")
+    bar = Progress(progress, n_target, "A.1")  # progress counts stuck cells
     while st.step < n_max:
         dyn.advance(st)
         st.step += 1
         dyn.events(st)
         n_wall = int((st.cells.state == C.WALL).sum())
-        bar.update(st.step, f"t={st.step * scene.time.dt:.1f} wall {n_wall}/{n_target} "
-                            f"cells {st.cells.n}")
+        bar.update(min(n_wall, n_target), f"t={st.step * dt:.1f} wall {n_wall}/{n_target} "
+                                          f"cells {st.cells.n}")
         if n_wall >= n_target:
             break
     bar.close()
@@ -248,7 +249,7 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
     if not rank0:
         progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
     try:
-        dyn = Dynamics(scene, flow)
+        dyn = Dynamics(scene, flow, warn=progress)
         if ck is None:
             wpos, wsrc = wall_cells(scene, flow, progress, default_mesh_dir())
             st = initial_state(scene, wpos, dyn)

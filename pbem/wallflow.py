@@ -37,7 +37,13 @@ forces of the fluid ON the wall patches (f is the traction of the fluid on the w
 design.md), so the velocity is -(1/8pi) sum G F_q. A point force B_k exerted ON the fluid
 contributes +(1/8pi) G B_k: append -B_k to F, call the point sum once and multiply by
 -1/(8pi) (PREFACTOR). sources() returns the same read-only src array on every call (a point
-sum may cache per-source work on it).
+sum may cache per-source work on it: pointsums.EwaldMeshSum does).
+
+Fixed base traction: set_base(f0[, point_sum]) computes W f0 and, if the point sum has
+prepare() (EwaldMeshSum), its velocity grid once; velocity_base(points) then equals
+velocity(points, f0) (bit for bit with this WallFlow's own point sum; to that sum's tol with a
+separate EwaldMeshSum(..., fixed_sources=True), which is faster) at the cost of the local
+correction, the real-space sum and the gather.
 
 Targets on far-rule points: a target within 1e-10 diameters of a far-rule point (possible only
 for wall points chosen at one) would cancel two huge Stokeslets. local_correction detects it
@@ -335,6 +341,7 @@ class WallFlow:
         # wrapped centroid; a target visits the cells within one radius of its own
         self._radius = self.local_ratio * float(np.sqrt(diam2.max())) if E else 0.0
         self._grid = self._build_grid(cents)
+        self._base = None
         self.setup_s = time.perf_counter() - t0
         self.last: dict = {}
 
@@ -399,6 +406,43 @@ class WallFlow:
         far = self.point_sum.evaluate(src, F, pts, self_index=s)
         far = np.asarray(far, dtype=np.float64).reshape(-1, 3)
         self.last.update({"sources_s": t1 - t0, "point_sum_s": time.perf_counter() - t2,
+                          "total_s": time.perf_counter() - t0})
+        return PREFACTOR * far + loc
+
+    def set_base(self, f0: np.ndarray, point_sum=None) -> None:
+        """Fix a base traction f0 (N, 3) for velocity_base (e.g. the traction with no cell forces).
+
+        The far-rule strengths W f0 are computed once and, if the point sum has prepare()
+        (pointsums.EwaldMeshSum), spread and transformed once, so that velocity_base costs the
+        local correction, the real-space sum and the gather only. point_sum (default: the
+        point sum of this WallFlow) may be a separate object tuned for fixed sources
+        (pointsums.EwaldMeshSum(..., fixed_sources=True): a finer grid, a shorter real space).
+        f0 is copied; call again when it changes.
+        """
+        t0 = time.perf_counter()
+        f0 = self._check_f(f0).copy()
+        ps = self.point_sum if point_sum is None else point_sum
+        src, F = self.sources(f0)
+        prep = ps.prepare(src, F) if hasattr(ps, "prepare") else None
+        self._base = (f0, F, ps, prep)
+        self.last["set_base_s"] = time.perf_counter() - t0
+
+    def velocity_base(self, points: np.ndarray) -> np.ndarray:
+        """Return velocity(points, f0) for the f0 of set_base (to the point sums' tolerance; equal bits
+        when set_base used this WallFlow's own point sum)."""
+        if getattr(self, "_base", None) is None:
+            raise RuntimeError("WallFlow.velocity_base: call set_base(f0) first")
+        f0, F, ps, prep = self._base
+        pts = self._check_points(points)
+        t0 = time.perf_counter()
+        loc, s = self.local_correction(pts, f0, return_self_index=True)
+        t1 = time.perf_counter()
+        if prep is not None:
+            far = prep.evaluate(pts, s)
+        else:
+            far = ps.evaluate(self._src, F, pts, self_index=s)
+        far = np.asarray(far, dtype=np.float64).reshape(-1, 3)
+        self.last.update({"sources_s": 0.0, "point_sum_s": time.perf_counter() - t1,
                           "total_s": time.perf_counter() - t0})
         return PREFACTOR * far + loc
 

@@ -1,5 +1,6 @@
 """Command line contract: bad input is one line on stderr, exit 2, output untouched."""
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -168,3 +169,62 @@ def test_run_slice_velocity_matches_stokes_solution(tmp_path):
              - 0.25 * (U / rr[..., None] ** 3 - 3 * P * (xu / rr ** 5)[..., None]))
     assert np.max(np.abs(u[out] - exact[out])) < 0.02
     assert np.max(np.linalg.norm(u[rr < 0.8], axis=-1)) < 0.02  # inside the fixed sphere: at rest
+
+
+def _cell_scene(tmp_path, **time):
+    t = {"t_end": 2.0, "dt": 0.1, **time}
+    lines = ["[cells]", "[[cells.place]]", "position = [0.0, 0.0, 0.0]", 'state = "wall"',
+             "[[cells.place]]", "position = [2.5, 0.0, 0.0]",
+             "[adhesion]", "k = 10.0", "c = 20.0", "[time]"]
+    lines += [f"{k} = {v!r}" if not isinstance(v, str) else f'{k} = "{v}"' for k, v in t.items()]
+    lines += ["[output]", "every = 0.5", "checkpoint_every = 1.0"]
+    p = tmp_path / "cells.toml"
+    p.write_text("\n".join(lines) + "\n")
+    return p
+
+
+def test_cell_run_outputs_restart_and_plot(tmp_path):
+    """A cell run writes run.h5/.xdmf/summary/plot; refuses to overwrite; restarts; plots."""
+    import h5py
+
+    sc = _cell_scene(tmp_path)
+    out = tmp_path / "o"
+    r = run("run", str(sc), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    for f in ("run.h5", "run.xdmf", "summary.json", "streamer.png"):
+        assert (out / f).is_file(), f
+    s = json.loads((out / "summary.json").read_text())
+    assert s["streamer"]["window"][0] == 0.5 and s["dynamics"]["steps_this_run"] == 20
+    with h5py.File(out / "run.h5", "r") as h:
+        assert list(h["series/t"][()]) == [0.0, 0.5, 1.0, 1.5, 2.0]
+    before = (out / "run.h5").read_bytes()
+    r = run("run", str(sc), "--out", str(out))  # a fresh start must not overwrite
+    assert r.returncode == 2 and "--out" in r.stderr and "Traceback" not in r.stderr
+    assert (out / "run.h5").read_bytes() == before
+    other = tmp_path / "other.toml"
+    other.write_text(sc.read_text().replace("k = 10.0", "k = 11.0"))
+    r = run("run", str(other), "--out", str(out), "--restart", str(out / "run.h5"))
+    assert r.returncode == 2 and "--restart" in r.stderr and len(r.stderr.strip().splitlines()) == 1
+    assert (out / "run.h5").read_bytes() == before
+    r = run("run", str(_cell_scene(tmp_path, t_end=3.0)), "--out", str(out),
+             "--restart", str(out / "run.h5"))
+    assert r.returncode == 0, r.stderr
+    with h5py.File(out / "run.h5", "r") as h:
+        assert h["series/t"][-1] == 3.0 and len(h["snapshots"]) == 7
+    (out / "streamer.png").unlink()
+    r = run("plot", str(out), "--snapshots", "1.2")
+    assert r.returncode == 0 and (out / "streamer.png").stat().st_size > 5000
+    assert (out / "snapshot_t1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # nearest: t = 1
+    r = run("plot", str(out), "--snapshots", "soon")
+    assert r.returncode == 2 and "--snapshots" in r.stderr
+    r = run("plot", str(tmp_path))
+    assert r.returncode == 2 and "DIR" in r.stderr
+
+
+def test_bad_restart_file_is_one_line(tmp_path):
+    sc = _cell_scene(tmp_path)
+    bad = tmp_path / "junk.h5"
+    bad.write_text("not hdf5")
+    r = run("run", str(sc), "--out", str(tmp_path / "o"), "--restart", str(bad))
+    assert r.returncode == 2 and "--restart" in r.stderr and "Traceback" not in r.stderr
+    assert not (tmp_path / "o").exists()

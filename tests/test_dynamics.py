@@ -234,3 +234,49 @@ def test_restart_is_bit_for_bit(tmp_path):
     for n in sa:
         assert np.array_equal(sa[n], sb[n]), n
     assert sa["n_bonds"].max() > 0  # the run did exercise bonds
+
+
+PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
+
+
+def test_restart_with_walls_is_bit_for_bit(tmp_path, monkeypatch):
+    """Same with a pillar: LU solves every stage, wall flow, cells pushed out of the pillar."""
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
+    place = [{"position": [7.0, 4.0, 2.0], "state": "wall"},
+             {"position": [7.0, 6.0, 6.0], "state": "wall"},
+             {"position": [5.5, 4.5, 2.5], "state": "free"}]
+    kw = dict(rate=4.0, bodies=[PILLAR], place=place, dt=0.1)
+    full, half = tmp_path / "full", tmp_path / "half"
+    run_dynamic(box_scene(t_end=6.0, **kw), full, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=3.0, **kw), half, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=6.0, **kw), half, restart=half / "run.h5", progress=lambda m: None)
+    a, sa = _snapshots(full / "run.h5")
+    b, sb = _snapshots(half / "run.h5")
+    assert a.keys() == b.keys()
+    for k in a:
+        for n in a[k][1]:
+            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
+    for n in sa:
+        assert np.array_equal(sa[n], sb[n]), n
+    assert sa["n_bonds"].max() > 0
+
+
+def test_wall_adherent_cells_appendix_a1(tmp_path, monkeypatch):
+    """A.1 pre-run: n cells stick within r_ad_wall of the pillar, outside it; cached bit for bit."""
+    from pbem.simulation import build_flow, wall_cells
+    from pbem.walls import nearest_wall
+
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
+    raw_sc = box_scene(t_end=1.0, rate=8.0, bodies=[PILLAR], dt=0.1)
+    raw = dict(raw_sc.raw)
+    raw["cells"] = dict(raw["cells"], wall_adherent=6, wall_adherent_dt=0.2)
+    sc = parse_scene(raw)
+    solver, flow = build_flow(sc, progress=lambda m: None)
+    try:
+        p1, src1 = wall_cells(sc, flow, lambda m: None, tmp_path / "meshes")
+        p2, src2 = wall_cells(sc, flow, lambda m: None, tmp_path / "meshes")
+    finally:
+        solver.destroy()
+    assert p1.shape == (6, 3) and src1 == src2 and np.array_equal(p1, p2)
+    d, _ = nearest_wall([sc.bodies[0]], p1, sc.box)
+    assert (d >= 1.0 - 1e-9).all() and (d <= 1.0 + 1e-9).all(), d  # touching: a <= d <= r_ad_wall

@@ -48,3 +48,61 @@ def test_one_and_two_ranks_agree(tmp_path):
     for b1, b2 in zip(s1["bodies"], s2["bodies"]):
         for f1, f2 in zip(b1["force"], b2["force"]):
             assert abs(f1 - f2) <= 1e-8 * max(1.0, abs(f1)), (b1, b2)
+
+
+CELL_SCENE = """
+[domain]
+box = [20.0, 10.0, 10.0]
+[ewald]
+tol = 1e-5
+[mesh]
+size = 2.0
+[[bodies]]
+kind = "pillar"
+section = "square"
+center = [10.0, 5.0]
+side = 4.0
+[[cells.place]]
+position = [7.0, 5.0, 5.0]
+state = "wall"
+[[cells.place]]
+position = [5.0, 5.5, 5.0]
+[[cells.place]]
+position = [6.0, 3.5, 6.0]
+[adhesion]
+k = 10.0
+c = 50.0
+[time]
+t_end = 1.0
+dt = 0.1
+[output]
+every = 0.5
+"""
+
+
+@pytest.mark.mpi
+@pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
+def test_cell_run_one_and_two_ranks_agree(tmp_path):
+    """A coupled cell run (LU solve every stage) on 2 ranks matches 1 rank to 1e-8."""
+    import h5py
+    import numpy as np
+
+    (tmp_path / "c.toml").write_text(CELL_SCENE)
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
+               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1")
+    cmd = [sys.executable, "-m", "pbem.cli", "run", str(tmp_path / "c.toml")]
+    r1 = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=env, capture_output=True,
+                        text=True, timeout=600)
+    assert r1.returncode == 0, r1.stderr
+    r2 = subprocess.run(["mpiexec", "-n", "2"] + cmd + ["--out", str(tmp_path / "two")], env=env,
+                        capture_output=True, text=True, timeout=600)
+    assert r2.returncode == 0, r2.stderr
+    with h5py.File(tmp_path / "one" / "run.h5") as a, h5py.File(tmp_path / "two" / "run.h5") as b:
+        assert sorted(a["snapshots"]) == sorted(b["snapshots"])
+        assert a["series/n_bonds"][()].max() >= 2  # both placed cells bonded: LU solves ran
+        for k in a["snapshots"]:
+            pa, pb = a["snapshots"][k]["position"][()], b["snapshots"][k]["position"][()]
+            assert pa.shape == pb.shape and np.abs(pa - pb).max() < 1e-8, k
+    s2 = json.loads((tmp_path / "two" / "summary.json").read_text())
+    assert s2["ranks"] == 2 and s2["dynamics"]["solves"] > 0

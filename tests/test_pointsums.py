@@ -216,3 +216,47 @@ def test_make_point_sum_choice_and_describe():
         assert d["method"] in ("direct", "ewald_mesh")
     d = large.describe()
     assert d["rc"] <= 0.5 * min(CUBE) and d["support"] >= 3 and d["tol"] == 1e-4
+
+
+# ---------------------------------------------------------------- source cache, prepared sums
+def test_source_cache_and_prepare_are_bit_identical():
+    """Cache hits, cache misses and prepare/evaluate_prepared give the same bits; in-place edits invalidate."""
+    box = PAPER_BOX
+    src, F, tgt = _config(box, 1500, 300, seed=21)
+    F2 = np.random.default_rng(22).normal(size=F.shape)
+    si = np.full(300, -1)
+    si[:40] = np.arange(40)
+    tgt[:40] = src[:40]
+    m = ps.EwaldMeshSum(box, 1e-6, n_src_hint=1500, n_tgt_hint=300)
+    fresh = ps.EwaldMeshSum(box, 1e-6, n_src_hint=1500, n_tgt_hint=300)
+    ro = src.copy()
+    ro.setflags(write=False)
+    a = m.evaluate(ro, F, tgt, si)                      # miss
+    b = m.evaluate(ro, F2, tgt, si)                     # hit (identity)
+    c = m.evaluate(src.copy(), F2, tgt, si)             # hit (equal values)
+    assert m.cache_hits == 2, f"expected 2 plan cache hits, got {m.cache_hits}"
+    assert np.array_equal(b, fresh.evaluate(src, F2, tgt, si)), "cache hit differs from a fresh object"
+    assert np.array_equal(b, c)
+    prep = m.prepare(ro, F)
+    assert np.array_equal(prep.evaluate(tgt, si), a), "evaluate_prepared differs from evaluate"
+    assert np.array_equal(m.evaluate_prepared(prep, tgt[100:]), m.evaluate(ro, F, tgt[100:]))
+    # a writable array edited in place must not reuse the stale plan
+    w = src.copy()
+    m.evaluate(w, F, tgt[100:])
+    w[5] += 3.0
+    assert np.array_equal(m.evaluate(w, F, tgt[100:]), fresh.evaluate(w, F, tgt[100:]))
+    with pytest.raises(ValueError, match="another"):
+        fresh.evaluate_prepared(prep, tgt)
+
+
+def test_fixed_sources_parameters_meet_tol():
+    """fixed_sources=True (finer grid, shorter rc, grid capped) still meets tol; prepared == evaluate."""
+    box, tol = PAPER_BOX, 1e-5
+    src, F, tgt = _config(box, 150, 100, seed=23)
+    ref = _ref(src, F, tgt, box)
+    m = ps.EwaldMeshSum(box, tol, n_src_hint=30000, n_tgt_hint=1000, fixed_sources=True)
+    u = m.prepare(src, F).evaluate(tgt)
+    assert np.prod(m.params.grid) <= 2 ** 21
+    assert m.params.rc < ps.EwaldMeshSum(box, tol, n_src_hint=30000, n_tgt_hint=1000).params.rc
+    assert _err(u, ref) <= tol, f"fixed-sources mesh error {_err(u, ref):.2e} > tol {tol:g}"
+    assert np.array_equal(u, m.evaluate(src, F, tgt))

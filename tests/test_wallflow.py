@@ -323,3 +323,34 @@ def test_solved_pillar_no_slip_and_kernels(pillar_solution):
     assert err < 5e-5 and err_r < 1e-8
     # inside the body the total velocity vanishes too (to the discretisation error)
     assert np.abs(u[-5:] + v_inf).max() < 2e-2
+
+
+def test_velocity_base_matches_velocity(periodic_case, free_case):
+    """set_base(f0) + velocity_base(x) == velocity(x, f0): bit for bit with the WallFlow's own
+    EwaldMeshSum (prepared grid), to tol with a separate fixed-sources sum, and by fallback with a
+    point sum without prepare(); velocity(x, f) is unaffected."""
+    pointsums = pytest.importorskip("pbem.pointsums")
+    m, g, f = periodic_case
+    x = np.vstack([shell_points(m, CENTER, RADIUS, 14, dists=(0.05, 1.0, 5.0)), m.nodes[:3]])
+    es = pointsums.EwaldMeshSum(BOX, 1e-6, n_src_hint=3 * m.n_elements, n_tgt_hint=len(x))
+    wf = WallFlow(m, g, QUAD, es)
+    with pytest.raises(RuntimeError):
+        wf.velocity_base(x)
+    u = wf.velocity(x, f)
+    wf.set_base(f)
+    assert np.array_equal(wf.velocity_base(x), u)
+    assert np.array_equal(wf.velocity_base(x), u)          # repeatable
+    f2 = f + 0.3
+    assert np.array_equal(wf.velocity(x, f2), WallFlow(m, g, QUAD, es).velocity(x, f2))
+    tol = 1e-5
+    fixed = pointsums.EwaldMeshSum(BOX, tol, n_src_hint=3 * m.n_elements, n_tgt_hint=len(x),
+                                   fixed_sources=True)
+    wf.set_base(f, point_sum=fixed)
+    src, F = wf.sources(f)
+    far = RefSum(g).evaluate(src, F, x)
+    assert np.abs(wf.velocity_base(x) - u).max() < 2 * tol * np.abs(far).max() / (8 * np.pi)
+    mf, gf, ff = free_case
+    wfr = WallFlow(mf, gf, QUAD, RefSum(gf))
+    xf = shell_points(mf, (0, 0, 0), 1.0, 3, dists=(0.05, 1.0))
+    wfr.set_base(ff)
+    assert np.array_equal(wfr.velocity_base(xf), wfr.velocity(xf, ff))
