@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="pillar rows staggered by half a pitch (default) or aligned")
     s.add_argument("--variant", default="coarse", choices=["coarse", "full"],
                    help="coarse (quick) or full (the paper's resolution)")
+    s.add_argument("--no-cells", action="store_true",
+                   help="the pillars and the flow only, without §3.1's cells, bonds and time "
+                        "(a static solve)")
 
     pl = sub.add_parser("plot", help="plot a cell run: streamer length and adherent cells",
                         description="Draw l_st(t) and N(t) (Fig. 3b) from DIR/run.h5 into "
@@ -99,7 +102,8 @@ def main(argv: list[str] | None = None) -> int:
             from .scene import paper_scene_toml
 
             try:
-                sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant))
+                sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant,
+                                                  cells=not args.no_cells))
                 sys.stdout.flush()
             except BrokenPipeError:  # e.g. `pbem scene paper | head`
                 sys.stderr.close()

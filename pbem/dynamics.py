@@ -67,7 +67,8 @@ class CoupledFlow:
                 self.counts["solves"] += 1
             if P:
                 t0 = time.perf_counter()
-                u += self.wallflow.velocity(tgt, f)
+                # no force on the fluid from cells: the base flow, from its prepared grid
+                u += self.wallflow.velocity(tgt, f) if M else self.wallflow.velocity_base(tgt)
                 self.timers["cell_wall_s"] += time.perf_counter() - t0
         if M and P:
             t0 = time.perf_counter()

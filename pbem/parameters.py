@@ -29,3 +29,7 @@ class QuadratureParams:
     # elements by the degree-2 edge-midpoint rule, one evaluation per unique mesh edge (about
     # half the look-ups; on smooth tractions at the Ewald tolerance like "quadrature")
     remainder: str = "edges"  # measured: 0.7x the assembly time of "quadrature", same drag to 3e-5
+    # tolerance of the spectral Ewald sum that carries the wall's far field to moving cells
+    # (pbem.wallflow): measured error 1.2-2e-5 of max|u| against kernels.velocity at 1e-5,
+    # 50-100x below the BEM discretisation error; 1e-4 is 20-30 % faster at 1.0-1.6e-4
+    wall_sum_tol: float = 1e-5

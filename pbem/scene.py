@@ -596,8 +596,11 @@ def paper_bodies(layout: str = "staggered") -> list[dict[str, Any]]:
     return out
 
 
-def paper_scene_toml(layout: str = "staggered", variant: str = "coarse") -> str:
-    """Return the paper's scene (§2.1) as TOML text; 'full' is the paper's resolution."""
+def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: bool = True) -> str:
+    """Return the paper's scene (§2.1, with §3.1's cells unless cells=False) as TOML text.
+
+    variant 'full' is the paper's resolution.
+    """
     from .geometry import PAPER_MESH_SIZE
 
     if variant not in ("coarse", "full"):
@@ -622,6 +625,8 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse") -> str:
         lines += ["", "[[bodies]]", f'kind = "pillar"', f'name = "{b["name"]}"',
                   f'section = "square"', f"center = [{b['center'][0]}, {b['center'][1]}]",
                   f"side = {b['side']}"]
+    if not cells:
+        return "\n".join(lines) + "\n"
     lines += [
         "",
         "# §3.1: the run of Figs 2-3 (docs/dynamics.md gives our readings of the paper)",
@@ -647,6 +652,6 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse") -> str:
         "[output]",
         "every = 1.0                   # snapshot and series interval (t*)",
         "checkpoint_every = 50.0",
-        "average_from = 400.0          # time averages over [400, t_end] (growth phase excluded)",
+        "# average_from = t_end / 4 by default: time averages over [400, 1600], growth excluded",
     ]
     return "\n".join(lines) + "\n"

@@ -84,8 +84,20 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
                             condition=False)
         green = solver.green
         sums = PointSums(green, tol)
-        wallflow = WallFlow(solver.mesh, green, solver.quad,
-                            sums(3 * solver.mesh.n_elements, 1000))
+        wtol = solver.quad.wall_sum_tol
+        n_q = 3 * solver.mesh.n_elements
+        wallflow = WallFlow(solver.mesh, green, solver.quad, PointSums(green, wtol)(n_q, 1000))
+        base = None
+        if green.periodic:
+            from .pointsums import EwaldMeshSum
+
+            # the base traction never changes: its grid is spread and transformed once
+            base = EwaldMeshSum(green.box, wtol, n_src_hint=n_q, n_tgt_hint=1000,
+                                fixed_sources=True)
+        t0 = time.perf_counter()
+        wallflow.set_base(solver.traction0, base)
+        progress(f"wall flow at cells: {n_q} far-field sources, base flow prepared in "
+                 f"{time.perf_counter() - t0:.1f} s (wall_sum_tol {wtol:g})")
     else:
         green = build_green(scene)
         sums = PointSums(green, tol)

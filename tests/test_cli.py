@@ -69,6 +69,13 @@ def test_scene_paper_roundtrip(tmp_path):
 
     sc = load_scene(p)
     assert sc.box == (175.0, 50.0, 50.0) and len(sc.bodies) == 6
+    # §3.1's run: k* = 100, c* = 1000, r_ad* = 3, r_det* = 12, t* in [0, 1600], 100 wall cells
+    a, t, c = sc.adhesion, sc.time, sc.cells
+    assert (a.k, a.c, a.r_ad, a.r_det, t.t_end) == (100.0, 1000.0, 3.0, 12.0, 1600.0)
+    assert c.wall_adherent == 100 and c.influx_rate == 4.0
+    r = run("scene", "paper", "--no-cells")
+    p.write_text(r.stdout)
+    assert r.returncode == 0 and not load_scene(p).dynamic
 
 
 def test_no_bodies_scene_needs_no_solver(tmp_path):
