@@ -129,6 +129,7 @@ class Dynamics:
         self.dt = dt or scene.time.dt
         self.warn = warn
         self.stiff_warned = False
+        self.multirate = True  # False: plain Heun even when stiff (tests show why not)
         self.ad = scene.adhesion
         self.radius = scene.cells.radius
         self.mobility = 1.0 / (6.0 * math.pi * self.radius)
@@ -139,37 +140,107 @@ class Dynamics:
         self.timers: dict[str, float] = defaultdict(float)
 
     # ------------------------------------------------------------------ rates
-    def rates(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
-              rows: np.ndarray, mob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Return (velocity (len(mob), 3) of the mobile rows, dashpot rates (m,)) at a stage."""
+    def forces(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
+               rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (net bond force F (n, 3), tension f (m,)) at a stage."""
         t0 = time.perf_counter()
         d, r = C.bond_geometry(pos, rows, self.box)
         f = C.tension(r, bonds.rest, damper, self.ad.k)
         F = C.net_forces(cells.n, rows, d, r, f)
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return F, f
+
+    def hydro(self, cells: C.CellSet, pos: np.ndarray, F: np.ndarray, mob: np.ndarray) -> np.ndarray:
+        """Return the flow velocity (len(mob), 3) at the mobile rows: eq. 2.12 without F/(6 pi a)."""
         car = np.flatnonzero(cells.state == C.BONDED)
         where = np.full(cells.n, -1, np.int64)
         where[car] = np.arange(len(car))
-        self.timers["bonds_s"] += time.perf_counter() - t0
         v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob])
+        if len(car) and len(mob):
+            t0 = time.perf_counter()
+            v += overlap_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
+            self.flow.timers["cell_cell_s"] += time.perf_counter() - t0
+        return v
+
+    def rates(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
+              rows: np.ndarray, mob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (velocity (len(mob), 3) of the mobile rows, dashpot rates (m,)) at a stage."""
+        F, f = self.forces(cells, bonds, pos, damper, rows)
+        v = self.hydro(cells, pos, F, mob)
         v += self.mobility * F[mob]
         return v, f / self.ad.c
 
+    def substeps(self, st: RunState) -> int:
+        """Return the number of bond sub-steps per step that keeps lambda h <= 1 (see advance)."""
+        if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
+            return 1
+        q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
+        q[st.cells.state == C.WALL] = 0
+        lam = q.max() * self.ad.k * self.mobility + self.ad.k / self.ad.c
+        return max(1, int(math.ceil(lam * self.dt)))
+
     def advance(self, st: RunState) -> None:
-        """Move positions and dashpots over one step dt with the topology frozen (RK2 or Euler)."""
+        """Move positions and dashpots over one step dt with the topology frozen.
+
+        rk2: Heun's method. When the bonds are stiff (lambda dt > 1, lambda = q k/(6 pi a)
+        + k/c for the cell with most bonds, q) the step is multirate instead: the flow
+        velocity (walls, other cells; the expensive part) is evaluated twice per step as in
+        Heun — at the start and at a predicted end — and, linear in time between the two,
+        drives n = ceil(lambda dt) Heun sub-steps of the cheap, stiff local part
+        (F/(6 pi a) and the dashpots). Second order in dt, and stable where plain Heun is not
+        (lambda dt > 2). euler: forward Euler (for order tests).
+        """
         cells, bonds, dt = st.cells, st.bonds, self.dt
         mob = np.flatnonzero(cells.state != C.WALL)
         rows = cells.rows(bonds.pairs)
         x0, s0 = cells.pos, bonds.damper
-        v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
-        x1 = x0.copy()
-        x1[mob] += dt * v0
-        s1 = s0 + dt * g0
-        if self.scene.time.scheme == "rk2":  # Heun: the trapezoid of the two stage rates
-            v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)
+        n_sub = self.substeps(st)
+        self.timers["substeps"] += n_sub
+        if n_sub == 1:
+            v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
             x1 = x0.copy()
-            x1[mob] += (0.5 * dt) * (v0 + v1)
-            s1 = s0 + (0.5 * dt) * (g0 + g1)
-        cells.pos, bonds.damper = x1, s1
+            x1[mob] += dt * v0
+            s1 = s0 + dt * g0
+            if self.scene.time.scheme == "rk2":  # Heun: the trapezoid of the two stage rates
+                v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)
+                x1 = x0.copy()
+                x1[mob] += (0.5 * dt) * (v0 + v1)
+                s1 = s0 + (0.5 * dt) * (g0 + g1)
+            cells.pos, bonds.damper = x1, s1
+            return
+        F0, _ = self.forces(cells, bonds, x0, s0, rows)
+        h0 = self.hydro(cells, x0, F0, mob)
+        xp, sp = self._local(cells, bonds, x0, s0, rows, mob, h0, h0, n_sub)  # predictor
+        Fp, _ = self.forces(cells, bonds, xp, sp, rows)
+        h1 = self.hydro(cells, xp, Fp, mob)
+        cells.pos, bonds.damper = self._local(cells, bonds, x0, s0, rows, mob, h0, h1, n_sub)
+
+    def _local(self, cells, bonds, x0, s0, rows, mob, h0, h1, n):
+        """Integrate dX/dt = h(t) + F/(6 pi a), dx2/dt = f/c over dt by n Heun sub-steps.
+
+        h(t) is linear from h0 (t = 0) to h1 (t = dt), the flow velocity of the mobile rows.
+        """
+        h = self.dt / n
+        x, s = x0.copy(), s0.copy()
+        t0 = time.perf_counter()
+        for j in range(n):
+            ha = h0 + (h1 - h0) * (j / n)
+            hb = h0 + (h1 - h0) * ((j + 1) / n)
+            Fa, fa = self._local_forces(cells, bonds, x, s, rows)
+            xa = x.copy()
+            xa[mob] += h * (ha + self.mobility * Fa[mob])
+            sa = s + h * (fa / self.ad.c)
+            Fb, fb = self._local_forces(cells, bonds, xa, sa, rows)
+            x = x.copy()
+            x[mob] += (0.5 * h) * ((ha + self.mobility * Fa[mob]) + (hb + self.mobility * Fb[mob]))
+            s = s + (0.5 * h) * ((fa + fb) / self.ad.c)
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return x, s
+
+    def _local_forces(self, cells, bonds, pos, damper, rows):
+        d, r = C.bond_geometry(pos, rows, self.box)
+        f = C.tension(r, bonds.rest, damper, self.ad.k)
+        return C.net_forces(cells.n, rows, d, r, f), f
 
     # ------------------------------------------------------------------ events
     def events(self, st: RunState) -> dict:
@@ -215,7 +286,8 @@ class Dynamics:
                 ev["formed"] = len(pairs)
             C.update_states(cells, bonds)
         ev["entered"] = self.influx(st)
-        if bonds.m and self.warn is not None and not self.stiff_warned:
+        if (bonds.m and self.warn is not None and not self.stiff_warned
+                and self.substeps(st) == 1):  # the multirate rk2 step handles stiff bonds
             self._check_stiffness(st)
         conn = C.wall_connected(cells, bonds)
         now = cells.ids[conn]
@@ -230,7 +302,8 @@ class Dynamics:
         """Warn once when dt exceeds the explicit scheme's stability limit for the densest cell.
 
         A cell with q bonds relaxes at about lambda = q k / (6 pi a) + k / c; Heun's method
-        (and Euler) are stable on the negative real axis for lambda dt <= 2.
+        (and Euler) are stable on the negative real axis for lambda dt <= 2. Only Euler and
+        plain Heun get here: rk2 sub-steps stiff bonds (advance).
         """
         q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
         q[st.cells.state == C.WALL] = 0
@@ -288,6 +361,53 @@ class Dynamics:
         F = C.net_forces(cells.n, rows, d, r, f)
         conn = np.isin(cells.ids, st.connected).astype(np.int8)
         return {"force": F, "connected": conn}, {"tension": f, "length": r}
+
+
+def overlap_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_index: np.ndarray,
+                       a: float, box) -> np.ndarray:
+    """Return the velocity (P, 3) that turns the Stokeslet of overlapping pairs (r < 2a) into RPY.
+
+    Point Stokeslets of two cells closer than 2a diverge as 1/r and make the mobility matrix
+    indefinite; for such pairs the free-space Oseen term (1/8 pi r)(I + rr/r^2) is replaced by
+    the Rotne-Prager-Yamakawa overlap form (1/6 pi a)[(1 - 9r/32a) I + (3r/32a) rr/r^2],
+    bounded and equal to the self-mobility at r = 0 (the pair moves as one). Beyond 2a the
+    paper's Stokeslet is kept (RPY differs there by the a^2 Faxen term; the mobility jumps by
+    1/16 of the self-mobility at r = 2a). Minimum image in every periodic direction.
+    """
+    from scipy.spatial import cKDTree
+
+    out = np.zeros((len(tgt), 3))
+    if len(src) == 0 or len(tgt) == 0:
+        return out
+    if box is not None:
+        L = np.asarray(box, float)
+        ts, ss = np.mod(tgt, L), np.mod(src, L)
+        ts = np.where(ts >= L, 0.0, ts)
+        ss = np.where(ss >= L, 0.0, ss)
+        tree = cKDTree(ss, boxsize=L)
+    else:
+        ts, ss = tgt, src
+        tree = cKDTree(ss)
+    pairs = tree.query_ball_point(ts, 2.0 * a, return_sorted=True)
+    m_self = 1.0 / (6.0 * math.pi * a)
+    for p, js in enumerate(pairs):
+        for j in js:
+            if j == self_index[p]:
+                continue
+            d = ts[p] - ss[j]
+            if box is not None:
+                d -= L * np.rint(d / L)
+            r = math.sqrt(d @ d)
+            Fj = F[j]
+            if r < 1e-12 * a:  # the point sum skips coincident pairs: all of RPY's M(0) here
+                out[p] += m_self * Fj
+                continue
+            e = d / r
+            ef = e @ Fj
+            rpy = m_self * ((1.0 - 9.0 * r / (32.0 * a)) * Fj + (3.0 * r / (32.0 * a)) * ef * e)
+            oseen = (Fj + ef * e) / (8.0 * math.pi * r)
+            out[p] += rpy - oseen
+    return out
 
 
 def initial_state(scene: Scene, wall_positions: np.ndarray | None, dyn: Dynamics) -> RunState:

@@ -280,3 +280,42 @@ def test_wall_adherent_cells_appendix_a1(tmp_path, monkeypatch):
     assert p1.shape == (6, 3) and src1 == src2 and np.array_equal(p1, p2)
     d, _ = nearest_wall([sc.bodies[0]], p1, sc.box)
     assert (d >= 1.0 - 1e-9).all() and (d <= 1.0 + 1e-9).all(), d  # touching: a <= d <= r_ad_wall
+
+
+class TestStiffBonds:
+    """k* = 1000: lambda dt = 2.7 at dt = 0.05, beyond Heun's limit of 2; the multirate step holds."""
+
+    k, c, r0, dt, T = 1000.0, 1000.0, 2.5, 0.05, 3.0
+
+    def _final(self, multirate):
+        dyn, st = make(bond_scene(self.k, self.c, self.r0, dt=self.dt, t_end=self.T, r_det=1e3))
+        dyn.multirate = multirate
+        assert dyn.substeps(st) == (3 if multirate else 1)
+        run_steps(dyn, st, int(round(self.T / self.dt)))
+        return cell_x(st, 1)
+
+    def test_plain_heun_is_unstable(self):
+        exact = single_bond_exact(self.T, self.k, self.c, self.r0)
+        assert abs(self._final(False) - exact) > 1.0  # the oscillation has grown by ~1e10
+
+    def test_multirate_matches_exact(self):
+        exact = single_bond_exact(self.T, self.k, self.c, self.r0)
+        assert abs(self._final(True) - exact) < 1e-3 * exact
+
+
+def test_overlap_mobility_is_rpy():
+    """Oseen + overlap_correction equals the RPY overlap tensor for r < 2a, Oseen beyond."""
+    from pbem.dynamics import overlap_correction
+
+    a, F = 1.0, np.array([[0.3, -1.0, 0.7]])
+    for r in (1e-4, 0.3, 1.0, 1.9, 2.1):
+        e = np.array([1.0, 2.0, -2.0]) / 3.0
+        tgt = np.array([[5.0, 5.0, 5.0]]) + r * e
+        u = overlap_correction(tgt, np.array([[5.0, 5.0, 5.0]]), F, np.array([-1]), a, None)
+        ef = e @ F[0]
+        oseen = (F[0] + ef * e) / (8 * math.pi * r)
+        rpy = ((1 - 9 * r / (32 * a)) * F[0] + 3 * r / (32 * a) * ef * e) / (6 * math.pi * a)
+        want = rpy - oseen if r < 2 * a else np.zeros(3)
+        assert np.allclose(u[0], want, rtol=1e-9, atol=1e-9 * np.abs(oseen).max()), r
+    # a self pair is left to the point sum (periodic images only)
+    assert not overlap_correction(np.zeros((1, 3)), np.zeros((1, 3)), F, np.array([0]), a, None).any()
