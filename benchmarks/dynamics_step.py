@@ -116,7 +116,7 @@ def main() -> None:
           f"(median of 5)")
     print(f"# {args.steps} RK2 steps per row after one warm-up step; times per step in ms")
     hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} "
-           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'step/2LU':>8}")
+           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'substeps':>8} {'step/2LU':>8}")
     print(hdr)
     rows = []
     for n in [int(v) for v in args.cells.split(",")]:
@@ -138,15 +138,16 @@ def main() -> None:
             dyn.events(st)
         per = (time.perf_counter() - ta) / args.steps
         tm = {k: v / args.steps for k, v in {**flow.timers, **dyn.timers}.items()}
+        subs = tm.pop("substeps", 1.0)  # a count, not a time
         other = per - sum(tm.values())
         row = {"cells": n, "bonded": int((cs.state == C.BONDED).sum()), "bonds": st.bonds.m,
-               "step_s": per, "lu_solve_s": t_lu, **tm, "other_s": other,
+               "step_s": per, "lu_solve_s": t_lu, **tm, "other_s": other, "substeps": subs,
                "ratio_to_2lu": per / (2 * t_lu)}
         rows.append(row)
         print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
               f"{tm.get('wall_solve_s', 0) * 1e3:8.1f} {tm.get('cell_wall_s', 0) * 1e3:8.1f} "
               f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {tm.get('bonds_s', 0) * 1e3:7.1f} "
-              f"{other * 1e3:7.1f} {row['ratio_to_2lu']:8.2f}", flush=True)
+              f"{other * 1e3:7.1f} {subs:8.1f} {row['ratio_to_2lu']:8.2f}", flush=True)
     solver.destroy()
     if args.json:
         Path(args.json).write_text(json.dumps({"variant": args.variant, "rows": rows,
