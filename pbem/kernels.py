@@ -23,7 +23,7 @@ way where a midpoint's minimum image is not the element's.
 The numba cores see arrays only; the Python wrappers below unpack SurfaceMesh, the Green
 object and QuadratureParams. All cores are compiled with cache=True. Numba invalidates
 that cache only when this file changes, not when pbem/greens.py (whose remainder_eval is
-compiled into the periodic cores) does, so `_drop_stale_cache` below removes this module's
+compiled into the periodic cores) does, so `numba_cache.drop_stale` below removes this module's
 cache files whenever the source of greens.py or kernels.py differs from the one they were
 compiled from.
 """
@@ -40,29 +40,9 @@ from pbem import quadrature as qd
 from pbem.greens import remainder_eval
 
 
-def _drop_stale_cache() -> None:
-    """Delete this module's numba cache files if greens.py or kernels.py changed since."""
-    import hashlib
-    from pathlib import Path
+from pbem.numba_cache import drop_stale  # noqa: E402
 
-    here = Path(__file__).resolve()
-    cache = here.parent / "__pycache__"
-    digest = hashlib.sha256()
-    for src in (here, here.parent / "greens.py"):
-        digest.update(src.read_bytes())
-    stamp = cache / "kernels.srchash"
-    try:
-        if stamp.is_file() and stamp.read_text() == digest.hexdigest():
-            return
-        for f in cache.glob("kernels.*.nb[ic]"):
-            f.unlink(missing_ok=True)
-        cache.mkdir(exist_ok=True)
-        stamp.write_text(digest.hexdigest())
-    except OSError:
-        pass  # a read-only install: numba then falls back to compiling in memory
-
-
-_drop_stale_cache()
+drop_stale(__file__, "greens.py")
 
 INV8PI = 1.0 / (8.0 * math.pi)
 

@@ -73,29 +73,9 @@ from pbem import greens
 from pbem.greens import remainder_eval, stokeslet_eval
 
 
-def _drop_stale_cache() -> None:
-    """Delete this module's numba cache files if greens.py or pointsums.py changed since (see kernels.py)."""
-    import hashlib
-    from pathlib import Path
+from pbem.numba_cache import drop_stale  # noqa: E402
 
-    here = Path(__file__).resolve()
-    cache = here.parent / "__pycache__"
-    digest = hashlib.sha256()
-    for src in (here, here.parent / "greens.py"):
-        digest.update(src.read_bytes())
-    stamp = cache / "pointsums.srchash"
-    try:
-        if stamp.is_file() and stamp.read_text() == digest.hexdigest():
-            return
-        for f in cache.glob("pointsums.*.nb[ic]"):
-            f.unlink(missing_ok=True)
-        cache.mkdir(exist_ok=True)
-        stamp.write_text(digest.hexdigest())
-    except OSError:
-        pass  # a read-only install: numba then compiles in memory
-
-
-_drop_stale_cache()
+drop_stale(__file__, "greens.py")
 
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
 

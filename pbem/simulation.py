@@ -385,11 +385,13 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
     steps = max(loop["steps"], 1)
     tm = {k: v for k, v in flow.timers.items()}
     tm.update({k: v for k, v in dyn.timers.items()})
+    substeps = tm.pop("substeps", float(steps))
     s["dynamics"] = {
         "scheme": scene.time.scheme, "dt": scene.time.dt, "t_end": scene.time.t_end,
         "steps_this_run": loop["steps"], "loop_s": loop["loop_s"], "setup_s": setup_s,
         "per_step_s": loop["loop_s"] / steps,
         "per_step_breakdown_s": {k: v / steps for k, v in sorted(tm.items())},
+        "mean_bond_substeps": substeps / steps,  # > 1: the multirate rk2 step was active
         "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
         "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
         "point_sums": flow.sums.describe() if flow.sums else None,

@@ -61,7 +61,7 @@ ascending within a cell, and F = W f is a serial CSR product, so velocity() is b
 across calls and thread counts (given a deterministic point sum).
 
 The numba cores below compile kernels.py's helpers (and greens.remainder_eval) into this
-module's cache, which numba does not invalidate when those files change; _drop_stale_cache
+module's cache, which numba does not invalidate when those files change; numba_cache.drop_stale
 removes this module's cache files when any of the three sources changed since compilation.
 """
 
@@ -79,29 +79,9 @@ from pbem import quadrature as qd
 from pbem.greens import remainder_eval
 
 
-def _drop_stale_cache() -> None:
-    """Delete this module's numba cache files if wallflow.py, kernels.py or greens.py changed."""
-    import hashlib
-    from pathlib import Path
+from pbem.numba_cache import drop_stale  # noqa: E402
 
-    here = Path(__file__).resolve()
-    cache = here.parent / "__pycache__"
-    digest = hashlib.sha256()
-    for src in (here, here.parent / "kernels.py", here.parent / "greens.py"):
-        digest.update(src.read_bytes())
-    stamp = cache / "wallflow.srchash"
-    try:
-        if stamp.is_file() and stamp.read_text() == digest.hexdigest():
-            return
-        for f in cache.glob("wallflow.*.nb[ic]"):
-            f.unlink(missing_ok=True)
-        cache.mkdir(exist_ok=True)
-        stamp.write_text(digest.hexdigest())
-    except OSError:
-        pass  # read-only install: numba compiles in memory
-
-
-_drop_stale_cache()
+drop_stale(__file__, "kernels.py", "greens.py")
 
 INV8PI = 1.0 / (8.0 * math.pi)
 PREFACTOR = -INV8PI  # velocity = PREFACTOR * point_sum.evaluate(*sources(f), points) + local

@@ -27,10 +27,9 @@ radius = 1.0
 """
 
 
-@pytest.mark.mpi
-@pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
-def test_one_and_two_ranks_agree(tmp_path):
-    (tmp_path / "s.toml").write_text(SCENE)
+def run_one_and_two_ranks(tmp_path, scene_text: str) -> None:
+    """Run `pbem run` on the scene serially into tmp/one and under mpiexec -n 2 into tmp/two."""
+    (tmp_path / "s.toml").write_text(scene_text)
     env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
                OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
                OMPI_MCA_rmaps_base_oversubscribe="1")
@@ -41,6 +40,12 @@ def test_one_and_two_ranks_agree(tmp_path):
     r2 = subprocess.run(["mpiexec", "-n", "2"] + cmd + ["--out", str(tmp_path / "two")], env=env,
                         capture_output=True, text=True, timeout=600)
     assert r2.returncode == 0, r2.stderr
+
+
+@pytest.mark.mpi
+@pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
+def test_one_and_two_ranks_agree(tmp_path):
+    run_one_and_two_ranks(tmp_path, SCENE)
     s1 = json.loads((tmp_path / "one" / "summary.json").read_text())
     s2 = json.loads((tmp_path / "two" / "summary.json").read_text())
     assert s1["ranks"] == 1 and s2["ranks"] == 2
@@ -87,17 +92,7 @@ def test_cell_run_one_and_two_ranks_agree(tmp_path):
     import h5py
     import numpy as np
 
-    (tmp_path / "c.toml").write_text(CELL_SCENE)
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
-               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
-    cmd = [sys.executable, "-m", "pbem.cli", "run", str(tmp_path / "c.toml")]
-    r1 = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=env, capture_output=True,
-                        text=True, timeout=600)
-    assert r1.returncode == 0, r1.stderr
-    r2 = subprocess.run(["mpiexec", "-n", "2"] + cmd + ["--out", str(tmp_path / "two")], env=env,
-                        capture_output=True, text=True, timeout=600)
-    assert r2.returncode == 0, r2.stderr
+    run_one_and_two_ranks(tmp_path, CELL_SCENE)
     with h5py.File(tmp_path / "one" / "run.h5") as a, h5py.File(tmp_path / "two" / "run.h5") as b:
         assert sorted(a["snapshots"]) == sorted(b["snapshots"])
         assert a["series/n_bonds"][()].max() >= 2  # both placed cells bonded: LU solves ran
