@@ -130,6 +130,8 @@ class Dynamics:
         self.warn = warn
         self.stiff_warned = False
         self.multirate = True  # False: plain Heun even when stiff (tests show why not)
+        self.last_max_speed = 0.0  # largest cell speed over the last step, a U-units
+        self.fast_warned = False
         self.ad = scene.adhesion
         self.radius = scene.cells.radius
         self.mobility = 1.0 / (6.0 * math.pi * self.radius)
@@ -207,6 +209,7 @@ class Dynamics:
                 x1[mob] += (0.5 * dt) * (v0 + v1)
                 s1 = s0 + (0.5 * dt) * (g0 + g1)
             cells.pos, bonds.damper = x1, s1
+            self._speed(x0, x1, mob, st)
             return
         F0, _ = self.forces(cells, bonds, x0, s0, rows)
         h0 = self.hydro(cells, x0, F0, mob)
@@ -214,6 +217,21 @@ class Dynamics:
         Fp, _ = self.forces(cells, bonds, xp, sp, rows)
         h1 = self.hydro(cells, xp, Fp, mob)
         cells.pos, bonds.damper = self._local(cells, bonds, x0, s0, rows, mob, h0, h1, n_sub)
+        self._speed(x0, cells.pos, mob, st)
+
+    def _speed(self, x0, x1, mob, st: RunState) -> None:
+        """Record the largest cell speed of the step; warn once when it is implausibly large.
+
+        Cells are carried by a flow of speed ~|v_inf|; bond forces add F/(6 pi a). Speeds of
+        20 |v_inf| and more have so far meant an unstable step (dense clusters, docs/dynamics.md).
+        """
+        v = float(np.sqrt(((x1[mob] - x0[mob]) ** 2).sum(axis=1)).max()) / self.dt if len(mob) else 0.0
+        self.last_max_speed = v
+        ref = max(float(np.linalg.norm(self.scene.flow)), 1e-12)
+        if v > 20.0 * ref and self.warn is not None and not self.fast_warned:
+            self.fast_warned = True
+            self.warn(f"warning: at t = {(st.step + 1) * self.dt:g} a cell moved at {v:.3g} a per unit "
+                      f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt")
 
     def _local(self, cells, bonds, x0, s0, rows, mob, h0, h1, n):
         """Integrate dX/dt = h(t) + F/(6 pi a), dx2/dt = f/c over dt by n Heun sub-steps.
@@ -350,7 +368,8 @@ class Dynamics:
         return {"t": st.step * self.dt, "streamer_length": lst, "n_adherent": int(conn.sum()),
                 "n_cells": cells.n, "n_bonds": st.bonds.m, "n_detachments": st.n_detachments,
                 "n_shed": st.n_shed, "n_wall": int((cells.state == C.WALL).sum()),
-                "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left}
+                "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left,
+                "max_speed": self.last_max_speed}
 
     def snapshot_extras(self, st: RunState) -> tuple[dict, dict]:
         """Return per-cell and per-bond extra fields for a snapshot (force, tension)."""
