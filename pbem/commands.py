@@ -79,9 +79,13 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
     st = s.get("streamer", {})
     d = s.get("dynamics", {})
     if st:
-        print(f"streamer: mean length {st['mean_length']:.3g} a, mean adherent cells "
-              f"{st['mean_adherent']:.3g} over t in [{st['window'][0]:g}, {st['window'][1]:g}]; "
-              f"{d['steps_this_run']} steps, {d['per_step_s'] * 1e3:.1f} ms per step")
+        def g(v):
+            return "n/a" if v is None else f"{v:.3g}"
+
+        print(f"streamer: mean length {g(st['mean_length'])} a, mean adherent cells "
+              f"{g(st['mean_adherent'])} over t in [{st['window'][0]:g}, {st['window'][1]:g}] "
+              f"({st['rows_averaged']} rows); {d['steps_this_run']} steps, "
+              f"{d['per_step_s'] * 1e3:.1f} ms per step")
     return 0
 
 
