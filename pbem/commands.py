@@ -14,6 +14,16 @@ def _init_petsc(petsc_args: list[str]) -> None:
     init_petsc(petsc_args)
 
 
+def _init_petsc_for(scene, petsc_args: list[str]) -> None:
+    """Start PETSc with the options when the scene has walls to solve; else say they are unused."""
+    from .api import log
+
+    if scene.bodies:
+        _init_petsc(petsc_args)
+    elif petsc_args:
+        log("no bodies: PETSc options ignored")
+
+
 def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
         slice_z: float | None = None, slice_spacing: float | None = None,
         restart: str | None = None) -> int:
@@ -34,10 +44,7 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
     if slice_z is not None and not math.isfinite(slice_z):
         raise InputError("--slice", f"must be a number, got {slice_z}")
     outp = prepare_out(out)
-    if scene.bodies:
-        _init_petsc(petsc_args)
-    elif petsc_args:
-        log("no bodies: PETSc options ignored")
+    _init_petsc_for(scene, petsc_args)
     try:
         sol = solve_scene(scene, prefix=prefix)
     except SolverError as e:
@@ -67,10 +74,7 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
         raise InputError("--out", f"{outp / RUN_FILE} exists: choose a new folder, or continue "
                                   f"it with --restart {outp / RUN_FILE}")
     outp = prepare_out(out)
-    if scene.bodies:
-        _init_petsc(petsc_args)
-    elif petsc_args:
-        log("no bodies: PETSc options ignored")
+    _init_petsc_for(scene, petsc_args)
     try:
         s = run_dynamic(scene, outp, restart=Path(restart) if restart else None, prefix=prefix)
     except SolverError as e:

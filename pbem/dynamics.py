@@ -172,14 +172,18 @@ class Dynamics:
         v += self.mobility * F[mob]
         return v, f / self.ad.c
 
+    def stiffness(self, st: RunState) -> tuple[int, float]:
+        """Return (most bonds on a mobile cell q, its relaxation rate lambda = q k/(6 pi a) + k/c)."""
+        q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
+        q[st.cells.state == C.WALL] = 0
+        q_max = int(q.max()) if len(q) else 0
+        return q_max, q_max * self.ad.k * self.mobility + self.ad.k / self.ad.c
+
     def substeps(self, st: RunState) -> int:
         """Return the number of bond sub-steps per step that keeps lambda h <= 1 (see advance)."""
         if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
             return 1
-        q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
-        q[st.cells.state == C.WALL] = 0
-        lam = q.max() * self.ad.k * self.mobility + self.ad.k / self.ad.c
-        return max(1, int(math.ceil(lam * self.dt)))
+        return max(1, int(math.ceil(self.stiffness(st)[1] * self.dt)))
 
     def advance(self, st: RunState) -> None:
         """Move positions and dashpots over one step dt with the topology frozen.
@@ -240,25 +244,18 @@ class Dynamics:
         """
         h = self.dt / n
         x, s = x0.copy(), s0.copy()
-        t0 = time.perf_counter()
         for j in range(n):
             ha = h0 + (h1 - h0) * (j / n)
             hb = h0 + (h1 - h0) * ((j + 1) / n)
-            Fa, fa = self._local_forces(cells, bonds, x, s, rows)
+            Fa, fa = self.forces(cells, bonds, x, s, rows)
             xa = x.copy()
             xa[mob] += h * (ha + self.mobility * Fa[mob])
             sa = s + h * (fa / self.ad.c)
-            Fb, fb = self._local_forces(cells, bonds, xa, sa, rows)
+            Fb, fb = self.forces(cells, bonds, xa, sa, rows)
             x = x.copy()
             x[mob] += (0.5 * h) * ((ha + self.mobility * Fa[mob]) + (hb + self.mobility * Fb[mob]))
             s = s + (0.5 * h) * ((fa + fb) / self.ad.c)
-        self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
-
-    def _local_forces(self, cells, bonds, pos, damper, rows):
-        d, r = C.bond_geometry(pos, rows, self.box)
-        f = C.tension(r, bonds.rest, damper, self.ad.k)
-        return C.net_forces(cells.n, rows, d, r, f), f
 
     # ------------------------------------------------------------------ events
     def events(self, st: RunState) -> dict:
@@ -323,12 +320,10 @@ class Dynamics:
         (and Euler) are stable on the negative real axis for lambda dt <= 2. Only Euler and
         plain Heun get here: rk2 sub-steps stiff bonds (advance).
         """
-        q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
-        q[st.cells.state == C.WALL] = 0
-        lam = q.max() * self.ad.k * self.mobility + self.ad.k / self.ad.c
+        q_max, lam = self.stiffness(st)
         if lam * self.dt > 2.0:
             self.stiff_warned = True
-            self.warn(f"warning: at t = {st.step * self.dt:g} a cell has {q.max()} bonds: "
+            self.warn(f"warning: at t = {st.step * self.dt:g} a cell has {q_max} bonds: "
                       f"lambda dt = {lam * self.dt:.2f} > 2, beyond the stability limit of the "
                       f"explicit scheme; reduce time.dt below {2.0 / lam:.3g}")
 

@@ -454,6 +454,18 @@ def _check_self_coincident(src, tgt, s, box) -> None:
         raise ValueError("self_index pairs must be coincident points (target p IS source self_index[p])")
 
 
+def _inputs(src, F, tgt, self_index, box):
+    """Return (src, F, tgt, self array) checked and contiguous, for either sum's evaluate()."""
+    src = _points(src, "src")
+    F = _points(F, "F")
+    tgt = _points(tgt, "tgt")
+    if F.shape != src.shape:
+        raise ValueError(f"F {F.shape} must match src {src.shape}")
+    s = _self_array(self_index, len(tgt), len(src))
+    _check_self_coincident(src, tgt, s, box)
+    return src, F, tgt, s
+
+
 def _wrap(x: np.ndarray, L: np.ndarray) -> np.ndarray:
     """Return x (N,3) reduced into [0, L_k) per axis."""
     w = x - L * np.floor(x / L)
@@ -488,13 +500,7 @@ class DirectSum:
     def evaluate(self, src, F, tgt, self_index=None) -> np.ndarray:
         """Return u (P,3) = sum_m G(t_p - s_m) F_m for sources src (M,3), forces F (M,3), targets tgt (P,3)."""
         t0 = time.perf_counter()
-        src = _points(src, "src")
-        F = _points(F, "F")
-        tgt = _points(tgt, "tgt")
-        if F.shape != src.shape:
-            raise ValueError(f"F {F.shape} must match src {src.shape}")
-        s = _self_array(self_index, len(tgt), len(src))
-        _check_self_coincident(src, tgt, s, self.box)
+        src, F, tgt, s = _inputs(src, F, tgt, self_index, self.box)
         out = np.empty((len(tgt), 3))
         box = self.box if self.periodic else np.ones(3)
         _direct_kernel(tgt, src, F, s, box, self.periodic, self._vals, self._h, self.r0, out)
@@ -979,13 +985,7 @@ class EwaldMeshSum:
         source points and new forces skip it.
         """
         t0 = time.perf_counter()
-        src = _points(src, "src")
-        F = _points(F, "F")
-        tgt = _points(tgt, "tgt")
-        if F.shape != src.shape:
-            raise ValueError(f"F {F.shape} must match src {src.shape}")
-        s = _self_array(self_index, len(tgt), len(src))
-        _check_self_coincident(src, tgt, s, self.box)
+        src, F, tgt, s = _inputs(src, F, tgt, self_index, self.box)
         out = np.zeros((len(tgt), 3))
         if len(src) == 0 or len(tgt) == 0:
             return out
