@@ -36,11 +36,12 @@ class CoupledFlow:
     evaluate(src, F, tgt, self_index) = sum J^E F (pointsums).
     """
 
-    def __init__(self, scene: Scene, solver=None, wallflow=None, sums=None):
+    def __init__(self, scene: Scene, solver=None, wallflow=None, sums=None, blobs=None):
         self.flow = np.asarray(scene.flow, float)
         self.solver = solver
         self.wallflow = wallflow
         self.sums = sums
+        self.blobs = blobs  # blobs.BlobCoupling or None (point coupling with the walls)
         self.nodes = solver.mesh.nodes if solver is not None else None
         self.timers: dict[str, float] = defaultdict(float)
         self.counts: dict[str, int] = defaultdict(int)
@@ -58,9 +59,12 @@ class CoupledFlow:
             f = self.solver.traction0
             if M:
                 t0 = time.perf_counter()
-                vn = INV8PI * self.sums(M, len(self.nodes)).evaluate(src, F, self.nodes)
+                vn = self.sums(M, len(self.nodes)).evaluate(src, F, self.nodes)
+                if self.blobs is not None:
+                    vn += self.blobs.at_nodes(src, F)
                 t1 = time.perf_counter()
-                f = f + self.solver.solve(vn)
+                fc = self.solver.solve(INV8PI * vn)
+                f = f + fc
                 t2 = time.perf_counter()
                 self.timers["cell_wall_s"] += t1 - t0
                 self.timers["wall_solve_s"] += t2 - t1
@@ -69,6 +73,12 @@ class CoupledFlow:
                 t0 = time.perf_counter()
                 # no force on the fluid from cells: the base flow, from its prepared grid
                 u += self.wallflow.velocity(tgt, f) if M else self.wallflow.velocity_base(tgt)
+                if M and self.blobs is not None:
+                    # the response to the cells, blob-averaged at the force-carrying targets
+                    # (the symmetric pairing with at_nodes; tracers take the point value)
+                    car = np.flatnonzero(self_index >= 0) if self_index is not None else np.arange(0)
+                    if len(car):
+                        u[car] -= INV8PI * self.blobs.at_cells(tgt[car], fc)
                 self.timers["cell_wall_s"] += time.perf_counter() - t0
         if M and P:
             t0 = time.perf_counter()
@@ -256,6 +266,32 @@ class Dynamics:
             x[mob] += (0.5 * h) * ((ha + self.mobility * Fa[mob]) + (hb + self.mobility * Fb[mob]))
             s = s + (0.5 * h) * ((fa + fb) / self.ad.c)
         return x, s
+
+    def coupled_mobility(self, pos: np.ndarray) -> np.ndarray:
+        """Return the discrete mobility (3n, 3n) of point forces at pos (n, 3): dv/dF of eq. 2.12.
+
+        Column 3j+c is the velocity change of every cell for a unit force on cell j along c:
+        self-mobility, the periodic Stokeslets (RPY inside 2a) and the walls' response (one
+        solve of eq. 2.11 each, so 3n solves). The exact Stokes mobility is symmetric positive
+        definite; this one's asymmetry and negative eigenvalues measure how well the mesh
+        resolves cells near the walls (docs/dynamics.md, "Dense clusters").
+        """
+        pos = np.asarray(pos, float).reshape(-1, 3)
+        n = len(pos)
+        M = np.zeros((3 * n, 3 * n))
+        # every cell is a force carrier (zero force but in column j), as bonded cells are in
+        # a run; the reference with no force takes the same path (solve, full wall sum)
+        where = np.arange(n)
+        rest = self.flow.velocity(pos, pos, np.zeros((n, 3)), where)
+        for j in range(n):
+            for c in range(3):
+                F = np.zeros((n, 3))
+                F[j, c] = 1.0
+                v = self.flow.velocity(pos, pos, F, where) - rest
+                v += overlap_correction(pos, pos, F, where, self.radius, self.box)
+                v[j] += self.mobility * F[j]
+                M[:, 3 * j + c] = v.reshape(-1)
+        return M
 
     # ------------------------------------------------------------------ events
     def events(self, st: RunState) -> dict:

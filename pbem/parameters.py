@@ -33,3 +33,9 @@ class QuadratureParams:
     # (pbem.wallflow): measured error 1.2-2e-5 of max|u| against kernels.velocity at 1e-5,
     # 50-100x below the BEM discretisation error; 1e-4 is 20-30 % faster at 1.0-1.6e-4
     wall_sum_tol: float = 1e-5
+    # cells' coupling with the walls (pbem.blobs): a force-carrying cell's Stokeslet at the
+    # wall nodes, and the velocity it takes from the walls' response, are spread over a blob
+    # of radius cell_blob * mesh.size (exact point coupling beyond 2 * that from the walls).
+    # 0 is the paper's point coupling, whose mobility is indefinite for cells touching a
+    # wall (docs/dynamics.md, "Dense clusters")
+    cell_blob: float = 0.5

@@ -436,6 +436,8 @@ def _parse_quadrature(q: Any) -> QuadratureParams:
             if isinstance(v, bool) or not isinstance(v, int) or not (1 <= v <= 32):
                 raise InputError(key, f"must be a whole number in [1, 32], got {v!r}")
             vals[k] = v
+        elif k == "cell_blob":
+            vals[k] = _num(v, key, nonneg=True)
         else:
             vals[k] = _num(v, key, positive=True)
     if vals.get("near_levels", 1) > 4:

@@ -101,7 +101,12 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
     else:
         green = build_green(scene)
         sums = PointSums(green, tol)
-    return solver, CoupledFlow(scene, solver, wallflow, sums)
+    blobs = None
+    if solver is not None and solver.quad.cell_blob > 0:
+        from .blobs import BlobCoupling
+
+        blobs = BlobCoupling(solver.mesh, solver.quad.cell_blob * scene.mesh_size, scene.box)
+    return solver, CoupledFlow(scene, solver, wallflow, sums, blobs)
 
 
 def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],

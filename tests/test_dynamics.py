@@ -319,3 +319,56 @@ def test_overlap_mobility_is_rpy():
         assert np.allclose(u[0], want, rtol=1e-9, atol=1e-9 * np.abs(oseen).max()), r
     # a self pair is left to the point sum (periodic images only)
     assert not overlap_correction(np.zeros((1, 3)), np.zeros((1, 3)), F, np.array([0]), a, None).any()
+
+
+def _mobility(scene, pos):
+    from pbem.simulation import build_flow
+
+    solver, flow = build_flow(scene, progress=lambda m: None)
+    try:
+        return Dynamics(scene, flow).coupled_mobility(np.asarray(pos, float))
+    finally:
+        if solver is not None:
+            solver.destroy()
+
+
+def test_mobility_single_cell_periodic_is_hasimoto():
+    """One point force in a cubic periodic box: M = (1 - 2.837297 a/L)/(6 pi a) I (Hasimoto 1959)."""
+    sc = box_scene(box=(10.0, 10.0, 10.0))
+    M = _mobility(sc, [[3.0, 4.0, 5.0]])
+    want = (1.0 - 2.837297 / 10.0) / (6.0 * math.pi)
+    assert np.allclose(M, want * np.eye(3), rtol=0, atol=2e-5 * want), M / want
+
+
+def test_mobility_is_symmetric_positive_definite_away_from_walls(tmp_path, monkeypatch):
+    """Cells two mesh sizes or more from a pillar: the coupled mobility is SPD (as Stokes' is)."""
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
+    sc = box_scene(bodies=[PILLAR])  # pillar x in [8, 12], y in [3, 7]; mesh.size 2
+    pos = [[4.0, 5.0, 5.0], [5.5, 5.5, 2.0], [16.0, 5.0, 5.0], [10.0, 1.0 - 0.5, 5.0]]
+    M = _mobility(sc, pos)
+    asym = np.abs(M - M.T).max() / np.abs(M).max()
+    eig = np.linalg.eigvalsh(0.5 * (M + M.T))
+    m_self = 1.0 / (6.0 * math.pi)
+    assert asym < 0.02, asym
+    assert eig.min() > 0.2 * m_self, eig / m_self
+
+
+def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
+    """Cells touching the pillar (centre a from the face, mesh.size 2a): SPD with the blob coupling.
+
+    The paper's point coupling (cell_blob = 0) is indefinite here (smallest eigenvalue about
+    -0.23 of the self-mobility), which shows the configuration is the hard case.
+    """
+    from pbem.scene import override
+
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
+    sc = box_scene(bodies=[PILLAR])
+    pos = [[7.0, 5.0, 5.0], [6.9, 4.0, 5.0], [7.0, 3.5, 2.0], [10.0, 2.0, 5.0]]
+    m_self = 1.0 / (6.0 * math.pi)
+    M = _mobility(sc, pos)
+    eig = np.linalg.eigvalsh(0.5 * (M + M.T))
+    asym = np.abs(M - M.T).max() / np.abs(M).max()
+    # measured at the default cell_blob = 0.5: smallest eigenvalue 0.019, asymmetry 0.055
+    assert eig.min() > 0.0 and asym < 0.08, (eig / m_self, asym)
+    M0 = _mobility(override(sc, "quadrature.cell_blob", 0.0), pos)
+    assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).min() < -0.1 * m_self

@@ -1,0 +1,184 @@
+"""Cell-wall coupling through a blob of the mesh size: a symmetric, positive definite mobility.
+
+A point force a from a wall meshed at h = 2-3a is not resolved by collocation: the no-slip
+response eq. 2.11 gives it is too strong and not symmetric, and the coupled mobility of
+cells near the walls gets negative eigenvalues (docs/dynamics.md, "Dense clusters"). Here a
+cell's force is spread, for its coupling with the walls only, over the blob
+
+    b = (4/3) shell(eps) - (1/3) shell(2 eps)
+
+(uniform force densities on spheres of radius eps and 2 eps). b has zero second moment, so
+its flow equals the point Stokeslet exactly beyond 2 eps: cells farther than 2 eps from the
+walls are coupled exactly as before, and the correction is local. The velocity a cell takes
+from the walls' response is averaged over the same blob. Both sides use one kernel and the
+Fourier transform of the blob-blob kernel, G^(k) b^(k)^2, is positive: in the continuum the
+coupled mobility is then a Schur complement of a positive Gram matrix, hence positive
+definite, even where a blob overlaps a wall.
+
+Kernels here are in the normalisation G(d) = I/r + d d^T/r^3 (the caller applies 1/(8 pi mu)).
+numpy and scipy; the surface integral at the cells is one numba loop (self-contained).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numba import njit, prange
+from scipy.spatial import cKDTree
+
+from .quadrature import subdivided_rule
+
+
+def shell_kernel(d: np.ndarray, eps: float) -> np.ndarray:
+    """Return K (p, 3, 3): flow at d (p, 3) of a unit force spread uniformly on a sphere of radius eps.
+
+    Outside: (1/r + eps^2/(3 r^3)) I + (1/r - eps^2/r^3) e e; inside: (4/(3 eps)) I (the
+    flow of a translating rigid sphere, uniform inside).
+    """
+    d = np.asarray(d, float).reshape(-1, 3)
+    r = np.sqrt(np.einsum("ij,ij->i", d, d))
+    out_ = r >= eps
+    rs = np.where(out_, r, 1.0)
+    e = d / rs[:, None]
+    a = np.where(out_, 1.0 / rs + eps * eps / (3.0 * rs ** 3), 4.0 / (3.0 * eps))
+    c = np.where(out_, 1.0 / rs - eps * eps / rs ** 3, 0.0)
+    return a[:, None, None] * np.eye(3) + c[:, None, None] * np.einsum("pi,pj->pij", e, e)
+
+
+def blob_minus_stokeslet(d: np.ndarray, eps: float) -> np.ndarray:
+    """Return (4/3) K_eps - (1/3) K_2eps - G at d (p, 3) as (p, 3, 3); exactly 0 for r >= 2 eps.
+
+    Not defined at d = 0 (G is singular there); callers keep cells at least a from walls.
+    """
+    d = np.asarray(d, float).reshape(-1, 3)
+    r = np.sqrt(np.einsum("ij,ij->i", d, d))
+    out = np.zeros((len(d), 3, 3))
+    near = r < 2.0 * eps
+    if near.any():
+        dn, rn = d[near], r[near]
+        G = np.eye(3) / rn[:, None, None] + np.einsum("pi,pj->pij", dn, dn) / rn[:, None, None] ** 3
+        out[near] = (4.0 / 3.0) * shell_kernel(dn, eps) - (1.0 / 3.0) * shell_kernel(dn, 2 * eps) - G
+    return out
+
+
+@njit(cache=True)
+def _coef(r, eps):
+    """Return (A, C) of (b - G)(d) = A I + C e e at distance r (0, 0 beyond 2 eps)."""
+    if r >= 2.0 * eps:
+        return 0.0, 0.0
+    A = -1.0 / r
+    C = -1.0 / r
+    for wgt, rad in ((4.0 / 3.0, eps), (-1.0 / 3.0, 2.0 * eps)):
+        if r >= rad:
+            A += wgt * (1.0 / r + rad * rad / (3.0 * r ** 3))
+            C += wgt * (1.0 / r - rad * rad / r ** 3)
+        else:
+            A += wgt * 4.0 / (3.0 * rad)
+    return A, C
+
+
+@njit(parallel=True, cache=True)
+def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic):
+    """Return out (P, 3): for each target t, the sum over its elements el[start[t]:start[t+1]]
+    of int_e (b - G)(x_t - y) f(y) dS_y (P1 f, the rule bary, w on each element)."""
+    out = np.zeros((tgt.shape[0], 3))
+    for t in prange(tgt.shape[0]):
+        acc = np.zeros(3)
+        d = np.empty(3)
+        fy = np.empty(3)
+        for p in range(start[t], start[t + 1]):
+            e = el[p]
+            v0, v1, v2 = verts[e, 0], verts[e, 1], verts[e, 2]
+            ax = (v1[1] - v0[1]) * (v2[2] - v0[2]) - (v1[2] - v0[2]) * (v2[1] - v0[1])
+            ay = (v1[2] - v0[2]) * (v2[0] - v0[0]) - (v1[0] - v0[0]) * (v2[2] - v0[2])
+            az = (v1[0] - v0[0]) * (v2[1] - v0[1]) - (v1[1] - v0[1]) * (v2[0] - v0[0])
+            area = 0.5 * np.sqrt(ax * ax + ay * ay + az * az)
+            f0, f1, f2 = f[tris[e, 0]], f[tris[e, 1]], f[tris[e, 2]]
+            for q in range(w.shape[0]):
+                b0, b1, b2 = bary[q, 0], bary[q, 1], bary[q, 2]
+                for c in range(3):
+                    d[c] = tgt[t, c] - (b0 * v0[c] + b1 * v1[c] + b2 * v2[c])
+                    if periodic:
+                        d[c] -= box[c] * np.rint(d[c] / box[c])
+                    fy[c] = b0 * f0[c] + b1 * f1[c] + b2 * f2[c]
+                r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+                A, C = _coef(r, eps)
+                if A == 0.0 and C == 0.0:
+                    continue
+                ef = (d[0] * fy[0] + d[1] * fy[1] + d[2] * fy[2]) / (r * r)
+                s = w[q] * area
+                for c in range(3):
+                    acc[c] += s * (A * fy[c] + C * ef * d[c])
+        for c in range(3):
+            out[t, c] = acc[c]
+    return out
+
+
+def _min_image(d: np.ndarray, box) -> np.ndarray:
+    if box is not None:
+        L = np.asarray(box, float)
+        d = d - L * np.rint(d / L)
+    return d
+
+
+class BlobCoupling:
+    """Local corrections that turn a cell's point-force coupling with a mesh into the blob's.
+
+    mesh: SurfaceMesh (P1 tractions on flat triangles); eps (a-units): blob radius; box:
+    period (3,) or None. Elements are integrated with a degree-5 rule on 16 sub-triangles.
+    """
+
+    def __init__(self, mesh, eps: float, box=None):
+        if not eps > 0:
+            raise ValueError("blob radius eps must be > 0")
+        self.mesh, self.eps = mesh, float(eps)
+        self.box = None if box is None else np.asarray(box, float)
+        self.reach = 2.0 * self.eps
+        self._bary, self._w = subdivided_rule(5, 2)
+        cen = mesh.centroids
+        self._circ = float(np.linalg.norm(mesh.verts - cen[:, None, :], axis=2).max())
+        self._node_tree = self._tree(mesh.nodes)
+        self._elem_tree = self._tree(cen)
+        self._cen = cen
+
+    def _wrap(self, p: np.ndarray) -> np.ndarray:
+        if self.box is None:
+            return p
+        q = np.mod(p, self.box)
+        return np.where(q >= self.box, 0.0, q)
+
+    def _tree(self, p: np.ndarray) -> cKDTree:
+        return cKDTree(self._wrap(p), boxsize=self.box) if self.box is not None else cKDTree(p)
+
+    def at_nodes(self, src: np.ndarray, F: np.ndarray) -> np.ndarray:
+        """Return (N, 3): sum over cells of (b - G)(y_n - x_k) F_k at the nodes (to add to the point sum)."""
+        src, F = np.asarray(src, float).reshape(-1, 3), np.asarray(F, float).reshape(-1, 3)
+        out = np.zeros((self.mesh.n_nodes, 3))
+        if len(src) == 0:
+            return out
+        lists = self._node_tree.query_ball_point(self._wrap(src), self.reach)
+        k = np.repeat(np.arange(len(src)), [len(x) for x in lists])
+        if len(k) == 0:
+            return out
+        n = np.concatenate([np.asarray(x, np.int64) for x in lists])
+        K = blob_minus_stokeslet(_min_image(self.mesh.nodes[n] - src[k], self.box), self.eps)
+        v = np.einsum("pij,pj->pi", K, F[k])
+        for c in range(3):
+            out[:, c] = np.bincount(n, weights=v[:, c], minlength=self.mesh.n_nodes)
+        return out
+
+    def at_cells(self, tgt: np.ndarray, f: np.ndarray) -> np.ndarray:
+        """Return (P, 3): integral over the walls of (b - G)(x_p - y) f(y) dS_y for P1 tractions f (N, 3)."""
+        tgt = np.asarray(tgt, float).reshape(-1, 3)
+        out = np.zeros((len(tgt), 3))
+        if len(tgt) == 0:
+            return out
+        lists = self._elem_tree.query_ball_point(self._wrap(tgt), self.reach + self._circ)
+        counts = np.array([len(x) for x in lists], np.int64)
+        if counts.sum() == 0:
+            return out
+        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        el = np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
+        box = self.box if self.box is not None else np.ones(3)
+        return _surface_sum(tgt, start, el, self.mesh.verts, self.mesh.tris.astype(np.int64),
+                            np.ascontiguousarray(f, dtype=float), self._bary, self._w,
+                            self.eps, box, self.box is not None)
