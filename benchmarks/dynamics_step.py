@@ -115,7 +115,7 @@ def main() -> None:
           f"set-up (mesh, assembly, LU, sums) {setup:.1f} s; one LU solve {t_lu * 1e3:.1f} ms "
           f"(median of 5)")
     print(f"# {args.steps} RK2 steps per row after one warm-up step; times per step in ms")
-    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} "
+    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'blob':>6} "
            f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'substeps':>8} {'step/2LU':>8}")
     print(hdr)
     rows = []
@@ -146,6 +146,7 @@ def main() -> None:
         rows.append(row)
         print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
               f"{tm.get('wall_solve_s', 0) * 1e3:8.1f} {tm.get('cell_wall_s', 0) * 1e3:8.1f} "
+              f"{tm.get('cell_wall_blob_s', 0) * 1e3:6.1f} "
               f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {tm.get('bonds_s', 0) * 1e3:7.1f} "
               f"{other * 1e3:7.1f} {subs:8.1f} {row['ratio_to_2lu']:8.2f}", flush=True)
     solver.destroy()

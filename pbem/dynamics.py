@@ -60,26 +60,31 @@ class CoupledFlow:
             if M:
                 t0 = time.perf_counter()
                 vn = self.sums(M, len(self.nodes)).evaluate(src, F, self.nodes)
+                tb = time.perf_counter()
                 if self.blobs is not None:
                     vn += self.blobs.at_nodes(src, F)
                 t1 = time.perf_counter()
                 fc = self.solver.solve(INV8PI * vn)
                 f = f + fc
                 t2 = time.perf_counter()
-                self.timers["cell_wall_s"] += t1 - t0
+                self.timers["cell_wall_s"] += tb - t0
+                self.timers["cell_wall_blob_s"] += t1 - tb
                 self.timers["wall_solve_s"] += t2 - t1
                 self.counts["solves"] += 1
             if P:
                 t0 = time.perf_counter()
                 # no force on the fluid from cells: the base flow, from its prepared grid
                 u += self.wallflow.velocity(tgt, f) if M else self.wallflow.velocity_base(tgt)
+                t1 = time.perf_counter()
                 if M and self.blobs is not None:
                     # the response to the cells, blob-averaged at the force-carrying targets
                     # (the symmetric pairing with at_nodes; tracers take the point value)
                     car = np.flatnonzero(self_index >= 0) if self_index is not None else np.arange(0)
                     if len(car):
                         u[car] -= INV8PI * self.blobs.at_cells(tgt[car], fc)
-                self.timers["cell_wall_s"] += time.perf_counter() - t0
+                t2 = time.perf_counter()
+                self.timers["cell_wall_s"] += t1 - t0
+                self.timers["cell_wall_blob_s"] += t2 - t1
         if M and P:
             t0 = time.perf_counter()
             u += INV8PI * self.sums(M, P).evaluate(src, F, tgt, self_index)

@@ -400,6 +400,7 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
         "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
         "point_sums": flow.sums.describe() if flow.sums else None,
+        "cell_wall_blob_radius": flow.blobs.eps if flow.blobs is not None else None,
         "influx_density_per_area": (scene.cells.influx_rate / (scene.box[1] * scene.box[2])
                                     if scene.box else None),
     }
