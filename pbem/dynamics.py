@@ -276,7 +276,7 @@ class Dynamics:
         """Return the discrete mobility (3n, 3n) of point forces at pos (n, 3): dv/dF of eq. 2.12.
 
         Column 3j+c is the velocity change of every cell for a unit force on cell j along c:
-        self-mobility, the periodic Stokeslets (RPY inside 2a) and the walls' response (one
+        self-mobility, the periodic Stokeslets made RPY at short range and the walls' response (one
         solve of eq. 2.11 each, so 3n solves). The exact Stokes mobility is symmetric positive
         definite; this one's asymmetry and negative eigenvalues measure how well the mesh
         resolves cells near the walls (docs/dynamics.md, "Dense clusters").
@@ -418,16 +418,24 @@ class Dynamics:
         return {"force": F, "connected": conn}, {"tension": f, "length": r}
 
 
+# the a^2 term of RPY beyond 2a is kept in full to 8a and tapered to 0 at 12a: on random
+# clusters of 300-800 cells at 0.14-0.57 cells per a^3 this gives the same smallest eigenvalue
+# as untruncated RPY (positive), where tapering from 4a to 6a left it at -0.04..-0.29
+RPY_TAPER = (8.0, 12.0)
+
+
 def overlap_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_index: np.ndarray,
                        a: float, box) -> np.ndarray:
-    """Return the velocity (P, 3) that turns the Stokeslet of overlapping pairs (r < 2a) into RPY.
+    """Return the velocity (P, 3) that turns the pair Stokeslets of nearby cells into RPY.
 
-    Point Stokeslets of two cells closer than 2a diverge as 1/r and make the mobility matrix
-    indefinite; for such pairs the free-space Oseen term (1/8 pi r)(I + rr/r^2) is replaced by
-    the Rotne-Prager-Yamakawa overlap form (1/6 pi a)[(1 - 9r/32a) I + (3r/32a) rr/r^2],
-    bounded and equal to the self-mobility at r = 0 (the pair moves as one). Beyond 2a the
-    paper's Stokeslet is kept (RPY differs there by the a^2 Faxen term; the mobility jumps by
-    1/16 of the self-mobility at r = 2a). Minimum image in every periodic direction.
+    The paper's pair mobility is the point Stokeslet (1/8 pi r)(I + e e). For r < 2a it
+    diverges and, with the self-mobility, makes the mobility matrix indefinite; beyond 2a it
+    lacks RPY's a^2 term, and dense clusters make it indefinite too (docs/dynamics.md,
+    "Dense clusters"). So for r < 2a the pair term becomes the RPY overlap form
+    (1/6 pi a)[(1 - 9r/32a) I + (3r/32a) e e] (bounded, the self-mobility at r = 0), and
+    for r >= 2a RPY's difference from the Stokeslet, (2a^2/3)(1/8 pi r^3)(I - 3 e e), is
+    added in full to RPY_TAPER[0] * a and tapered smoothly (cubic) to 0 at RPY_TAPER[1] * a
+    (it is 0.1 % of the self-mobility at 8a). Minimum image in every periodic direction.
     """
     from scipy.spatial import cKDTree
 
@@ -443,25 +451,39 @@ def overlap_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_ind
     else:
         ts, ss = tgt, src
         tree = cKDTree(ss)
-    pairs = tree.query_ball_point(ts, 2.0 * a, return_sorted=True)
+    r1, r2 = RPY_TAPER[0] * a, RPY_TAPER[1] * a
+    lists = tree.query_ball_point(ts, r2, return_sorted=True)
+    p = np.repeat(np.arange(len(ts)), [len(x) for x in lists])
+    if len(p) == 0:
+        return out
+    j = np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
+    keep = j != np.asarray(self_index)[p]
+    p, j = p[keep], j[keep]
+    d = ts[p] - ss[j]
+    if box is not None:
+        d -= L * np.rint(d / L)
+    r = np.sqrt(np.einsum("ij,ij->i", d, d))
+    Fj = F[j]
     m_self = 1.0 / (6.0 * math.pi * a)
-    for p, js in enumerate(pairs):
-        for j in js:
-            if j == self_index[p]:
-                continue
-            d = ts[p] - ss[j]
-            if box is not None:
-                d -= L * np.rint(d / L)
-            r = math.sqrt(d @ d)
-            Fj = F[j]
-            if r < 1e-12 * a:  # the point sum skips coincident pairs: all of RPY's M(0) here
-                out[p] += m_self * Fj
-                continue
-            e = d / r
-            ef = e @ Fj
-            rpy = m_self * ((1.0 - 9.0 * r / (32.0 * a)) * Fj + (3.0 * r / (32.0 * a)) * ef * e)
-            oseen = (Fj + ef * e) / (8.0 * math.pi * r)
-            out[p] += rpy - oseen
+    tiny = r < 1e-12 * a  # the point sum skips coincident pairs: all of RPY's M(0) here
+    rs = np.where(tiny, 1.0, r)
+    e = d / rs[:, None]
+    ef = np.einsum("ij,ij->i", e, Fj)
+    inner = r < 2.0 * a
+    # coefficients of F and of (e.F) e in the velocity added to the point Stokeslet's
+    ci = np.where(inner, m_self * (1.0 - 9.0 * r / (32.0 * a)) - 1.0 / (8.0 * math.pi * rs), 0.0)
+    ce = np.where(inner, m_self * 3.0 * r / (32.0 * a) - 1.0 / (8.0 * math.pi * rs), 0.0)
+    # beyond 2a: RPY - Stokeslet = (2 a^2 / 3)(1 / 8 pi r^3)(I - 3 e e), tapered
+    x = np.clip((r - r1) / (r2 - r1), 0.0, 1.0)
+    taper = 1.0 - x * x * (3.0 - 2.0 * x)
+    fax = np.where(inner, 0.0, taper * (2.0 * a * a / 3.0) / (8.0 * math.pi * rs ** 3))
+    ci = ci + fax
+    ce = ce - 3.0 * fax
+    ci = np.where(tiny, m_self, ci)
+    ce = np.where(tiny, 0.0, ce)
+    v = ci[:, None] * Fj + (ce * ef)[:, None] * e
+    for c in range(3):
+        out[:, c] = np.bincount(p, weights=v[:, c], minlength=len(ts))
     return out
 
 

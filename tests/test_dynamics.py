@@ -303,22 +303,60 @@ class TestStiffBonds:
         assert abs(self._final(True) - exact) < 1e-3 * exact
 
 
-def test_overlap_mobility_is_rpy():
-    """Oseen + overlap_correction equals the RPY overlap tensor for r < 2a, Oseen beyond."""
+def test_pair_mobility_is_rpy():
+    """Stokeslet + overlap_correction: RPY inside 2a, RPY with its a^2 term to 8a, Stokeslet from 12a."""
     from pbem.dynamics import overlap_correction
 
     a, F = 1.0, np.array([[0.3, -1.0, 0.7]])
-    for r in (1e-4, 0.3, 1.0, 1.9, 2.1):
-        e = np.array([1.0, 2.0, -2.0]) / 3.0
+    e = np.array([1.0, 2.0, -2.0]) / 3.0
+    for r in (1e-4, 0.3, 1.0, 1.9, 2.1, 3.0, 7.99, 12.0, 13.5):
         tgt = np.array([[5.0, 5.0, 5.0]]) + r * e
         u = overlap_correction(tgt, np.array([[5.0, 5.0, 5.0]]), F, np.array([-1]), a, None)
         ef = e @ F[0]
         oseen = (F[0] + ef * e) / (8 * math.pi * r)
-        rpy = ((1 - 9 * r / (32 * a)) * F[0] + 3 * r / (32 * a) * ef * e) / (6 * math.pi * a)
-        want = rpy - oseen if r < 2 * a else np.zeros(3)
-        assert np.allclose(u[0], want, rtol=1e-9, atol=1e-9 * np.abs(oseen).max()), r
+        if r < 2 * a:
+            rpy = ((1 - 9 * r / (32 * a)) * F[0] + 3 * r / (32 * a) * ef * e) / (6 * math.pi * a)
+        else:
+            rpy = ((1 + 2 * a * a / (3 * r * r)) * F[0] + (1 - 2 * a * a / (r * r)) * ef * e) / (8 * math.pi * r)
+        if r <= 8 * a:
+            want = rpy - oseen
+        elif r >= 12 * a:
+            want = np.zeros(3)
+        else:
+            continue
+        assert np.allclose(u[0], want, rtol=1e-9, atol=1e-12), r
     # a self pair is left to the point sum (periodic images only)
     assert not overlap_correction(np.zeros((1, 3)), np.zeros((1, 3)), F, np.array([0]), a, None).any()
+
+
+def test_dense_cluster_mobility_is_positive_definite():
+    """300 cells in a ball of radius 5a (free space): RPY pairs keep the mobility SPD.
+
+    With the paper's Stokeslet beyond 2a (RPY only inside) the same cluster is indefinite:
+    the a^2 term matters at these densities (docs/dynamics.md, "Dense clusters").
+    """
+    rng = np.random.default_rng(3)
+    pts = rng.standard_normal((300, 3))
+    pts *= (5.0 * rng.random(300) ** (1 / 3) / np.linalg.norm(pts, axis=1))[:, None]
+    sc = parse_scene({"domain": {"flow": [1.0, 0.0, 0.0]}, "cells": {"radius": 1.0},
+                      "adhesion": {"k": 1.0, "c": 1.0, "r_ad": 1.0, "r_det": 2.0},
+                      "time": {"t_end": 1.0, "dt": 0.5}, "output": {"every": 1.0, "checkpoint_every": 1.0}})
+    dyn, _ = make(sc)
+    M = dyn.coupled_mobility(pts)
+    eig = np.linalg.eigvalsh(0.5 * (M + M.T)) * 6 * math.pi
+    assert np.abs(M - M.T).max() < 1e-9 and eig.min() > 0.0, eig.min()
+    # the paper's pair term beyond 2a (all pairs here are within 10a < 12a: subtract it all)
+    d = pts[:, None, :] - pts[None, :, :]
+    r = np.linalg.norm(d, axis=2)
+    far = r >= 2.0
+    assert r.max() < 8.0 * 1.25 + 1e-9
+    rs = np.where(r > 0, r, 1.0)
+    e = d / rs[..., None]
+    x = np.clip((r - 8.0) / 4.0, 0.0, 1.0)
+    fax = np.where(far, (1 - x * x * (3 - 2 * x)) * (2.0 / 3.0) / (8 * math.pi * rs ** 3), 0.0)
+    T = fax[..., None, None] * (np.eye(3) - 3 * e[..., :, None] * e[..., None, :])
+    M0 = M - T.transpose(0, 2, 1, 3).reshape(900, 900)
+    assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).min() * 6 * math.pi < -0.5
 
 
 def _mobility(scene, pos):
