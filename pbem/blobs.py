@@ -28,20 +28,50 @@ from scipy.spatial import cKDTree
 from .quadrature import subdivided_rule
 
 
+@njit(cache=True)
+def _shell_coef(r, rad):
+    """Return (A, C) of the shell kernel A I + C e e at distance r from a shell of radius rad."""
+    if r >= rad:
+        return 1.0 / r + rad * rad / (3.0 * r ** 3), 1.0 / r - rad * rad / r ** 3
+    return 4.0 / (3.0 * rad), 0.0
+
+
+@njit(cache=True)
+def _coef(r, eps):
+    """Return (A, C) of (b - G)(d) = A I + C e e at distance r > 0 (0, 0 beyond 2 eps)."""
+    if r >= 2.0 * eps:
+        return 0.0, 0.0
+    a1, c1 = _shell_coef(r, eps)
+    a2, c2 = _shell_coef(r, 2.0 * eps)
+    return (4.0 / 3.0) * a1 - (1.0 / 3.0) * a2 - 1.0 / r, (4.0 / 3.0) * c1 - (1.0 / 3.0) * c2 - 1.0 / r
+
+
+@njit(cache=True)
+def _tensors(d, eps, blob):
+    """Return (p, 3, 3): the shell kernel (blob False) or b - G (blob True) at each row of d."""
+    out = np.zeros((d.shape[0], 3, 3))
+    for p in range(d.shape[0]):
+        r = np.sqrt(d[p, 0] ** 2 + d[p, 1] ** 2 + d[p, 2] ** 2)
+        if blob:
+            A, C = _coef(r, eps)
+        else:
+            A, C = _shell_coef(r, eps)
+        if C != 0.0:
+            C /= r * r
+        for i in range(3):
+            out[p, i, i] += A
+            for k in range(3):
+                out[p, i, k] += C * d[p, i] * d[p, k]
+    return out
+
+
 def shell_kernel(d: np.ndarray, eps: float) -> np.ndarray:
     """Return K (p, 3, 3): flow at d (p, 3) of a unit force spread uniformly on a sphere of radius eps.
 
     Outside: (1/r + eps^2/(3 r^3)) I + (1/r - eps^2/r^3) e e; inside: (4/(3 eps)) I (the
     flow of a translating rigid sphere, uniform inside).
     """
-    d = np.asarray(d, float).reshape(-1, 3)
-    r = np.sqrt(np.einsum("ij,ij->i", d, d))
-    out_ = r >= eps
-    rs = np.where(out_, r, 1.0)
-    e = d / rs[:, None]
-    a = np.where(out_, 1.0 / rs + eps * eps / (3.0 * rs ** 3), 4.0 / (3.0 * eps))
-    c = np.where(out_, 1.0 / rs - eps * eps / rs ** 3, 0.0)
-    return a[:, None, None] * np.eye(3) + c[:, None, None] * np.einsum("pi,pj->pij", e, e)
+    return _tensors(np.ascontiguousarray(d, dtype=float).reshape(-1, 3), float(eps), False)
 
 
 def blob_minus_stokeslet(d: np.ndarray, eps: float) -> np.ndarray:
@@ -49,31 +79,7 @@ def blob_minus_stokeslet(d: np.ndarray, eps: float) -> np.ndarray:
 
     Not defined at d = 0 (G is singular there); callers keep cells at least a from walls.
     """
-    d = np.asarray(d, float).reshape(-1, 3)
-    r = np.sqrt(np.einsum("ij,ij->i", d, d))
-    out = np.zeros((len(d), 3, 3))
-    near = r < 2.0 * eps
-    if near.any():
-        dn, rn = d[near], r[near]
-        G = np.eye(3) / rn[:, None, None] + np.einsum("pi,pj->pij", dn, dn) / rn[:, None, None] ** 3
-        out[near] = (4.0 / 3.0) * shell_kernel(dn, eps) - (1.0 / 3.0) * shell_kernel(dn, 2 * eps) - G
-    return out
-
-
-@njit(cache=True)
-def _coef(r, eps):
-    """Return (A, C) of (b - G)(d) = A I + C e e at distance r (0, 0 beyond 2 eps)."""
-    if r >= 2.0 * eps:
-        return 0.0, 0.0
-    A = -1.0 / r
-    C = -1.0 / r
-    for wgt, rad in ((4.0 / 3.0, eps), (-1.0 / 3.0, 2.0 * eps)):
-        if r >= rad:
-            A += wgt * (1.0 / r + rad * rad / (3.0 * r ** 3))
-            C += wgt * (1.0 / r - rad * rad / r ** 3)
-        else:
-            A += wgt * 4.0 / (3.0 * rad)
-    return A, C
+    return _tensors(np.ascontiguousarray(d, dtype=float).reshape(-1, 3), float(eps), True)
 
 
 @njit(parallel=True, cache=True)

@@ -406,7 +406,7 @@ def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
     M = _mobility(sc, pos)
     eig = np.linalg.eigvalsh(0.5 * (M + M.T))
     asym = np.abs(M - M.T).max() / np.abs(M).max()
-    # measured at the default cell_blob = 0.5: smallest eigenvalue 0.019, asymmetry 0.055
+    # measured at the default cell_blob = 0.5 (with RPY pairs): smallest eigenvalue 0.017, asymmetry 0.055
     assert eig.min() > 0.0 and asym < 0.08, (eig / m_self, asym)
     M0 = _mobility(override(sc, "quadrature.cell_blob", 0.0), pos)
     assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).min() < -0.1 * m_self
