@@ -144,7 +144,7 @@ class BlobCoupling:
         self._circ = float(np.linalg.norm(mesh.verts - cen[:, None, :], axis=2).max())
         self._node_tree = self._tree(mesh.nodes)
         self._elem_tree = self._tree(cen)
-        self._cen = cen
+        self._tris = np.ascontiguousarray(mesh.tris, dtype=np.int64)  # once, not per stage
 
     def _wrap(self, p: np.ndarray) -> np.ndarray:
         if self.box is None:
@@ -185,6 +185,6 @@ class BlobCoupling:
         start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         el = np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
         box = self.box if self.box is not None else np.ones(3)
-        return _surface_sum(tgt, start, el, self.mesh.verts, self.mesh.tris.astype(np.int64),
+        return _surface_sum(tgt, start, el, self.mesh.verts, self._tris,
                             np.ascontiguousarray(f, dtype=float), self._bary, self._w,
                             self.eps, box, self.box is not None)

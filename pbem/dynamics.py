@@ -175,7 +175,7 @@ class Dynamics:
         v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob])
         if len(car) and len(mob):
             t0 = time.perf_counter()
-            v += overlap_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
+            v += rpy_pair_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
             self.flow.timers["cell_cell_s"] += time.perf_counter() - t0
         return v
 
@@ -293,7 +293,7 @@ class Dynamics:
                 F = np.zeros((n, 3))
                 F[j, c] = 1.0
                 v = self.flow.velocity(pos, pos, F, where) - rest
-                v += overlap_correction(pos, pos, F, where, self.radius, self.box)
+                v += rpy_pair_correction(pos, pos, F, where, self.radius, self.box)
                 v[j] += self.mobility * F[j]
                 M[:, 3 * j + c] = v.reshape(-1)
         return M
@@ -424,7 +424,7 @@ class Dynamics:
 RPY_TAPER = (8.0, 12.0)
 
 
-def overlap_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_index: np.ndarray,
+def rpy_pair_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_index: np.ndarray,
                        a: float, box) -> np.ndarray:
     """Return the velocity (P, 3) that turns the pair Stokeslets of nearby cells into RPY.
 

@@ -304,14 +304,14 @@ class TestStiffBonds:
 
 
 def test_pair_mobility_is_rpy():
-    """Stokeslet + overlap_correction: RPY inside 2a, RPY with its a^2 term to 8a, Stokeslet from 12a."""
-    from pbem.dynamics import overlap_correction
+    """Stokeslet + rpy_pair_correction: RPY inside 2a, RPY with its a^2 term to 8a, Stokeslet from 12a."""
+    from pbem.dynamics import rpy_pair_correction
 
     a, F = 1.0, np.array([[0.3, -1.0, 0.7]])
     e = np.array([1.0, 2.0, -2.0]) / 3.0
     for r in (1e-4, 0.3, 1.0, 1.9, 2.1, 3.0, 7.99, 12.0, 13.5):
         tgt = np.array([[5.0, 5.0, 5.0]]) + r * e
-        u = overlap_correction(tgt, np.array([[5.0, 5.0, 5.0]]), F, np.array([-1]), a, None)
+        u = rpy_pair_correction(tgt, np.array([[5.0, 5.0, 5.0]]), F, np.array([-1]), a, None)
         ef = e @ F[0]
         oseen = (F[0] + ef * e) / (8 * math.pi * r)
         if r < 2 * a:
@@ -326,7 +326,7 @@ def test_pair_mobility_is_rpy():
             continue
         assert np.allclose(u[0], want, rtol=1e-9, atol=1e-12), r
     # a self pair is left to the point sum (periodic images only)
-    assert not overlap_correction(np.zeros((1, 3)), np.zeros((1, 3)), F, np.array([0]), a, None).any()
+    assert not rpy_pair_correction(np.zeros((1, 3)), np.zeros((1, 3)), F, np.array([0]), a, None).any()
 
 
 def test_dense_cluster_mobility_is_positive_definite():
