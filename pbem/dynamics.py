@@ -419,8 +419,9 @@ class Dynamics:
 
 
 # the a^2 term of RPY beyond 2a is kept in full to 8a and tapered to 0 at 12a: on random
-# clusters of 300-800 cells at 0.14-0.57 cells per a^3 this gives the same smallest eigenvalue
-# as untruncated RPY (positive), where tapering from 4a to 6a left it at -0.04..-0.29
+# clusters of 300-800 cells at 0.11-0.57 cells per a^3 this gives the same smallest eigenvalue
+# as untruncated RPY (positive), where tapering from 4a to 6a left it at -0.02..-0.29
+# (benchmarks/rpy_taper.py)
 RPY_TAPER = (8.0, 12.0)
 
 
