@@ -115,7 +115,7 @@ def main() -> None:
           f"set-up (mesh, assembly, LU, sums) {setup:.1f} s; one LU solve {t_lu * 1e3:.1f} ms "
           f"(median of 5)")
     print(f"# {args.steps} RK2 steps per row after one warm-up step; times per step in ms")
-    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'blob':>6} "
+    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'(nodes':>6} {'local':>5} {'far)':>5} {'blob':>6} "
            f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'substeps':>8} {'step/2LU':>8}")
     print(hdr)
     rows = []
@@ -139,13 +139,19 @@ def main() -> None:
         per = (time.perf_counter() - ta) / args.steps
         tm = {k: v / args.steps for k, v in {**flow.timers, **dyn.timers}.items()}
         subs = tm.pop("substeps", 1.0)  # a count, not a time
+        # cell_wall_{nodes,local,far}_s split cell_wall_s (cells -> nodes; the wall flow's local
+        # correction and its far part), so they stay out of the sum
+        sub = {k: tm.pop(k, 0.0) for k in ("cell_wall_nodes_s", "cell_wall_local_s", "cell_wall_far_s")}
         other = per - sum(tm.values())
+        tm.update(sub)
         row = {"cells": n, "bonded": int((cs.state == C.BONDED).sum()), "bonds": st.bonds.m,
                "step_s": per, "lu_solve_s": t_lu, **tm, "other_s": other, "substeps": subs,
                "ratio_to_2lu": per / (2 * t_lu)}
         rows.append(row)
         print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
               f"{tm.get('wall_solve_s', 0) * 1e3:8.1f} {tm.get('cell_wall_s', 0) * 1e3:8.1f} "
+              f"({tm['cell_wall_nodes_s'] * 1e3:5.1f} {tm['cell_wall_local_s'] * 1e3:5.1f} "
+              f"{tm['cell_wall_far_s'] * 1e3:5.1f}) "
               f"{tm.get('cell_wall_blob_s', 0) * 1e3:6.1f} "
               f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {tm.get('bonds_s', 0) * 1e3:7.1f} "
               f"{other * 1e3:7.1f} {subs:8.1f} {row['ratio_to_2lu']:8.2f}", flush=True)

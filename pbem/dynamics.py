@@ -33,14 +33,19 @@ class CoupledFlow:
 
     solver: api.WallSolver or None (no bodies); wallflow: evaluator of -(1/8pi) int G f dS at
     points (wallflow.WallFlow); sums: a callable (n_src, n_tgt) -> point-sum object with
-    evaluate(src, F, tgt, self_index) = sum J^E F (pointsums).
+    evaluate(src, F, tgt, self_index) = sum J^E F (pointsums), for the cells' Stokeslets at
+    cells; node_sums: the same for their Stokeslets at the wall nodes (default sums).
     """
 
-    def __init__(self, scene: Scene, solver=None, wallflow=None, sums=None, blobs=None):
+    def __init__(self, scene: Scene, solver=None, wallflow=None, sums=None, blobs=None,
+                 node_sums=None):
         self.flow = np.asarray(scene.flow, float)
         self.solver = solver
         self.wallflow = wallflow
         self.sums = sums
+        # the cells' Stokeslets at the wall nodes (right-hand side of eq. 2.11): part of the
+        # walls' response to the cells, summed at its tolerance (quadrature.response_sum_tol)
+        self.node_sums = node_sums if node_sums is not None else sums
         self.blobs = blobs  # blobs.BlobCoupling or None (point coupling with the walls)
         self.nodes = solver.mesh.nodes if solver is not None else None
         self.timers: dict[str, float] = defaultdict(float)
@@ -59,7 +64,7 @@ class CoupledFlow:
             f = self.solver.traction0
             if M:
                 t0 = time.perf_counter()
-                vn = self.sums(M, len(self.nodes)).evaluate(src, F, self.nodes)
+                vn = self.node_sums(M, len(self.nodes)).evaluate(src, F, self.nodes)
                 tb = time.perf_counter()
                 if self.blobs is not None:
                     vn += self.blobs.at_nodes(src, F)
@@ -68,13 +73,16 @@ class CoupledFlow:
                 f = f + fc
                 t2 = time.perf_counter()
                 self.timers["cell_wall_s"] += tb - t0
+                self.timers["cell_wall_nodes_s"] += tb - t0
                 self.timers["cell_wall_blob_s"] += t1 - tb
                 self.timers["wall_solve_s"] += t2 - t1
                 self.counts["solves"] += 1
             if P:
                 t0 = time.perf_counter()
-                # no force on the fluid from cells: the base flow, from its prepared grid
-                u += self.wallflow.velocity(tgt, f) if M else self.wallflow.velocity_base(tgt)
+                # the base flow from its prepared grid; the response to the cells, if any, by
+                # the (looser) response sum
+                wf = self.wallflow
+                u += wf.velocity_with_base(tgt, fc) if M else wf.velocity_base(tgt)
                 t1 = time.perf_counter()
                 if M and self.blobs is not None:
                     # the response to the cells, blob-averaged at the force-carrying targets
@@ -84,6 +92,9 @@ class CoupledFlow:
                         u[car] -= INV8PI * self.blobs.at_cells(tgt[car], fc)
                 t2 = time.perf_counter()
                 self.timers["cell_wall_s"] += t1 - t0
+                last = wf.last  # the wall flow's own split: local correction, base, response
+                self.timers["cell_wall_local_s"] += last.get("local_s", 0.0)
+                self.timers["cell_wall_far_s"] += last.get("point_sum_s", 0.0)
                 self.timers["cell_wall_blob_s"] += t2 - t1
         if M and P:
             t0 = time.perf_counter()

@@ -33,6 +33,10 @@ class QuadratureParams:
     # (pbem.wallflow): measured error 1.2-2e-5 of max|u| against kernels.velocity at 1e-5,
     # 50-100x below the BEM discretisation error; 1e-4 is 20-30 % faster at 1.0-1.6e-4
     wall_sum_tol: float = 1e-5
+    # tolerance of the same sum for the walls' response to the cells (the correction traction
+    # f_c of each stage; the base traction's flow keeps wall_sum_tol): measured error 5e-5 of
+    # max|u| at 1e-3, 0.66x the wall-flow time of 1e-5 (docs/performance.md)
+    response_sum_tol: float = 1e-3
     # cells' coupling with the walls (pbem.blobs): a force-carrying cell's Stokeslet at the
     # wall nodes, and the velocity it takes from the walls' response, are spread over a blob
     # of radius cell_blob * mesh.size (exact point coupling beyond 2 * that from the walls).

@@ -54,13 +54,14 @@ as a plain evaluate() with the same parameters.
 Determinism: every kernel writes each output element from one thread, in a summation order
 fixed by the inputs (targets in prange, sources in input / cell-sorted order; the spreading
 loop is parallel over grid planes, each plane summing its points in bucket order), and the
-FFTs run single-threaded, so results are bit-identical from call to call and independent of
+FFTs transform each grid line alone on whichever thread, so results are bit-identical from call to call and independent of
 the number of threads.
 """
 
 from __future__ import annotations
 
 import math
+import os
 import time
 from dataclasses import asdict, dataclass
 
@@ -78,6 +79,7 @@ from pbem.numba_cache import drop_stale  # noqa: E402
 drop_stale(__file__, "greens.py")
 
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
+FFT_WORKERS = os.cpu_count() or 1  # threads of the mesh part's FFTs (the bits do not depend on it)
 
 
 # --------------------------------------------------------------------------------------
@@ -1065,11 +1067,12 @@ class EwaldMeshSum:
         grid = np.zeros((3, int(n[0]), int(n[1]), int(n[2])))
         _spread_kernel(pl.start, pl.w, Fs, pl.bucket, self._plane_order, grid)
         self._spread_time = time.perf_counter() - t0
-        # workers=1: pocketfft's result must not depend on how lines are split among threads
-        hh = sfft.rfftn(grid, axes=(1, 2, 3), workers=1)
+        # pocketfft transforms each grid line alone, so the bits do not depend on how lines are
+        # split among threads (tests/test_pointsums.py checks 1, 2 and 3 workers)
+        hh = sfft.rfftn(grid, axes=(1, 2, 3), workers=FFT_WORKERS)
         del grid
         _kmul_kernel(hh, self._wk, self._kx, self._ky, self._kz)
-        grid = np.ascontiguousarray(sfft.irfftn(hh, s=tuple(int(v) for v in n), axes=(1, 2, 3), workers=1))
+        grid = np.ascontiguousarray(sfft.irfftn(hh, s=tuple(int(v) for v in n), axes=(1, 2, 3), workers=FFT_WORKERS))
         return grid
 
     def _gather(self, grid: np.ndarray, tw: np.ndarray, s: np.ndarray, F: np.ndarray) -> np.ndarray:

@@ -438,6 +438,10 @@ def _parse_quadrature(q: Any) -> QuadratureParams:
             vals[k] = v
         elif k == "cell_blob":
             vals[k] = _num(v, key, nonneg=True)
+        elif k.endswith("_tol"):
+            vals[k] = _num(v, key, positive=True)
+            if vals[k] >= 1:
+                raise InputError(key, f"must be in (0, 1), got {v!r}")
         else:
             vals[k] = _num(v, key, positive=True)
     if vals.get("near_levels", 1) > 4:

@@ -87,17 +87,22 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
         wtol = solver.quad.wall_sum_tol
         n_q = 3 * solver.mesh.n_elements
         wallflow = WallFlow(solver.mesh, green, solver.quad, PointSums(green, wtol)(n_q, 1000))
-        base = None
+        base = response = None
         if green.periodic:
             from .pointsums import EwaldMeshSum
 
             # the base traction never changes: its grid is spread and transformed once
             base = EwaldMeshSum(green.box, wtol, n_src_hint=n_q, n_tgt_hint=1000,
                                 fixed_sources=True)
+            # the response to the cells changes every stage, and is a small part of the flow
+            response = EwaldMeshSum(green.box, solver.quad.response_sum_tol, n_src_hint=n_q,
+                                    n_tgt_hint=1000)
         t0 = time.perf_counter()
         wallflow.set_base(solver.traction0, base)
+        wallflow.response_sum = response
         progress(f"wall flow at cells: {n_q} far-field sources, base flow prepared in "
-                 f"{time.perf_counter() - t0:.1f} s (wall_sum_tol {wtol:g})")
+                 f"{time.perf_counter() - t0:.1f} s (wall_sum_tol {wtol:g}, response_sum_tol "
+                 f"{solver.quad.response_sum_tol:g})")
     else:
         green = build_green(scene)
         sums = PointSums(green, tol)
@@ -106,7 +111,8 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
         from .blobs import BlobCoupling
 
         blobs = BlobCoupling(solver.mesh, solver.quad.cell_blob * scene.mesh_size, scene.box)
-    return solver, CoupledFlow(scene, solver, wallflow, sums, blobs)
+    node_sums = PointSums(green, solver.quad.response_sum_tol) if solver is not None else None
+    return solver, CoupledFlow(scene, solver, wallflow, sums, blobs, node_sums)
 
 
 def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
@@ -400,6 +406,8 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
         "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
         "point_sums": flow.sums.describe() if flow.sums else None,
+        "node_point_sums": (flow.node_sums.describe()
+                            if flow.node_sums is not None and flow.node_sums is not flow.sums else None),
         "cell_wall_blob_radius": flow.blobs.eps if flow.blobs is not None else None,
         "influx_density_per_area": (scene.cells.influx_rate / (scene.box[1] * scene.box[2])
                                     if scene.box else None),

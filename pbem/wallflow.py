@@ -282,6 +282,7 @@ class WallFlow:
         self.green = green
         self.quad = quad
         self.point_sum = point_sum
+        self.response_sum = None  # velocity_with_base's default sum for fc (None: point_sum)
         self.grading = float(grading)
         self.local_ratio = float(quad.mid_ratio if local_ratio is None else local_ratio)
         if not self.local_ratio >= quad.near_ratio:
@@ -424,6 +425,34 @@ class WallFlow:
         far = np.asarray(far, dtype=np.float64).reshape(-1, 3)
         self.last.update({"sources_s": 0.0, "point_sum_s": time.perf_counter() - t1,
                           "total_s": time.perf_counter() - t0})
+        return PREFACTOR * far + loc
+
+    def velocity_with_base(self, points: np.ndarray, fc: np.ndarray, point_sum=None) -> np.ndarray:
+        """Return velocity(points, f0 + fc) (P, 3): f0's far part from set_base's grid, fc's by point_sum.
+
+        One local correction for f0 + fc (it is linear in f); the far part of the correction
+        traction fc (N, 3) goes through point_sum (default this WallFlow's own), which may be
+        looser than the base's: fc's flow is a small part of the velocity (docs/performance.md).
+        Default: response_sum if set, else point_sum.
+        """
+        if getattr(self, "_base", None) is None:
+            raise RuntimeError("WallFlow.velocity_with_base: call set_base(f0) first")
+        f0, F0, ps0, prep = self._base
+        pts = self._check_points(points)
+        fc = self._check_f(fc)
+        t0 = time.perf_counter()
+        loc, s = self.local_correction(pts, f0 + fc, return_self_index=True)
+        t1 = time.perf_counter()
+        far = prep.evaluate(pts, s) if prep is not None else ps0.evaluate(self._src, F0, pts, self_index=s)
+        far = np.asarray(far, dtype=np.float64).reshape(-1, 3)
+        t2 = time.perf_counter()
+        ps = point_sum if point_sum is not None else self.response_sum
+        ps = ps if ps is not None else self.point_sum
+        far = far + np.asarray(ps.evaluate(self._src, self._W @ fc, pts, self_index=s),
+                               dtype=np.float64).reshape(-1, 3)
+        t3 = time.perf_counter()
+        self.last.update({"sources_s": 0.0, "point_sum_s": t3 - t1, "base_s": t2 - t1,
+                          "response_s": t3 - t2, "total_s": t3 - t0})
         return PREFACTOR * far + loc
 
     def describe(self) -> dict:

@@ -177,11 +177,26 @@ def test_deterministic_bit_identical_and_thread_independent():
         b = method.evaluate(src, F, tgt, si)
         assert np.array_equal(a, b), f"{type(method).__name__}: two calls differ"
         numba.set_num_threads(1)
+        workers = ps.FFT_WORKERS
         try:
-            c = method.evaluate(src, F, tgt, si)
+            for ps.FFT_WORKERS in (1, 3):
+                c = method.evaluate(src, F, tgt, si)
+                assert np.array_equal(a, c), (f"{type(method).__name__}: result depends on the thread "
+                                              f"count (FFT workers {ps.FFT_WORKERS})")
         finally:
             numba.set_num_threads(threads)
-        assert np.array_equal(a, c), f"{type(method).__name__}: result depends on the thread count"
+            ps.FFT_WORKERS = workers
+
+
+@pytest.mark.parametrize("shape", [(37, 11, 13), (160, 45, 45)])
+def test_fft_bits_do_not_depend_on_workers(shape):
+    """The mesh part's 3-component rfftn/irfftn gives the same bits on 1, 2 and 3 threads."""
+    import scipy.fft as sfft
+
+    g = np.random.default_rng(5).standard_normal((3,) + shape)
+    out = [sfft.irfftn(sfft.rfftn(g, axes=(1, 2, 3), workers=w) * 1.5, s=shape, axes=(1, 2, 3), workers=w)
+           for w in (1, 2, 3)]
+    assert np.array_equal(out[0], out[1]) and np.array_equal(out[0], out[2])
 
 
 def test_free_space_direct_sum_matches_stokeslet_sum():

@@ -35,6 +35,7 @@ def base(**kw):
     (lambda s: s.update(ewald={"xi": 0.0}), "ewald.xi"),
     (lambda s: s.update(quadrature={"cell_blob": -0.5}), "quadrature.cell_blob"),
     (lambda s: s.update(quadrature={"wall_sum_tol": 0.0}), "quadrature.wall_sum_tol"),
+    (lambda s: s.update(quadrature={"response_sum_tol": 1.0}), "quadrature.response_sum_tol"),
 ])
 def test_bad_input_names_key(mutate, key):
     s = base()

@@ -354,3 +354,34 @@ def test_velocity_base_matches_velocity(periodic_case, free_case):
     xf = shell_points(mf, (0, 0, 0), 1.0, 3, dists=(0.05, 1.0))
     wfr.set_base(ff)
     assert np.array_equal(wfr.velocity_base(xf), wfr.velocity(xf, ff))
+
+
+def test_velocity_with_base_is_velocity_of_the_sum(periodic_case, free_case):
+    """velocity_with_base(x, fc) == velocity(x, f0 + fc): to rounding with the WallFlow's own sum for
+    both parts, and within the response sum's tolerance (relative to fc's far field) when looser."""
+    pointsums = pytest.importorskip("pbem.pointsums")
+    m, g, f0 = periodic_case
+    x = np.vstack([shell_points(m, CENTER, RADIUS, 15, dists=(0.05, 1.0, 5.0)), m.nodes[:3]])
+    fc = 0.2 * smooth_traction(m, CENTER + 0.4)[:, ::-1].copy()
+    es = pointsums.EwaldMeshSum(BOX, 1e-6, n_src_hint=3 * m.n_elements, n_tgt_hint=len(x))
+    wf = WallFlow(m, g, QUAD, es)
+    with pytest.raises(RuntimeError):
+        wf.velocity_with_base(x, fc)
+    wf.set_base(f0)
+    u = wf.velocity(x, f0 + fc)
+    scale = np.abs(u).max()
+    assert np.abs(wf.velocity_with_base(x, fc) - u).max() < 1e-12 * scale
+    src, F = wf.sources(fc)
+    far_c = np.abs(RefSum(g).evaluate(src, F, x)).max() / (8 * np.pi)
+    for tol in (1e-4, 1e-3):
+        loose = pointsums.EwaldMeshSum(BOX, tol, n_src_hint=3 * m.n_elements, n_tgt_hint=len(x))
+        wf.response_sum = loose
+        err = np.abs(wf.velocity_with_base(x, fc) - u).max()
+        assert err < 2 * tol * far_c, f"response tol {tol:g}: error {err / far_c:.2e} of fc's far field"
+        assert err > 1e-9 * scale  # the loose sum is in use
+    mf, gf, ff = free_case  # no prepare(): the base falls back to the point sum
+    wfr = WallFlow(mf, gf, QUAD, RefSum(gf))
+    xf = shell_points(mf, (0, 0, 0), 1.0, 3, dists=(0.05, 1.0))
+    wfr.set_base(ff)
+    assert np.abs(wfr.velocity_with_base(xf, 0.5 * ff) - wfr.velocity(xf, 1.5 * ff)).max() \
+        < 1e-12 * np.abs(wfr.velocity(xf, 1.5 * ff)).max()
