@@ -312,18 +312,17 @@ def _graded_edges(center, width, grading, edges):
         edges[1] = 1.0
         return 1
     width = max(width, 1e-9)
-    tmp = np.empty(edges.shape[0])
-    n = 0
-    # left of center, walking down to 0
+    # left of center, walking down to 0: count the edges first, then write them ascending
+    nl = 0
     cur = width
-    while center - cur > 0.0 and n < 30:
-        tmp[n] = center - cur
-        n += 1
+    while center - cur > 0.0 and nl < 30:
+        nl += 1
         cur /= grading
-    nl = n
     edges[0] = 0.0
+    cur = width
     for k in range(nl):
-        edges[1 + k] = tmp[nl - 1 - k]
+        edges[nl - k] = center - cur
+        cur /= grading
     m = nl + 1
     if center > 0.0 and center < 1.0:
         edges[m] = center
@@ -346,63 +345,76 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
     uses geometric panels towards s = 0 down to |x - p|, the angular direction panels towards
     the point of the far edge closest to p (where the integrand peaks when p is near the
     element's boundary). For x on the element (|x - p| ~ 0) it is the plain Duffy split.
+    Scalar arithmetic throughout: the wall flow calls this for every near (cell, element)
+    pair, where array temporaries cost more than the quadrature (docs/performance.md).
     """
-    v0 = verts[e, 0]
-    v1 = verts[e, 1]
-    v2 = verts[e, 2]
-    e1 = v1 - v0
-    e2 = v2 - v0
+    x0, x1, x2 = x[0], x[1], x[2]
+    v00, v01, v02 = verts[e, 0, 0], verts[e, 0, 1], verts[e, 0, 2]
+    v10, v11, v12 = verts[e, 1, 0], verts[e, 1, 1], verts[e, 1, 2]
+    v20, v21, v22 = verts[e, 2, 0], verts[e, 2, 1], verts[e, 2, 2]
     # barycentric coordinates of the projection of x onto the plane
-    d = x - v0
-    a11 = e1 @ e1
-    a12 = e1 @ e2
-    a22 = e2 @ e2
+    e10, e11, e12 = v10 - v00, v11 - v01, v12 - v02
+    e20, e21, e22 = v20 - v00, v21 - v01, v22 - v02
+    d0, d1, d2 = x0 - v00, x1 - v01, x2 - v02
+    a11 = e10 * e10 + e11 * e11 + e12 * e12
+    a12 = e10 * e20 + e11 * e21 + e12 * e22
+    a22 = e20 * e20 + e21 * e21 + e22 * e22
     det = a11 * a22 - a12 * a12
-    r1 = d @ e1
-    r2 = d @ e2
+    r1 = d0 * e10 + d1 * e11 + d2 * e12
+    r2 = d0 * e20 + d1 * e21 + d2 * e22
     l1 = (a22 * r1 - a12 * r2) / det
     l2 = (a11 * r2 - a12 * r1) / det
-    bp = np.array([1.0 - l1 - l2, l1, l2])
-    if bp[0] < 0.0 or bp[1] < 0.0 or bp[2] < 0.0:
+    bp0, bp1, bp2 = 1.0 - l1 - l2, l1, l2
+    if bp0 < 0.0 or bp1 < 0.0 or bp2 < 0.0:
         # outside: closest point on the boundary (closest to x and to its projection alike)
         best = 1e300
         for k in range(3):
             ka = k
             kb = (k + 1) % 3
-            pa = verts[e, ka]
-            ed = verts[e, kb] - pa
-            t = ((x - pa) @ ed) / (ed @ ed)
+            pa0, pa1, pa2 = verts[e, ka, 0], verts[e, ka, 1], verts[e, ka, 2]
+            ed0, ed1, ed2 = verts[e, kb, 0] - pa0, verts[e, kb, 1] - pa1, verts[e, kb, 2] - pa2
+            t = ((x0 - pa0) * ed0 + (x1 - pa1) * ed1 + (x2 - pa2) * ed2) / (ed0 * ed0 + ed1 * ed1 + ed2 * ed2)
             t = min(1.0, max(0.0, t))
-            q = pa + t * ed
-            dist = np.sum((x - q) ** 2)
+            q0, q1, q2 = pa0 + t * ed0, pa1 + t * ed1, pa2 + t * ed2
+            dist = (x0 - q0) ** 2 + (x1 - q1) ** 2 + (x2 - q2) ** 2
             if dist < best:
                 best = dist
-                bp[:] = 0.0
-                bp[ka] = 1.0 - t
-                bp[kb] = t
-    p = bp[0] * v0 + bp[1] * v1 + bp[2] * v2
-    delta = math.sqrt(np.sum((x - p) ** 2))
+                if k == 0:
+                    bp0, bp1, bp2 = 1.0 - t, t, 0.0
+                elif k == 1:
+                    bp0, bp1, bp2 = 0.0, 1.0 - t, t
+                else:
+                    bp0, bp1, bp2 = t, 0.0, 1.0 - t
+    p0 = bp0 * v00 + bp1 * v10 + bp2 * v20
+    p1 = bp0 * v01 + bp1 * v11 + bp2 * v21
+    p2 = bp0 * v02 + bp1 * v12 + bp2 * v22
+    delta = math.sqrt((x0 - p0) ** 2 + (x1 - p1) ** 2 + (x2 - p2) ** 2)
     area = areas[e]
     ns = gs.shape[0]
     sedges = np.empty(64)
     tedges = np.empty(64)
-    bb = np.empty(3)
     for k in range(3):
         ka = k
         kb = (k + 1) % 3
-        pa = verts[e, ka]
-        pb = verts[e, kb]
-        sub = 0.5 * math.sqrt(np.sum(np.cross(pa - p, pb - p) ** 2))
+        pa0, pa1, pa2 = verts[e, ka, 0], verts[e, ka, 1], verts[e, ka, 2]
+        pb0, pb1, pb2 = verts[e, kb, 0], verts[e, kb, 1], verts[e, kb, 2]
+        ua0, ua1, ua2 = pa0 - p0, pa1 - p1, pa2 - p2
+        ub0, ub1, ub2 = pb0 - p0, pb1 - p1, pb2 - p2
+        c0 = ua1 * ub2 - ua2 * ub1
+        c1 = ua2 * ub0 - ua0 * ub2
+        c2 = ua0 * ub1 - ua1 * ub0
+        sub = 0.5 * math.sqrt(c0 * c0 + c1 * c1 + c2 * c2)
         # a target on (or within rounding of) an edge makes a sliver whose integral vanishes
         if sub <= 1e-9 * area:
             continue
-        rmax = math.sqrt(max(np.sum((pa - p) ** 2), np.sum((pb - p) ** 2)))
+        rmax = math.sqrt(max(ua0 * ua0 + ua1 * ua1 + ua2 * ua2, ub0 * ub0 + ub1 * ub1 + ub2 * ub2))
         nsp = _graded_edges(0.0, delta / rmax, grading, sedges)
         # angular peak: point of edge (pa, pb) closest to p, width ~ its distance (and delta)
-        ab = pb - pa
-        lab = math.sqrt(ab @ ab)
-        tc = min(1.0, max(0.0, ((p - pa) @ ab) / (lab * lab)))
-        dc2 = np.sum((pa + tc * ab - p) ** 2)
+        ab0, ab1, ab2 = pb0 - pa0, pb1 - pa1, pb2 - pa2
+        lab2 = ab0 * ab0 + ab1 * ab1 + ab2 * ab2
+        lab = math.sqrt(lab2)
+        tc = min(1.0, max(0.0, -(ua0 * ab0 + ua1 * ab1 + ua2 * ab2) / lab2))
+        dc2 = (ua0 + tc * ab0) ** 2 + (ua1 + tc * ab1) ** 2 + (ua2 + tc * ab2) ** 2
         ntp = _graded_edges(tc, math.sqrt(dc2 + delta * delta) / lab, grading, tedges)
         for ip in range(nsp):
             s0 = sedges[ip]
@@ -415,22 +427,38 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
                     for qt in range(ns):
                         t = t0 + dt * gs[qt]
                         # barycentric of y = p + s((1-t)(pa-p) + t(pb-p))
-                        for m in range(3):
-                            bb[m] = (1.0 - s) * bp[m]
-                        bb[ka] += s * (1.0 - t)
-                        bb[kb] += s * t
-                        yx = bb[0] * v0[0] + bb[1] * v1[0] + bb[2] * v2[0]
-                        yy = bb[0] * v0[1] + bb[1] * v1[1] + bb[2] * v2[1]
-                        yz = bb[0] * v0[2] + bb[1] * v1[2] + bb[2] * v2[2]
-                        rx, ry, rz = x[0] - yx, x[1] - yy, x[2] - yz
+                        b0 = (1.0 - s) * bp0
+                        b1 = (1.0 - s) * bp1
+                        b2 = (1.0 - s) * bp2
+                        wa = s * (1.0 - t)
+                        wb = s * t
+                        if ka == 0:
+                            b0 += wa
+                        elif ka == 1:
+                            b1 += wa
+                        else:
+                            b2 += wa
+                        if kb == 0:
+                            b0 += wb
+                        elif kb == 1:
+                            b1 += wb
+                        else:
+                            b2 += wb
+                        rx = x0 - (b0 * v00 + b1 * v10 + b2 * v20)
+                        ry = x1 - (b0 * v01 + b1 * v11 + b2 * v21)
+                        rz = x2 - (b0 * v02 + b1 * v12 + b2 * v22)
                         if rx * rx + ry * ry + rz * rz == 0.0:
                             continue  # a measure-zero point of an integrable singularity
-                        g = _g6(rx, ry, rz)
+                        g0, g1, g2, g3, g4, g5 = _g6(rx, ry, rz)
                         c = scale * 2.0 * sub * s * ds * dt * gw[qs] * gw[qt]
                         for m in range(3):
-                            cm = c * bb[m]
-                            for cc in range(6):
-                                acc[m, cc] += cm * g[cc]
+                            cm = c * (b0 if m == 0 else (b1 if m == 1 else b2))
+                            acc[m, 0] += cm * g0
+                            acc[m, 1] += cm * g1
+                            acc[m, 2] += cm * g2
+                            acc[m, 3] += cm * g3
+                            acc[m, 4] += cm * g4
+                            acc[m, 5] += cm * g5
 
 
 @njit(parallel=True, cache=True)
