@@ -83,10 +83,15 @@ def blob_minus_stokeslet(d: np.ndarray, eps: float) -> np.ndarray:
 
 
 @njit(parallel=True, cache=True)
-def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic):
+def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic, cen, rad):
     """Return out (P, 3): for each target t, the sum over its elements el[start[t]:start[t+1]]
-    of int_e (b - G)(x_t - y) f(y) dS_y (P1 f, the rule bary, w on each element)."""
+    of int_e (b - G)(x_t - y) f(y) dS_y (P1 f, the rule bary, w on each element).
+
+    An element whose points are all beyond 2 eps (by its centroid cen (E, 3) and the radius
+    rad (E,) of the sphere about it that holds the element, and by its plane) adds nothing
+    and is skipped before its quadrature."""
     out = np.zeros((tgt.shape[0], 3))
+    reach2 = 2.0 * eps
     for t in prange(tgt.shape[0]):
         acc = np.zeros(3)
         d = np.empty(3)
@@ -97,14 +102,28 @@ def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic):
             ax = (v1[1] - v0[1]) * (v2[2] - v0[2]) - (v1[2] - v0[2]) * (v2[1] - v0[1])
             ay = (v1[2] - v0[2]) * (v2[0] - v0[0]) - (v1[0] - v0[0]) * (v2[2] - v0[2])
             az = (v1[0] - v0[0]) * (v2[1] - v0[1]) - (v1[1] - v0[1]) * (v2[0] - v0[0])
-            area = 0.5 * np.sqrt(ax * ax + ay * ay + az * az)
+            an = np.sqrt(ax * ax + ay * ay + az * az)
+            area = 0.5 * an
+            # lower bounds of the target's distance to the element: centroid minus radius, plane
+            for c in range(3):
+                d[c] = tgt[t, c] - cen[e, c]
+                if periodic:
+                    d[c] -= box[c] * np.rint(d[c] / box[c])
+            dc = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
+            if dc - rad[e] >= reach2 or abs(d[0] * ax + d[1] * ay + d[2] * az) >= reach2 * an:
+                continue
             f0, f1, f2 = f[tris[e, 0]], f[tris[e, 1]], f[tris[e, 2]]
+            # the element's image nearest the target (by centroid: the element is far smaller
+            # than half the box), so that its points need no rounding of their own
+            sx = d[0] - (tgt[t, 0] - cen[e, 0])
+            sy = d[1] - (tgt[t, 1] - cen[e, 1])
+            sz = d[2] - (tgt[t, 2] - cen[e, 2])
             for q in range(w.shape[0]):
                 b0, b1, b2 = bary[q, 0], bary[q, 1], bary[q, 2]
+                d[0] = tgt[t, 0] + sx - (b0 * v0[0] + b1 * v1[0] + b2 * v2[0])
+                d[1] = tgt[t, 1] + sy - (b0 * v0[1] + b1 * v1[1] + b2 * v2[1])
+                d[2] = tgt[t, 2] + sz - (b0 * v0[2] + b1 * v1[2] + b2 * v2[2])
                 for c in range(3):
-                    d[c] = tgt[t, c] - (b0 * v0[c] + b1 * v1[c] + b2 * v2[c])
-                    if periodic:
-                        d[c] -= box[c] * np.rint(d[c] / box[c])
                     fy[c] = b0 * f0[c] + b1 * f1[c] + b2 * f2[c]
                 r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
                 A, C = _coef(r, eps)
@@ -145,6 +164,8 @@ class BlobCoupling:
         self._node_tree = self._tree(mesh.nodes)
         self._elem_tree = self._tree(cen)
         self._tris = np.ascontiguousarray(mesh.tris, dtype=np.int64)  # once, not per stage
+        self._cen = np.ascontiguousarray(cen, dtype=float)
+        self._rad = np.ascontiguousarray(np.linalg.norm(mesh.verts - cen[:, None, :], axis=2).max(axis=1))
 
     def _wrap(self, p: np.ndarray) -> np.ndarray:
         if self.box is None:
@@ -187,4 +208,4 @@ class BlobCoupling:
         box = self.box if self.box is not None else np.ones(3)
         return _surface_sum(tgt, start, el, self.mesh.verts, self._tris,
                             np.ascontiguousarray(f, dtype=float), self._bary, self._w,
-                            self.eps, box, self.box is not None)
+                            self.eps, box, self.box is not None, self._cen, self._rad)

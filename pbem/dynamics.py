@@ -20,6 +20,7 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 
 import numpy as np
+from numba import njit, prange
 
 from . import cells as C
 from .scene import Scene
@@ -436,8 +437,84 @@ class Dynamics:
 RPY_TAPER = (8.0, 12.0)
 
 
+@njit(parallel=True, cache=True)
+def _rpy_kernel(ts, ss, F, self_index, a, r1, r2, periodic, L, lo, csize, nc, cstart, order, out):
+    """Add the RPY pair correction at targets ts (P, 3) of forces F at ss (M, 3) to out (P, 3).
+
+    Sources are binned in cells of >= r2 (cell c owns order[cstart[c]:cstart[c+1]]); each
+    target visits its cell and the neighbours (all cells along an axis with fewer than 3),
+    in a fixed order on one thread, so the result is deterministic.
+    """
+    m_self = 1.0 / (6.0 * math.pi * a)
+    inv8pi = 1.0 / (8.0 * math.pi)
+    for p in prange(ts.shape[0]):
+        x0, x1, x2 = ts[p, 0], ts[p, 1], ts[p, 2]
+        c0 = min(max(int(math.floor((x0 - lo[0]) / csize[0])), 0), nc[0] - 1)
+        c1 = min(max(int(math.floor((x1 - lo[1]) / csize[1])), 0), nc[1] - 1)
+        c2 = min(max(int(math.floor((x2 - lo[2]) / csize[2])), 0), nc[2] - 1)
+        u0 = u1 = u2 = 0.0
+        n0 = nc[0] if nc[0] < 3 else 3
+        n1 = nc[1] if nc[1] < 3 else 3
+        n2 = nc[2] if nc[2] < 3 else 3
+        for i0 in range(n0):
+            g0 = i0 if nc[0] < 3 else c0 + i0 - 1
+            if periodic:
+                g0 %= nc[0]
+            elif g0 < 0 or g0 >= nc[0]:
+                continue
+            for i1 in range(n1):
+                g1 = i1 if nc[1] < 3 else c1 + i1 - 1
+                if periodic:
+                    g1 %= nc[1]
+                elif g1 < 0 or g1 >= nc[1]:
+                    continue
+                for i2 in range(n2):
+                    g2 = i2 if nc[2] < 3 else c2 + i2 - 1
+                    if periodic:
+                        g2 %= nc[2]
+                    elif g2 < 0 or g2 >= nc[2]:
+                        continue
+                    cell = (g0 * nc[1] + g1) * nc[2] + g2
+                    for kk in range(cstart[cell], cstart[cell + 1]):
+                        j = order[kk]
+                        if j == self_index[p]:
+                            continue
+                        d0 = x0 - ss[j, 0]
+                        d1 = x1 - ss[j, 1]
+                        d2 = x2 - ss[j, 2]
+                        if periodic:
+                            d0 -= L[0] * np.rint(d0 / L[0])
+                            d1 -= L[1] * np.rint(d1 / L[1])
+                            d2 -= L[2] * np.rint(d2 / L[2])
+                        r = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
+                        if r > r2:
+                            continue
+                        f0, f1, f2 = F[j, 0], F[j, 1], F[j, 2]
+                        if r < 1e-12 * a:  # the point sum skips coincident pairs: all of M(0)
+                            u0 += m_self * f0
+                            u1 += m_self * f1
+                            u2 += m_self * f2
+                            continue
+                        e0, e1, e2 = d0 / r, d1 / r, d2 / r
+                        if r < 2.0 * a:
+                            ci = m_self * (1.0 - 9.0 * r / (32.0 * a)) - inv8pi / r
+                            ce = m_self * 3.0 * r / (32.0 * a) - inv8pi / r
+                        else:
+                            x = min(max((r - r1) / (r2 - r1), 0.0), 1.0)
+                            fax = (1.0 - x * x * (3.0 - 2.0 * x)) * (2.0 * a * a / 3.0) * inv8pi / r ** 3
+                            ci = fax
+                            ce = -3.0 * fax
+                        ef = ce * (e0 * f0 + e1 * f1 + e2 * f2)
+                        u0 += ci * f0 + ef * e0
+                        u1 += ci * f1 + ef * e1
+                        u2 += ci * f2 + ef * e2
+        out[p, 0] += u0
+        out[p, 1] += u1
+        out[p, 2] += u2
+
+
 def rpy_pair_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_index: np.ndarray,
-                       a: float, box) -> np.ndarray:
+                        a: float, box) -> np.ndarray:
     """Return the velocity (P, 3) that turns the pair Stokeslets of nearby cells into RPY.
 
     The paper's pair mobility is the point Stokeslet (1/8 pi r)(I + e e). For r < 2a it
@@ -449,11 +526,37 @@ def rpy_pair_correction(tgt: np.ndarray, src: np.ndarray, F: np.ndarray, self_in
     added in full to RPY_TAPER[0] * a and tapered smoothly (cubic) to 0 at RPY_TAPER[1] * a
     (it is 0.1 % of the self-mobility at 8a). Minimum image in every periodic direction.
     """
-    from scipy.spatial import cKDTree
-
+    tgt = np.ascontiguousarray(np.asarray(tgt, float).reshape(-1, 3))
+    src = np.ascontiguousarray(np.asarray(src, float).reshape(-1, 3))
     out = np.zeros((len(tgt), 3))
     if len(src) == 0 or len(tgt) == 0:
         return out
+    r1, r2 = RPY_TAPER[0] * a, RPY_TAPER[1] * a
+    periodic = box is not None
+    if periodic:
+        L = np.asarray(box, float)
+        lo = np.zeros(3)
+        ss = np.mod(src, L)
+        ss = np.where(ss >= L, 0.0, ss)
+        ext = L
+    else:
+        L = np.ones(3)
+        lo = np.minimum(src.min(axis=0), tgt.min(axis=0))
+        ss = src
+        ext = np.maximum(src.max(axis=0), tgt.max(axis=0)) - lo + 1e-9
+    nc = np.maximum(np.floor(ext / r2), 1).astype(np.int64)
+    csize = ext / nc
+    ts = np.mod(tgt, L) if periodic else tgt
+    ts = np.where(ts >= L, 0.0, ts) if periodic else ts
+    idx = np.minimum(np.maximum(np.floor((ss - lo) / csize).astype(np.int64), 0), nc - 1)
+    cell = (idx[:, 0] * nc[1] + idx[:, 1]) * nc[2] + idx[:, 2]
+    order = np.argsort(cell, kind="stable").astype(np.int64)
+    cstart = np.zeros(int(np.prod(nc)) + 1, np.int64)
+    np.cumsum(np.bincount(cell, minlength=len(cstart) - 1), out=cstart[1:])
+    si = np.ascontiguousarray(np.broadcast_to(np.asarray(self_index, np.int64), (len(tgt),)))
+    _rpy_kernel(np.ascontiguousarray(ts), np.ascontiguousarray(ss), np.ascontiguousarray(F, dtype=float),
+                si, float(a), r1, r2, periodic, L, lo, csize, nc, cstart, order, out)
+    return out
     if box is not None:
         L = np.asarray(box, float)
         ts, ss = np.mod(tgt, L), np.mod(src, L)

@@ -329,6 +329,32 @@ def test_pair_mobility_is_rpy():
     assert not rpy_pair_correction(np.zeros((1, 3)), np.zeros((1, 3)), F, np.array([0]), a, None).any()
 
 
+@pytest.mark.parametrize("box", [None, (175.0, 50.0, 50.0), (30.0, 20.0, 26.0)])
+def test_pair_correction_sums_every_pair_once(box):
+    """The cell-list sum equals a brute-force sum over all (target, source) pairs, min image,
+    with self pairs left out (boxes with >= 3 and with fewer cells per axis, and free space)."""
+    from pbem.dynamics import rpy_pair_correction
+
+    rng = np.random.default_rng(4)
+    L = np.array(box) if box is not None else np.array([40.0, 30.0, 30.0])
+    src = rng.uniform(0, 1, (150, 3)) * L
+    tgt = np.vstack([src[:40], rng.uniform(-0.2, 1.2, (60, 3)) * L])
+    F = rng.standard_normal((150, 3))
+    si = np.full(100, -1)
+    si[:40] = np.arange(40)
+    u = rpy_pair_correction(tgt, src, F, si, 1.0, box)
+    want = np.zeros((100, 3))
+    for j in range(150):  # one source at the origin, all targets at their min-image offsets
+        d = tgt - src[j]
+        if box is not None:
+            d -= L * np.rint(d / L)
+        v = rpy_pair_correction(d, np.zeros((1, 3)), F[j][None], np.full(100, -1), 1.0, None)
+        v[si == j] = 0.0
+        want += v
+    assert np.abs(u - want).max() < 1e-12 * np.abs(want).max()
+    assert np.abs(want).max() > 0
+
+
 def test_dense_cluster_mobility_is_positive_definite():
     """300 cells in a ball of radius 5a (free space): RPY pairs keep the mobility SPD.
 
