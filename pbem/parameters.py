@@ -37,6 +37,12 @@ class QuadratureParams:
     # f_c of each stage; the base traction's flow keeps wall_sum_tol): measured error 5e-5 of
     # max|u| at 1e-3, 0.66x the wall-flow time of 1e-5 (docs/performance.md)
     response_sum_tol: float = 1e-3
+    # elements within wall_local_ratio diameters of a moving cell get the wall flow's local
+    # correction (the near-singular or mid rule); beyond, the far rule of the point sum. The
+    # operator keeps mid_ratio. Measured on the paper mesh against kernels.velocity: 4.1e-5
+    # of max|u| at 3.0 against 1.1e-5 at mid_ratio = 4.0, for half the local time
+    # (benchmarks/results/wallflow.txt); must be >= near_ratio
+    wall_local_ratio: float = 3.0
     # cells' coupling with the walls (pbem.blobs): a force-carrying cell's Stokeslet at the
     # wall nodes, and the velocity it takes from the walls' response, are spread over a blob
     # of radius cell_blob * mesh.size (exact point coupling beyond 2 * that from the walls).

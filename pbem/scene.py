@@ -444,6 +444,9 @@ def _parse_quadrature(q: Any) -> QuadratureParams:
                 raise InputError(key, f"must be in (0, 1), got {v!r}")
         else:
             vals[k] = _num(v, key, positive=True)
+    near = vals.get("near_ratio", QuadratureParams().near_ratio)
+    if vals.get("wall_local_ratio", QuadratureParams().wall_local_ratio) < near:
+        raise InputError("quadrature.wall_local_ratio", f"must be >= quadrature.near_ratio = {near:g}")
     if vals.get("near_levels", 1) > 4:
         raise InputError("quadrature.near_levels", "must be <= 4 (4^levels sub-triangles)")
     return QuadratureParams(**vals)

@@ -86,7 +86,8 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
         sums = PointSums(green, tol)
         wtol = solver.quad.wall_sum_tol
         n_q = 3 * solver.mesh.n_elements
-        wallflow = WallFlow(solver.mesh, green, solver.quad, PointSums(green, wtol)(n_q, 1000))
+        wallflow = WallFlow(solver.mesh, green, solver.quad, PointSums(green, wtol)(n_q, 1000),
+                            local_ratio=solver.quad.wall_local_ratio)
         base = response = None
         if green.periodic:
             from .pointsums import EwaldMeshSum
