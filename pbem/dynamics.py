@@ -437,6 +437,20 @@ class Dynamics:
 RPY_TAPER = (8.0, 12.0)
 
 
+@njit(cache=True, inline="always")
+def _neighbour_cell(i, c, n, periodic):
+    """Return the i-th (0..2) cell along an axis of n cells around cell c, or -1 if outside.
+
+    Fewer than 3 cells: cell i itself (each once). Periodic: wrapped; else clipped.
+    """
+    if n < 3:
+        return i
+    g = c + i - 1
+    if periodic:
+        return g % n
+    return g if 0 <= g < n else -1
+
+
 @njit(parallel=True, cache=True)
 def _rpy_kernel(ts, ss, F, self_index, a, r1, r2, periodic, L, lo, csize, nc, cstart, order, out):
     """Add the RPY pair correction at targets ts (P, 3) of forces F at ss (M, 3) to out (P, 3).
@@ -453,26 +467,17 @@ def _rpy_kernel(ts, ss, F, self_index, a, r1, r2, periodic, L, lo, csize, nc, cs
         c1 = min(max(int(math.floor((x1 - lo[1]) / csize[1])), 0), nc[1] - 1)
         c2 = min(max(int(math.floor((x2 - lo[2]) / csize[2])), 0), nc[2] - 1)
         u0 = u1 = u2 = 0.0
-        n0 = nc[0] if nc[0] < 3 else 3
-        n1 = nc[1] if nc[1] < 3 else 3
-        n2 = nc[2] if nc[2] < 3 else 3
-        for i0 in range(n0):
-            g0 = i0 if nc[0] < 3 else c0 + i0 - 1
-            if periodic:
-                g0 %= nc[0]
-            elif g0 < 0 or g0 >= nc[0]:
+        for i0 in range(min(nc[0], 3)):
+            g0 = _neighbour_cell(i0, c0, nc[0], periodic)
+            if g0 < 0:
                 continue
-            for i1 in range(n1):
-                g1 = i1 if nc[1] < 3 else c1 + i1 - 1
-                if periodic:
-                    g1 %= nc[1]
-                elif g1 < 0 or g1 >= nc[1]:
+            for i1 in range(min(nc[1], 3)):
+                g1 = _neighbour_cell(i1, c1, nc[1], periodic)
+                if g1 < 0:
                     continue
-                for i2 in range(n2):
-                    g2 = i2 if nc[2] < 3 else c2 + i2 - 1
-                    if periodic:
-                        g2 %= nc[2]
-                    elif g2 < 0 or g2 >= nc[2]:
+                for i2 in range(min(nc[2], 3)):
+                    g2 = _neighbour_cell(i2, c2, nc[2], periodic)
+                    if g2 < 0:
                         continue
                     cell = (g0 * nc[1] + g1) * nc[2] + g2
                     for kk in range(cstart[cell], cstart[cell + 1]):

@@ -416,6 +416,9 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
         tc = min(1.0, max(0.0, -(ua0 * ab0 + ua1 * ab1 + ua2 * ab2) / lab2))
         dc2 = (ua0 + tc * ab0) ** 2 + (ua1 + tc * ab1) ** 2 + (ua2 + tc * ab2) ** 2
         ntp = _graded_edges(tc, math.sqrt(dc2 + delta * delta) / lab, grading, tedges)
+        # barycentric coordinates of the vertices pa and pb
+        ea0, ea1, ea2 = 1.0 if ka == 0 else 0.0, 1.0 if ka == 1 else 0.0, 1.0 if ka == 2 else 0.0
+        eb0, eb1, eb2 = 1.0 if kb == 0 else 0.0, 1.0 if kb == 1 else 0.0, 1.0 if kb == 2 else 0.0
         for ip in range(nsp):
             s0 = sedges[ip]
             ds = sedges[ip + 1] - s0
@@ -427,23 +430,11 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
                     for qt in range(ns):
                         t = t0 + dt * gs[qt]
                         # barycentric of y = p + s((1-t)(pa-p) + t(pb-p))
-                        b0 = (1.0 - s) * bp0
-                        b1 = (1.0 - s) * bp1
-                        b2 = (1.0 - s) * bp2
                         wa = s * (1.0 - t)
                         wb = s * t
-                        if ka == 0:
-                            b0 += wa
-                        elif ka == 1:
-                            b1 += wa
-                        else:
-                            b2 += wa
-                        if kb == 0:
-                            b0 += wb
-                        elif kb == 1:
-                            b1 += wb
-                        else:
-                            b2 += wb
+                        b0 = (1.0 - s) * bp0 + wa * ea0 + wb * eb0
+                        b1 = (1.0 - s) * bp1 + wa * ea1 + wb * eb1
+                        b2 = (1.0 - s) * bp2 + wa * ea2 + wb * eb2
                         rx = x0 - (b0 * v00 + b1 * v10 + b2 * v20)
                         ry = x1 - (b0 * v01 + b1 * v11 + b2 * v21)
                         rz = x2 - (b0 * v02 + b1 * v12 + b2 * v22)
