@@ -107,8 +107,10 @@ def net_forces(n: int, rows: np.ndarray, d: np.ndarray, r: np.ndarray, f: np.nda
         return F
     # r > 0 always: a bond forms at r >= L0 > 0 only between distinct cells; guard anyway
     t = (f / np.maximum(r, 1e-300))[:, None] * d
-    np.add.at(F, rows[:, 0], t)
-    np.add.at(F, rows[:, 1], -t)
+    # bincount, not np.add.at: ~10x faster, and this runs twice per bond sub-step
+    for c in range(3):
+        F[:, c] = (np.bincount(rows[:, 0], weights=t[:, c], minlength=n)
+                   - np.bincount(rows[:, 1], weights=t[:, c], minlength=n))
     return F
 
 
