@@ -61,10 +61,10 @@ the number of threads.
 from __future__ import annotations
 
 import math
-import os
 import time
 from dataclasses import asdict, dataclass
 
+import numba
 import numpy as np
 import scipy.fft as sfft
 from numba import njit, prange
@@ -79,7 +79,13 @@ from pbem.numba_cache import drop_stale  # noqa: E402
 drop_stale(__file__, "greens.py")
 
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
-FFT_WORKERS = os.cpu_count() or 1  # threads of the mesh part's FFTs (the bits do not depend on it)
+# threads of the mesh part's FFTs (the bits do not depend on it); None: numba's thread count,
+# so NUMBA_NUM_THREADS (e.g. one per MPI rank) sets both
+FFT_WORKERS: int | None = None
+
+
+def _fft_workers() -> int:
+    return FFT_WORKERS or numba.get_num_threads()
 
 
 # --------------------------------------------------------------------------------------
@@ -1069,10 +1075,11 @@ class EwaldMeshSum:
         self._spread_time = time.perf_counter() - t0
         # pocketfft transforms each grid line alone, so the bits do not depend on how lines are
         # split among threads (tests/test_pointsums.py checks 1, 2 and 3 workers)
-        hh = sfft.rfftn(grid, axes=(1, 2, 3), workers=FFT_WORKERS)
+        hh = sfft.rfftn(grid, axes=(1, 2, 3), workers=_fft_workers())
         del grid
         _kmul_kernel(hh, self._wk, self._kx, self._ky, self._kz)
-        grid = np.ascontiguousarray(sfft.irfftn(hh, s=tuple(int(v) for v in n), axes=(1, 2, 3), workers=FFT_WORKERS))
+        grid = np.ascontiguousarray(sfft.irfftn(hh, s=tuple(int(v) for v in n), axes=(1, 2, 3),
+                                                workers=_fft_workers()))
         return grid
 
     def _gather(self, grid: np.ndarray, tw: np.ndarray, s: np.ndarray, F: np.ndarray) -> np.ndarray:
