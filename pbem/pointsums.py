@@ -54,8 +54,8 @@ as a plain evaluate() with the same parameters.
 Determinism: every kernel writes each output element from one thread, in a summation order
 fixed by the inputs (targets in prange, sources in input / cell-sorted order; the spreading
 loop is parallel over grid planes, each plane summing its points in bucket order), and the
-FFTs transform each grid line alone on whichever thread, so results are bit-identical from call to call and independent of
-the number of threads.
+FFTs transform each grid line alone on whichever thread, so results are bit-identical from
+call to call and independent of the number of threads.
 """
 
 from __future__ import annotations
