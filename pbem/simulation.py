@@ -409,6 +409,7 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "point_sums": flow.sums.describe() if flow.sums else None,
         "node_point_sums": (flow.node_sums.describe()
                             if flow.node_sums is not None and flow.node_sums is not flow.sums else None),
+        "wall_flow": flow.wallflow.describe() if flow.wallflow is not None else None,
         "cell_wall_blob_radius": flow.blobs.eps if flow.blobs is not None else None,
         "influx_density_per_area": (scene.cells.influx_rate / (scene.box[1] * scene.box[2])
                                     if scene.box else None),

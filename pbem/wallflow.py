@@ -411,40 +411,31 @@ class WallFlow:
     def velocity_base(self, points: np.ndarray) -> np.ndarray:
         """Return velocity(points, f0) for the f0 of set_base (to the point sums' tolerance; equal bits
         when set_base used this WallFlow's own point sum)."""
-        if getattr(self, "_base", None) is None:
-            raise RuntimeError("WallFlow.velocity_base: call set_base(f0) first")
-        f0, F, ps, prep = self._base
+        f0 = self._base_parts("velocity_base")[0]
         pts = self._check_points(points)
         t0 = time.perf_counter()
         loc, s = self.local_correction(pts, f0, return_self_index=True)
         t1 = time.perf_counter()
-        if prep is not None:
-            far = prep.evaluate(pts, s)
-        else:
-            far = ps.evaluate(self._src, F, pts, self_index=s)
-        far = np.asarray(far, dtype=np.float64).reshape(-1, 3)
+        far = self._far_base(pts, s)
         self.last.update({"sources_s": 0.0, "point_sum_s": time.perf_counter() - t1,
                           "total_s": time.perf_counter() - t0})
         return PREFACTOR * far + loc
 
     def velocity_with_base(self, points: np.ndarray, fc: np.ndarray, point_sum=None) -> np.ndarray:
-        """Return velocity(points, f0 + fc) (P, 3): f0's far part from set_base's grid, fc's by point_sum.
+        """Return velocity(points, f0 + fc) (P, 3): f0's far part from set_base's grid, fc's by a point sum.
 
-        One local correction for f0 + fc (it is linear in f); the far part of the correction
-        traction fc (N, 3) goes through point_sum (default this WallFlow's own), which may be
-        looser than the base's: fc's flow is a small part of the velocity (docs/performance.md).
-        Default: response_sum if set, else point_sum.
+        One local correction for f0 + fc (it is linear in f). The far part of the correction
+        traction fc (N, 3) goes through point_sum, else response_sum if set, else this
+        WallFlow's point_sum. It may be looser than the base's: fc's flow is a small part of
+        the velocity (docs/performance.md).
         """
-        if getattr(self, "_base", None) is None:
-            raise RuntimeError("WallFlow.velocity_with_base: call set_base(f0) first")
-        f0, F0, ps0, prep = self._base
+        f0 = self._base_parts("velocity_with_base")[0]
         pts = self._check_points(points)
         fc = self._check_f(fc)
         t0 = time.perf_counter()
         loc, s = self.local_correction(pts, f0 + fc, return_self_index=True)
         t1 = time.perf_counter()
-        far = prep.evaluate(pts, s) if prep is not None else ps0.evaluate(self._src, F0, pts, self_index=s)
-        far = np.asarray(far, dtype=np.float64).reshape(-1, 3)
+        far = self._far_base(pts, s)
         t2 = time.perf_counter()
         ps = point_sum if point_sum is not None else self.response_sum
         ps = ps if ps is not None else self.point_sum
@@ -455,6 +446,17 @@ class WallFlow:
                           "response_s": t3 - t2, "total_s": t3 - t0})
         return PREFACTOR * far + loc
 
+    def _base_parts(self, caller: str):
+        if getattr(self, "_base", None) is None:
+            raise RuntimeError(f"WallFlow.{caller}: call set_base(f0) first")
+        return self._base
+
+    def _far_base(self, pts: np.ndarray, s) -> np.ndarray:
+        """Return the base traction's far part (P, 3) at pts: the prepared grid, or the point sum."""
+        _, F, ps, prep = self._base
+        far = prep.evaluate(pts, s) if prep is not None else ps.evaluate(self._src, F, pts, self_index=s)
+        return np.asarray(far, dtype=np.float64).reshape(-1, 3)
+
     def describe(self) -> dict:
         """Return a JSON-ready description (sizes, rules, radii, set-up time, last call's split)."""
         return {"periodic": self.periodic, "n_nodes": int(self.mesh.n_nodes),
@@ -464,6 +466,8 @@ class WallFlow:
                 "mid_ratio": float(self.quad.mid_ratio), "local_ratio": self.local_ratio,
                 "local_radius": float(self._radius), "remainder_correction": self.remainder_correction,
                 "grading": self.grading, "point_sum": type(self.point_sum).__name__,
+                "response_sum": (self.response_sum.describe() if hasattr(self.response_sum, "describe")
+                                 else None),
                 "setup_s": self.setup_s, "last_call": dict(self.last)}
 
     # ----------------------------------------------------------------------- internals
