@@ -59,6 +59,19 @@ def _g6(rx, ry, rz):
 
 
 @njit(cache=True, inline="always")
+def _add_point(acc, c0, c1, c2, g0, g1, g2, g3, g4, g5):
+    """Add c_m (g0..g5) to row m of acc (3, 6): one quadrature point's Stokeslet, P1-weighted."""
+    for m in range(3):
+        cm = c0 if m == 0 else (c1 if m == 1 else c2)
+        acc[m, 0] += cm * g0
+        acc[m, 1] += cm * g1
+        acc[m, 2] += cm * g2
+        acc[m, 3] += cm * g3
+        acc[m, 4] += cm * g4
+        acc[m, 5] += cm * g5
+
+
+@njit(cache=True, inline="always")
 def _nint(v):
     """Return the nearest integer to v as float (ties up; the same rule everywhere)."""
     return math.floor(v + 0.5)
@@ -76,14 +89,7 @@ def _apply_rule(xx, xy, xz, verts, e, bary, w, scale, acc):
         yz = b0 * verts[e, 0, 2] + b1 * verts[e, 1, 2] + b2 * verts[e, 2, 2]
         g0, g1, g2, g3, g4, g5 = _g6(xx - yx, xy - yy, xz - yz)
         c = scale * w[q]
-        for m in range(3):
-            cm = c * bary[q, m]
-            acc[m, 0] += cm * g0
-            acc[m, 1] += cm * g1
-            acc[m, 2] += cm * g2
-            acc[m, 3] += cm * g3
-            acc[m, 4] += cm * g4
-            acc[m, 5] += cm * g5
+        _add_point(acc, c * bary[q, 0], c * bary[q, 1], c * bary[q, 2], g0, g1, g2, g3, g4, g5)
 
 
 @njit(cache=True)
@@ -442,14 +448,7 @@ def _near_singular(x, verts, e, areas, gs, gw, grading, scale, acc):
                             continue  # a measure-zero point of an integrable singularity
                         g0, g1, g2, g3, g4, g5 = _g6(rx, ry, rz)
                         c = scale * 2.0 * sub * s * ds * dt * gw[qs] * gw[qt]
-                        for m in range(3):
-                            cm = c * (b0 if m == 0 else (b1 if m == 1 else b2))
-                            acc[m, 0] += cm * g0
-                            acc[m, 1] += cm * g1
-                            acc[m, 2] += cm * g2
-                            acc[m, 3] += cm * g3
-                            acc[m, 4] += cm * g4
-                            acc[m, 5] += cm * g5
+                        _add_point(acc, c * b0, c * b1, c * b2, g0, g1, g2, g3, g4, g5)
 
 
 @njit(parallel=True, cache=True)
