@@ -27,6 +27,8 @@ from .scene import Scene
 from .walls import downstream_face, nearest_wall, push_out
 
 INV8PI = 1.0 / (8.0 * math.pi)
+MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
+MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 
 
 class CoupledFlow:
@@ -119,6 +121,13 @@ class RunState:
     n_left: int = 0             # cells that left through x = Lx, cumulative
     n_pushed: int = 0           # cell centres moved out of a body, cumulative
     connected: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ids
+    # adaptive rk2 (Dynamics.advance): the next sub-step is dt / 2^level; streak counts the
+    # sub-steps in a row at this level with a small indicator, and at streak >= wait the
+    # sub-step doubles; grown = 1 from then until a sub-step of the new size is taken
+    level: int = 0
+    streak: int = 0
+    wait: int = 1
+    grown: int = 0
 
     def arrays(self) -> tuple[dict, dict]:
         """Return (arrays, attrs) for a checkpoint."""
@@ -127,7 +136,8 @@ class RunState:
                   "damper": self.bonds.damper, "connected": self.connected}
         attrs = {"step": self.step, "next_id": self.cells.next_id, "n_entered": self.n_entered,
                  "n_detachments": self.n_detachments, "n_shed": self.n_shed,
-                 "n_left": self.n_left, "n_pushed": self.n_pushed,
+                 "n_left": self.n_left, "n_pushed": self.n_pushed, "level": self.level,
+                 "streak": self.streak, "wait": self.wait, "grown": self.grown,
                  "rng_state": json.dumps(self.rng.bit_generator.state)}
         return arrays, attrs
 
@@ -142,7 +152,10 @@ class RunState:
                           np.asarray(arrays["rest"], float), np.asarray(arrays["damper"], float))
         return cls(int(attrs["step"]), cells, bonds, rng, int(attrs["n_entered"]),
                    int(attrs["n_detachments"]), int(attrs["n_shed"]), int(attrs["n_left"]),
-                   int(attrs["n_pushed"]), np.asarray(arrays["connected"], np.int64))
+                   int(attrs["n_pushed"]), np.asarray(arrays["connected"], np.int64),
+                   # checkpoints from before adaptive rk2 start it afresh
+                   *(int(attrs.get(k, d)) for k, d in (("level", 0), ("streak", 0),
+                                                        ("wait", 1), ("grown", 0))))
 
 
 class Dynamics:
@@ -157,7 +170,11 @@ class Dynamics:
         self.warn = warn
         self.stiff_warned = False
         self.multirate = True  # False: plain Heun even when stiff (tests show why not)
-        self.last_max_speed = 0.0  # largest cell speed over the last step, a U-units
+        self.last_max_speed = 0.0  # largest cell speed over the last step dt, a U-units
+        self.last_error = 0.0  # the last sub-step's error indicator, a (see _difference)
+        self.last_substeps = 1  # sub-steps taken by the last step dt (adaptive rk2)
+        self.tol_warned = False
+        self.counts: dict[str, int] = defaultdict(int)  # steps (sub-steps taken), rejected
         self.fast_warned = False
         self.ad = scene.adhesion
         self.radius = scene.cells.radius
@@ -206,70 +223,126 @@ class Dynamics:
         q_max = int(q.max()) if len(q) else 0
         return q_max, q_max * self.ad.k * self.mobility + self.ad.k / self.ad.c
 
-    def substeps(self, st: RunState) -> int:
-        """Return the number of bond sub-steps per step that keeps lambda h <= 1 (see advance)."""
+    def substeps(self, st: RunState, h: float | None = None) -> int:
+        """Return the number of bond sub-steps per step h (default dt) that keeps lambda h <= 1."""
         if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
             return 1
-        return max(1, int(math.ceil(self.stiffness(st)[1] * self.dt)))
+        return max(1, int(math.ceil(self.stiffness(st)[1] * (h or self.dt))))
 
     def advance(self, st: RunState) -> None:
         """Move positions and dashpots over one step dt with the topology frozen.
 
-        rk2: Heun's method. When the bonds are stiff (lambda dt > 1, lambda = q k/(6 pi a)
+        With time.tol > 0 (rk2) the step is taken as 2^l equal sub-steps, l = st.level:
+        - a sub-step whose error indicator (_difference: the second-order result against its
+          first-order predictor, a) exceeds tol is taken again at half the size;
+        - the sub-step doubles after st.wait sub-steps in a row with indicator below tol / 5
+          (~0.8 tol at twice the size, the indicator being O(h^2)), at one that ends on the
+          coarser grid;
+        - st.wait doubles (to MAX_WAIT) each time a doubled sub-step fails at once and halves
+          when it holds, so a step held back by stability, not accuracy, does not pay a
+          rejected try every step.
+        Dense clusters need this: there the flow of the other cells (explicit in the multirate
+        step, _try) moves a cluster faster than its own drag does, and dt = 0.05 amplifies
+        that mode (docs/dynamics.md, "Adaptive sub-steps"). tol = 0: one step dt.
+        """
+        tol = self.scene.time.tol
+        self.last_max_speed, self.last_substeps = 0.0, 0  # over this step's sub-steps
+        if tol <= 0 or self.scene.time.scheme != "rk2":
+            x1, s1, err = self._try(st, self.dt)
+            self._commit(st, x1, s1, err, self.dt)
+            return
+        ticks, done = 1 << MAX_LEVEL, 0
+        while done < ticks:
+            lev = st.level
+            h = self.dt / (1 << lev)
+            x1, s1, err = self._try(st, h)
+            if err > tol and lev < MAX_LEVEL:
+                if st.grown:  # just doubled, and failed at once: wait longer next time
+                    st.wait = min(2 * st.wait, MAX_WAIT)
+                st.level, st.streak, st.grown = lev + 1, 0, 0
+                self.counts["rejected"] += 1
+                continue
+            if err > tol and self.warn is not None and not self.tol_warned:
+                self.tol_warned = True
+                self.warn(f"warning: at t = {st.step * self.dt:g} the error indicator "
+                          f"{err:.3g} a exceeds time.tol = {tol:g} even at dt / {1 << MAX_LEVEL}; "
+                          f"taken anyway")
+            self._commit(st, x1, s1, err, h)
+            done += ticks >> lev
+            if st.grown:  # the doubled sub-step held
+                st.wait, st.grown = max(1, st.wait // 2), 0
+            st.streak = st.streak + 1 if 5.0 * err < tol else 0
+            if lev > 0 and st.streak >= st.wait and done % (ticks >> (lev - 1)) == 0:
+                st.level, st.streak, st.grown = lev - 1, 0, 1
+
+    def _commit(self, st: RunState, x1, s1, err: float, h: float) -> None:
+        """Take a tried (sub-)step: new positions and dashpots, its speed and indicator."""
+        mob = np.flatnonzero(st.cells.state != C.WALL)
+        self._speed(st.cells.pos, x1, mob, st, h)
+        st.cells.pos, st.bonds.damper = x1, s1
+        self.last_error = err
+        self.last_substeps += 1
+        self.counts["steps"] += 1
+
+    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (positions (n, 3), dashpots (m,), error indicator, a) after a step h; st unchanged.
+
+        rk2: Heun's method. When the bonds are stiff (lambda h > 1, lambda = q k/(6 pi a)
         + k/c for the cell with most bonds, q) the step is multirate instead: the flow
         velocity (walls, other cells; the expensive part) is evaluated twice per step as in
         Heun — at the start and at a predicted end — and, linear in time between the two,
-        drives n = ceil(lambda dt) Heun sub-steps of the cheap, stiff local part
-        (F/(6 pi a) and the dashpots). Second order in dt, and stable where plain Heun is not
-        (lambda dt > 2). euler: forward Euler (for order tests).
+        drives n = ceil(lambda h) Heun sub-steps of the cheap, stiff local part
+        (F/(6 pi a) and the dashpots). Second order in h, and stable where plain Heun is not
+        (lambda h > 2). euler: forward Euler (for order tests; indicator 0).
         """
-        cells, bonds, dt = st.cells, st.bonds, self.dt
+        cells, bonds = st.cells, st.bonds
         mob = np.flatnonzero(cells.state != C.WALL)
         rows = cells.rows(bonds.pairs)
         x0, s0 = cells.pos, bonds.damper
-        n_sub = self.substeps(st)
+        n_sub = self.substeps(st, h)
         self.timers["substeps"] += n_sub
         if n_sub == 1:
             v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
             x1 = x0.copy()
-            x1[mob] += dt * v0
-            s1 = s0 + dt * g0
-            if self.scene.time.scheme == "rk2":  # Heun: the trapezoid of the two stage rates
-                v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)
-                x1 = x0.copy()
-                x1[mob] += (0.5 * dt) * (v0 + v1)
-                s1 = s0 + (0.5 * dt) * (g0 + g1)
-            cells.pos, bonds.damper = x1, s1
-            self._speed(x0, x1, mob, st)
-            return
+            x1[mob] += h * v0
+            s1 = s0 + h * g0
+            if self.scene.time.scheme != "rk2":
+                return x1, s1, 0.0
+            xe, se = x1, s1
+            v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)  # Heun: the trapezoid
+            x1 = x0.copy()
+            x1[mob] += (0.5 * h) * (v0 + v1)
+            s1 = s0 + (0.5 * h) * (g0 + g1)
+            return x1, s1, _difference(x1[mob], xe[mob], s1, se)
         F0, _ = self.forces(cells, bonds, x0, s0, rows)
         h0 = self.hydro(cells, x0, F0, mob)
-        xp, sp = self._local(cells, bonds, x0, s0, rows, mob, h0, h0, n_sub)  # predictor
+        xp, sp = self._local(cells, bonds, x0, s0, rows, mob, h0, h0, n_sub, h)  # predictor
         Fp, _ = self.forces(cells, bonds, xp, sp, rows)
         h1 = self.hydro(cells, xp, Fp, mob)
-        cells.pos, bonds.damper = self._local(cells, bonds, x0, s0, rows, mob, h0, h1, n_sub)
-        self._speed(x0, cells.pos, mob, st)
+        x1, s1 = self._local(cells, bonds, x0, s0, rows, mob, h0, h1, n_sub, h)
+        return x1, s1, _difference(x1[mob], xp[mob], s1, sp)
 
-    def _speed(self, x0, x1, mob, st: RunState) -> None:
-        """Record the largest cell speed of the step; warn once when it is implausibly large.
+    def _speed(self, x0, x1, mob, st: RunState, h: float) -> None:
+        """Record the largest cell speed of a (sub-)step h; warn once when it is implausibly large.
 
         Cells are carried by a flow of speed ~|v_inf|; bond forces add F/(6 pi a). Speeds of
         20 |v_inf| and more have so far meant an unstable step (dense clusters, docs/dynamics.md).
         """
-        v = float(np.sqrt(((x1[mob] - x0[mob]) ** 2).sum(axis=1)).max()) / self.dt if len(mob) else 0.0
-        self.last_max_speed = v
+        v = float(np.sqrt(((x1[mob] - x0[mob]) ** 2).sum(axis=1)).max()) / h if len(mob) else 0.0
+        self.last_max_speed = max(self.last_max_speed, v)
         ref = max(float(np.linalg.norm(self.scene.flow)), 1e-12)
         if v > 20.0 * ref and self.warn is not None and not self.fast_warned:
             self.fast_warned = True
             self.warn(f"warning: at t = {(st.step + 1) * self.dt:g} a cell moved at {v:.3g} a per unit "
-                      f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt")
+                      f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt "
+                      f"or time.tol")
 
-    def _local(self, cells, bonds, x0, s0, rows, mob, h0, h1, n):
-        """Integrate dX/dt = h(t) + F/(6 pi a), dx2/dt = f/c over dt by n Heun sub-steps.
+    def _local(self, cells, bonds, x0, s0, rows, mob, h0, h1, n, dt):
+        """Integrate dX/dt = u(t) + F/(6 pi a), dx2/dt = f/c over dt by n Heun sub-steps.
 
-        h(t) is linear from h0 (t = 0) to h1 (t = dt), the flow velocity of the mobile rows.
+        u(t) is linear from h0 (t = 0) to h1 (t = dt), the flow velocity of the mobile rows.
         """
-        h = self.dt / n
+        h = dt / n
         x, s = x0.copy(), s0.copy()
         for j in range(n):
             ha = h0 + (h1 - h0) * (j / n)
@@ -417,7 +490,7 @@ class Dynamics:
                 "n_cells": cells.n, "n_bonds": st.bonds.m, "n_detachments": st.n_detachments,
                 "n_shed": st.n_shed, "n_wall": int((cells.state == C.WALL).sum()),
                 "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left,
-                "max_speed": self.last_max_speed}
+                "max_speed": self.last_max_speed, "substeps": self.last_substeps}
 
     def snapshot_extras(self, st: RunState) -> tuple[dict, dict]:
         """Return per-cell and per-bond extra fields for a snapshot (force, tension)."""
@@ -428,6 +501,17 @@ class Dynamics:
         F = C.net_forces(cells.n, rows, d, r, f)
         conn = np.isin(cells.ids, st.connected).astype(np.int8)
         return {"force": F, "connected": conn}, {"tension": f, "length": r}
+
+
+def _difference(x, xp, s, sp) -> float:
+    """Return the largest |x - xp| (cell positions, rows) or |s - sp| (dashpots), a.
+
+    Between Heun's result and its Euler predictor (or the multirate step and its predictor
+    with the flow frozen at the start) this is the local error estimate of the first-order
+    step, O(dt^2): Heun-Euler's embedded pair.
+    """
+    e = float(np.sqrt(((x - xp) ** 2).sum(axis=1)).max()) if len(x) else 0.0
+    return max(e, float(np.abs(s - sp).max())) if len(s) else e
 
 
 # the a^2 term of RPY beyond 2a is kept in full to 8a and tapered to 0 at 12a: on random

@@ -4,7 +4,8 @@ Layout of run.h5:
 
     /                      attrs: whatever the caller passed to RunFile.create
     /series/<column>       1-D resizable, one row per output time (float64, or int64 for
-                           columns whose first value was an integer); at least SERIES_REQUIRED
+                           columns whose first value was an integer); at least SERIES_REQUIRED;
+                           a column new to a restarted file holds -1 (int) / NaN before it
     /snapshots             attr state_names (JSON {"0": "free", ...})
     /snapshots/000000/     attr t (written last: a snapshot without it is incomplete),
                            id (n,) int64, position (n,3) float64, state (n,) int8,
@@ -74,6 +75,7 @@ class RunFile:
         self._pending: list[dict[str, Any]] = []  # series rows not yet in the file
         self._steps: dict[int, str] = {}  # k -> the snapshot's XDMF text, made once
         self._next_k = 0
+        self._restarted = False  # reopened by open_for_restart: new columns may be added
 
     # -- opening ----------------------------------------------------------------------------
     @classmethod
@@ -146,6 +148,7 @@ class RunFile:
                     series[c].resize((n,))
             self._columns = {c: series[c].dtype for c in series}
             self._nrows = n
+        self._restarted = True
         self._reload_grids()
         f.flush()
         self._write_xdmf()
@@ -171,6 +174,9 @@ class RunFile:
                 g.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dt, chunks=(1024,))
             self._columns = cols
         else:
+            extra = sorted(set(row) - set(self._columns))
+            if extra and self._restarted and not set(self._columns) - set(row):
+                self._add_columns(extra, row)
             if set(row) != set(self._columns):
                 extra = sorted(set(row) - set(self._columns))
                 missing = sorted(set(self._columns) - set(row))
@@ -180,6 +186,18 @@ class RunFile:
         self._pending.append(values)
         if len(self._pending) >= _SERIES_BUFFER:
             self._write_series()
+
+    def _add_columns(self, names: list[str], row: dict) -> None:
+        """Add series columns new in this version to a restarted file; earlier rows get -1 / NaN."""
+        self._write_series()
+        g = self._f["series"]
+        for k in names:
+            _check_name(k, "series column")
+            dt = np.dtype(np.int64) if _is_int(row[k]) else np.dtype(np.float64)
+            ds = g.create_dataset(k, shape=(self._nrows,), maxshape=(None,), dtype=dt,
+                                  chunks=(1024,))
+            ds[...] = -1 if dt.kind == "i" else np.nan
+            self._columns[k] = dt
 
     def _write_series(self) -> None:
         """Move the buffered series rows into the file (one resize per column)."""

@@ -31,7 +31,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall"}
-_TIME_KEYS = {"t_end", "dt", "scheme"}
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "euler")
@@ -108,6 +108,7 @@ class TimeSpec:
     t_end: float
     dt: float = 0.05
     scheme: str = "rk2"
+    tol: float = 0.2  # rk2: largest error indicator per sub-step, a; 0 = fixed steps dt
 
     @property
     def n_steps(self) -> int:
@@ -317,7 +318,8 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if scheme not in SCHEMES:
         raise InputError("time.scheme", f"must be one of {', '.join(SCHEMES)}, got {scheme!r}")
     _multiple_of(t_end, dt, "time.t_end")
-    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme)
+    tol = _num(tm.get("tol", TimeSpec.tol), "time.tol", nonneg=True)
+    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol)
 
     out = _table(raw.get("output", {}), "output")
     _check_keys(out, _OUTPUT_KEYS, "output.")

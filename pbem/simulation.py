@@ -367,7 +367,8 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool) 
         m = dyn.metrics(st) if bar.tty or st.step % 50 == 0 else None
         if m is not None:
             bar.update(st.step, f"t={st.step * dt:.2f} cells {st.cells.n} bonds {st.bonds.m} "
-                                f"N {m['n_adherent']} l_st {m['streamer_length']:.1f}")
+                                f"N {m['n_adherent']} l_st {m['streamer_length']:.1f}"
+                                + (f" dt/{1 << st.level}" if st.level else ""))
     bar.close()
     wall_s = time.perf_counter() - t0
     return {"steps": st.step - n0, "loop_s": wall_s, "max_cells": max_cells,
@@ -404,6 +405,9 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "per_step_s": loop["loop_s"] / steps,
         "per_step_breakdown_s": {k: v / steps for k, v in sorted(tm.items())},
         "mean_bond_substeps": substeps / steps,  # > 1: the multirate rk2 step was active
+        "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (Dynamics.advance)
+        "mean_substeps": dyn.counts.get("steps", steps) / steps,
+        "rejected_substeps": int(dyn.counts.get("rejected", 0)),
         "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
         "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
         "point_sums": flow.sums.describe() if flow.sums else None,

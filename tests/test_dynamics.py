@@ -15,14 +15,17 @@ from pbem.simulation import PointSums, run_dynamic
 
 
 def bond_scene(k=10.0, c=20.0, r0=2.5, r_ad=3.0, r_det=12.0, dt=0.01, t_end=1.0,
-               scheme="rk2", every=None, extra_cells=()):
-    """A wall cell at the origin and a cell r0 downstream in uniform flow U = 1 (unbounded)."""
+               scheme="rk2", every=None, extra_cells=(), tol=0.0):
+    """A wall cell at the origin and a cell r0 downstream in uniform flow U = 1 (unbounded).
+
+    Fixed steps dt by default (tol = 0): these tests measure the scheme itself.
+    """
     place = [{"position": [0.0, 0.0, 0.0], "state": "wall"},
              {"position": [r0, 0.0, 0.0], "state": "free"}, *extra_cells]
     raw = {"domain": {"flow": [1.0, 0.0, 0.0]},
            "cells": {"radius": 1.0, "place": place},
            "adhesion": {"k": k, "c": c, "r_ad": r_ad, "r_det": r_det},
-           "time": {"t_end": t_end, "dt": dt, "scheme": scheme},
+           "time": {"t_end": t_end, "dt": dt, "scheme": scheme, "tol": tol},
            "output": {"every": every or t_end, "checkpoint_every": t_end}}
     return parse_scene(raw)
 
@@ -236,6 +239,24 @@ def test_restart_is_bit_for_bit(tmp_path):
     assert sa["n_bonds"].max() > 0  # the run did exercise bonds
 
 
+def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
+    """The dense cluster with time.tol: a checkpoint mid-way holds the step control too."""
+    full, half = tmp_path / "full", tmp_path / "half"
+    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5)), full, progress=lambda m: None)
+    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 0.5, 0.1, 0.5)), half, progress=lambda m: None)
+    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5)), half, restart=half / "run.h5",
+                progress=lambda m: None)
+    a, sa = _snapshots(full / "run.h5")
+    b, sb = _snapshots(half / "run.h5")
+    assert a.keys() == b.keys()
+    for k in a:
+        for n in a[k][1]:
+            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
+    for n in sa:
+        assert np.array_equal(sa[n], sb[n]), n
+    assert sa["substeps"][sa["t"] > 0.5].max() > 1  # the step control was active after the stop
+
+
 PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
 
 
@@ -283,7 +304,10 @@ def test_wall_adherent_cells_appendix_a1(tmp_path, monkeypatch):
 
 
 class TestStiffBonds:
-    """k* = 1000: lambda dt = 2.7 at dt = 0.05, beyond Heun's limit of 2; the multirate step holds."""
+    """k* = 1000: lambda dt = 2.7 at dt = 0.05, beyond Heun's limit of 2; the multirate step holds.
+
+    Fixed steps (time.tol = 0); with tol > 0 plain Heun would halve its way to stability too.
+    """
 
     k, c, r0, dt, T = 1000.0, 1000.0, 2.5, 0.05, 3.0
 
@@ -301,6 +325,56 @@ class TestStiffBonds:
     def test_multirate_matches_exact(self):
         exact = single_bond_exact(self.T, self.k, self.c, self.r0)
         assert abs(self._final(True) - exact) < 1e-3 * exact
+
+
+def cluster_raw(dt, tol, t_end, every=None, checkpoint=None):
+    """40 free cells within 1.5a of a wall cell at the origin, in uniform flow (unbounded)."""
+    rng = np.random.default_rng(2)
+    p = rng.normal(size=(40, 3))
+    p *= (1.5 * rng.random(40) ** (1 / 3) / np.linalg.norm(p, axis=1))[:, None]
+    place = [{"position": [0.0, 0.0, 0.0], "state": "wall"}]
+    place += [{"position": [float(v) for v in q], "state": "free"} for q in p]
+    return {"domain": {"flow": [1.0, 0.0, 0.0]}, "cells": {"radius": 1.0, "place": place},
+            "adhesion": {"k": 100.0, "c": 1000.0, "r_ad": 3.0, "r_det": 1e3},
+            "time": {"t_end": t_end, "dt": dt, "tol": tol},
+            "output": {"every": every or t_end, "checkpoint_every": checkpoint or t_end}}
+
+
+class TestDenseCluster:
+    """40 cells within 1.5a, bonded to each other and to a wall cell, in uniform flow (unbounded).
+
+    The cluster's collective mobility is ~40 times a cell's own, and the multirate step takes
+    the other cells' flow explicitly: at dt = 0.05 (lambda dt = 10 for the cluster mode) fixed
+    steps diverge, as the paper run did at t* ~ 537 (docs/dynamics.md). The adaptive rk2 step
+    (time.tol = 0.2a) must stay on the converged trajectory (fixed dt = 0.05 / 32) to tol.
+    """
+
+    T = 2.0
+
+    def _run(self, dt, tol):
+        dyn, st = make(parse_scene(cluster_raw(dt, tol, self.T)))
+        run_steps(dyn, st, int(round(self.T / dt)))
+        return st, dyn
+
+    @classmethod
+    def reference(cls):
+        if not hasattr(cls, "_ref"):
+            st, _ = cls._run(cls, 0.05 / 32, 0.0)
+            assert st.bonds.m == 40 * 41 // 2  # every pair came within r_ad
+            cls._ref = st.cells.pos
+        return cls._ref
+
+    def test_fixed_steps_diverge(self):
+        st, _ = self._run(0.05, 0.0)
+        assert np.abs(st.cells.pos - self.reference()).max() > 10.0
+
+    def test_adaptive_steps_hold(self):
+        st, dyn = self._run(0.05, 0.2)
+        err = np.abs(st.cells.pos - self.reference()).max()
+        print(f"adaptive: {dyn.counts['steps']} sub-steps for 40 steps, "
+              f"{dyn.counts['rejected']} rejected, error {err:.3g} a")
+        assert err < 0.2, err
+        assert dyn.counts["rejected"] > 0 and dyn.counts["steps"] > 40
 
 
 def test_pair_mobility_is_rpy():

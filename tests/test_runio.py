@@ -606,3 +606,26 @@ def test_readers_name_the_file_in_their_errors(tmp_path):
         with pytest.raises(InputError) as e:
             call()
         assert e.value.key == str(p) and "not an HDF5 file" in e.value.message
+
+
+def test_restart_adds_a_new_column_with_fill_before_it(tmp_path):
+    """A run file from before a series column existed: on restart it gets -1 / NaN before."""
+    ids, pos, st, bonds = cells(2)
+    with new_run(tmp_path) as rf:
+        for i in range(3):
+            rf.append_series(row(i))
+        rf.write_checkpoint({"pos": pos}, {"t": 2.0})
+    p = tmp_path / "run.h5"
+    with RunFile.open_for_restart(p) as rf:
+        rf.append_series(row(3, substeps=2, err=0.5))
+        with pytest.raises(ValueError, match="missing"):
+            rf.append_series(row(4))  # once added, the column is required like the others
+    ser = read_series(p)
+    assert ser["substeps"].tolist() == [-1, -1, -1, 2]
+    assert np.isnan(ser["err"][:3]).all() and ser["err"][3] == 0.5
+    assert ser["t"].tolist() == [0.0, 1.0, 2.0, 3.0]
+    (tmp_path / "fresh").mkdir()
+    with new_run(tmp_path / "fresh") as rf:  # a file not reopened keeps refusing new keys
+        rf.append_series(row(0))
+        with pytest.raises(ValueError, match="unexpected"):
+            rf.append_series(row(1, substeps=1))
