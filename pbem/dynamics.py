@@ -29,6 +29,7 @@ from .walls import downstream_face, nearest_wall, push_out
 INV8PI = 1.0 / (8.0 * math.pi)
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
+CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
 
 
 class CoupledFlow:
@@ -216,18 +217,48 @@ class Dynamics:
         v += self.mobility * F[mob]
         return v, f / self.ad.c
 
-    def stiffness(self, st: RunState) -> tuple[int, float]:
-        """Return (most bonds on a mobile cell q, its relaxation rate lambda = q k/(6 pi a) + k/c)."""
+    def stiffness(self, st: RunState, gain: np.ndarray | None = None) -> tuple[int, float]:
+        """Return (most bonds on a mobile cell q, the local part's relaxation rate lambda).
+
+        lambda = max over mobile cells of g q k/(6 pi a), plus k/c; g is the cell's gain
+        (cluster_gain; 1 without).
+        """
         q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
         q[st.cells.state == C.WALL] = 0
         q_max = int(q.max()) if len(q) else 0
-        return q_max, q_max * self.ad.k * self.mobility + self.ad.k / self.ad.c
+        gq = float((q * gain).max()) if gain is not None and len(q) else float(q_max)
+        return q_max, gq * self.ad.k * self.mobility + self.ad.k / self.ad.c
 
-    def substeps(self, st: RunState, h: float | None = None) -> int:
+    def cluster_gain(self, st: RunState) -> np.ndarray:
+        """Return the gain g (n,) >= 1 of each cell's mobility in the multirate step's local part.
+
+        The local part moves a bonded cell with g/(6 pi a) times its bond force, and the
+        explicit part takes (g - 1)/(6 pi a) of it back, so the step is unchanged to second
+        order. In the stiff limit a mode of the mobility M is then damped if M < 2 g/(6 pi a)
+        (in the sense of quadratic forms), where with g = 1 only modes with less than twice
+        the self-mobility are: a dense cluster moved by its own flow is not. g is Gershgorin's
+        bound on RPY's M over the bonded cells within time.cluster_radius, times 0.6 for a
+        margin over the 1/2: g_i = max(1, 0.6 (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
+        "Dense clusters in the multirate step"). time.cluster_radius = 0: g = 1.
+        """
+        g = np.ones(st.cells.n)
+        rc = self.scene.time.cluster_radius
+        car = np.flatnonzero(st.cells.state == C.BONDED)
+        if rc <= 0 or len(car) < 2:
+            return g
+        t0 = time.perf_counter()
+        Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+        row = np.zeros(len(car))
+        _rpy_row_bound(np.ascontiguousarray(st.cells.pos[car]), self.radius, rc, Ly, Lz, row)
+        g[car] = np.maximum(1.0, CLUSTER_MARGIN * (1.0 + row))
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return g
+
+    def substeps(self, st: RunState, h: float | None = None, gain: np.ndarray | None = None) -> int:
         """Return the number of bond sub-steps per step h (default dt) that keeps lambda h <= 1."""
         if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
             return 1
-        return max(1, int(math.ceil(self.stiffness(st)[1] * (h or self.dt))))
+        return max(1, int(math.ceil(self.stiffness(st, gain)[1] * (h or self.dt))))
 
     def advance(self, st: RunState) -> None:
         """Move positions and dashpots over one step dt with the topology frozen.
@@ -299,7 +330,8 @@ class Dynamics:
         mob = np.flatnonzero(cells.state != C.WALL)
         rows = cells.rows(bonds.pairs)
         x0, s0 = cells.pos, bonds.damper
-        n_sub = self.substeps(st, h)
+        gain = self.cluster_gain(st) if bonds.m and self.multirate else None
+        n_sub = self.substeps(st, h, gain)
         self.timers["substeps"] += n_sub
         if n_sub == 1:
             v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
@@ -314,12 +346,17 @@ class Dynamics:
             x1[mob] += (0.5 * h) * (v0 + v1)
             s1 = s0 + (0.5 * h) * (g0 + g1)
             return x1, s1, _difference(x1[mob], xe[mob], s1, se)
+        gm = np.zeros(cells.n)  # the local part's mobility per cell; 0: wall cells stay put
+        gm[mob] = self.mobility * gain[mob]
+        back = (gm - self.mobility)[mob, None]  # what the explicit part takes back, per force
         F0, _ = self.forces(cells, bonds, x0, s0, rows)
-        h0 = self.hydro(cells, x0, F0, mob)
-        xp, sp = self._local(cells, bonds, x0, s0, rows, mob, h0, h0, n_sub, h)  # predictor
+        u0 = np.zeros_like(x0)
+        u0[mob] = self.hydro(cells, x0, F0, mob) - back * F0[mob]
+        xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h)  # predictor
         Fp, _ = self.forces(cells, bonds, xp, sp, rows)
-        h1 = self.hydro(cells, xp, Fp, mob)
-        x1, s1 = self._local(cells, bonds, x0, s0, rows, mob, h0, h1, n_sub, h)
+        u1 = np.zeros_like(x0)
+        u1[mob] = self.hydro(cells, xp, Fp, mob) - back * Fp[mob]
+        x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h)
         return x1, s1, _difference(x1[mob], xp[mob], s1, sp)
 
     def _speed(self, x0, x1, mob, st: RunState, h: float) -> None:
@@ -337,24 +374,18 @@ class Dynamics:
                       f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt "
                       f"or time.tol")
 
-    def _local(self, cells, bonds, x0, s0, rows, mob, h0, h1, n, dt):
-        """Integrate dX/dt = u(t) + F/(6 pi a), dx2/dt = f/c over dt by n Heun sub-steps.
+    def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt):
+        """Integrate dX/dt = u(t) + gm F(X), dx2/dt = f/c over dt by n Heun sub-steps.
 
-        u(t) is linear from h0 (t = 0) to h1 (t = dt), the flow velocity of the mobile rows.
+        u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility.
         """
-        h = dt / n
-        x, s = x0.copy(), s0.copy()
-        for j in range(n):
-            ha = h0 + (h1 - h0) * (j / n)
-            hb = h0 + (h1 - h0) * ((j + 1) / n)
-            Fa, fa = self.forces(cells, bonds, x, s, rows)
-            xa = x.copy()
-            xa[mob] += h * (ha + self.mobility * Fa[mob])
-            sa = s + h * (fa / self.ad.c)
-            Fb, fb = self.forces(cells, bonds, xa, sa, rows)
-            x = x.copy()
-            x[mob] += (0.5 * h) * ((ha + self.mobility * Fa[mob]) + (hb + self.mobility * Fb[mob]))
-            s = s + (0.5 * h) * ((fa + fb) / self.ad.c)
+        t0 = time.perf_counter()
+        Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0),
+                           np.ascontiguousarray(rows), np.ascontiguousarray(bonds.rest),
+                           float(self.ad.k), 1.0 / float(self.ad.c), gm, u0, u1, float(dt),
+                           int(n), Ly, Lz)
+        self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
 
     def coupled_mobility(self, pos: np.ndarray) -> np.ndarray:
@@ -501,6 +532,85 @@ class Dynamics:
         F = C.net_forces(cells.n, rows, d, r, f)
         conn = np.isin(cells.ids, st.connected).astype(np.int8)
         return {"force": F, "connected": conn}, {"tension": f, "length": r}
+
+
+@njit(cache=True)
+def _bond_forces(x, s, rows, rest, k, Ly, Lz, F, f):
+    """Fill F (n, 3) with the net bond forces and f (m,) with the tensions (cells.net_forces)."""
+    F[:] = 0.0
+    for b in range(rows.shape[0]):
+        i, j = rows[b, 0], rows[b, 1]
+        dx = x[j, 0] - x[i, 0]
+        dy = x[j, 1] - x[i, 1]
+        dz = x[j, 2] - x[i, 2]
+        if Ly > 0.0:
+            dy -= Ly * np.rint(dy / Ly)
+        if Lz > 0.0:
+            dz -= Lz * np.rint(dz / Lz)
+        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        fb = k * (r - rest[b] - s[b])
+        f[b] = fb
+        t = fb / max(r, 1e-300)
+        F[i, 0] += t * dx
+        F[i, 1] += t * dy
+        F[i, 2] += t * dz
+        F[j, 0] -= t * dx
+        F[j, 1] -= t * dy
+        F[j, 2] -= t * dz
+
+
+@njit(cache=True)
+def _local_heun(x0, s0, rows, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz):
+    """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c."""
+    N, m = x0.shape[0], s0.shape[0]
+    x, s = x0.copy(), s0.copy()
+    xa, sa = np.empty_like(x), np.empty_like(s)
+    Fa, Fb = np.zeros((N, 3)), np.zeros((N, 3))
+    fa, fb = np.zeros(m), np.zeros(m)
+    h = dt / n
+    for step in range(n):
+        wa, wb = step / n, (step + 1) / n
+        _bond_forces(x, s, rows, rest, k, Ly, Lz, Fa, fa)
+        for i in range(N):
+            for c in range(3):
+                xa[i, c] = x[i, c] + h * (u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c])
+        for b in range(m):
+            sa[b] = s[b] + h * (fa[b] * inv_c)
+        _bond_forces(xa, sa, rows, rest, k, Ly, Lz, Fb, fb)
+        for i in range(N):
+            for c in range(3):
+                va = u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c]
+                vb = u0[i, c] + (u1[i, c] - u0[i, c]) * wb + gm[i] * Fb[i, c]
+                x[i, c] += (0.5 * h) * (va + vb)
+        for b in range(m):
+            s[b] += (0.5 * h) * ((fa[b] + fb[b]) * inv_c)
+    return x, s
+
+
+@njit(cache=True, parallel=True)
+def _rpy_row_bound(p, a, rc, Ly, Lz, out):
+    """Fill out (n,) with sum over j != i within rc of |M_ij| 6 pi a for RPY (free space)."""
+    n = p.shape[0]
+    for i in prange(n):
+        acc = 0.0
+        for j in range(n):
+            if j == i:
+                continue
+            dx = p[j, 0] - p[i, 0]
+            dy = p[j, 1] - p[i, 1]
+            dz = p[j, 2] - p[i, 2]
+            if Ly > 0.0:
+                dy -= Ly * np.rint(dy / Ly)
+            if Lz > 0.0:
+                dz -= Lz * np.rint(dz / Lz)
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if r >= rc:
+                continue
+            if r < 2.0 * a:  # overlap form: largest eigenvalue along the line of centres
+                acc += 1.0 - 3.0 * r / (16.0 * a)
+            else:  # (1/8 pi r)(2 - 4a^2/3r^2) along the line of centres, over 1/(6 pi a)
+                acc += 0.75 * a / r * (2.0 - 4.0 * a * a / (3.0 * r * r))
+        out[i] = acc
 
 
 def _difference(x, xp, s, sp) -> float:

@@ -13,6 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from .errors import InputError
 from .parameters import QuadratureParams
 
@@ -31,7 +33,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall"}
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol"}
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "euler")
@@ -109,6 +111,7 @@ class TimeSpec:
     dt: float = 0.05
     scheme: str = "rk2"
     tol: float = 0.2  # rk2: largest error indicator per sub-step, a; 0 = fixed steps dt
+    cluster_radius: float = 0.0  # rk2: cells within it set the local mobility gain, a; 0 = off
 
     @property
     def n_steps(self) -> int:
@@ -319,7 +322,9 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         raise InputError("time.scheme", f"must be one of {', '.join(SCHEMES)}, got {scheme!r}")
     _multiple_of(t_end, dt, "time.t_end")
     tol = _num(tm.get("tol", TimeSpec.tol), "time.tol", nonneg=True)
-    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol)
+    crad = _num(tm.get("cluster_radius", TimeSpec.cluster_radius), "time.cluster_radius",
+                nonneg=True)
+    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad)
 
     out = _table(raw.get("output", {}), "output")
     _check_keys(out, _OUTPUT_KEYS, "output.")
@@ -582,6 +587,29 @@ def parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+
+
+# --------------------------------------------------------------------------- test scenes
+
+def cluster_scene_raw(n: int = 40, radius: float = 1.5, k: float = 100.0, c: float = 1000.0,
+                      dt: float = 0.05, tol: float = 0.2, t_end: float = 2.0, seed: int = 2,
+                      every: float | None = None, checkpoint_every: float | None = None,
+                      cluster_radius: float = TimeSpec.cluster_radius) -> dict:
+    """Return a dense cluster scene (raw dict): n free cells within radius (a) of a wall cell.
+
+    Unbounded, uniform flow U = 1, every pair within r_ad = 3a bonds after the first step. The
+    cluster's collective mobility is ~n times a cell's own: the stiff case of the paper run's
+    clogged gaps at t* ~ 537 in miniature (docs/dynamics.md, "Adaptive sub-steps").
+    """
+    rng = np.random.default_rng(seed)
+    p = rng.normal(size=(n, 3))
+    p *= (radius * rng.random(n) ** (1 / 3) / np.linalg.norm(p, axis=1))[:, None]
+    place = [{"position": [0.0, 0.0, 0.0], "state": "wall"}]
+    place += [{"position": [float(v) for v in q], "state": "free"} for q in p]
+    return {"domain": {"flow": [1.0, 0.0, 0.0]}, "cells": {"radius": 1.0, "place": place},
+            "adhesion": {"k": k, "c": c, "r_ad": 3.0, "r_det": 1e3},
+            "time": {"t_end": t_end, "dt": dt, "tol": tol, "cluster_radius": cluster_radius},
+            "output": {"every": every or t_end, "checkpoint_every": checkpoint_every or t_end}}
 
 
 # --------------------------------------------------------------------------- paper scene

@@ -10,7 +10,7 @@ import pytest
 from pbem import cells as C
 from pbem.converge import observed_order
 from pbem.dynamics import CoupledFlow, Dynamics, initial_state
-from pbem.scene import parse_scene
+from pbem.scene import cluster_scene_raw, parse_scene
 from pbem.simulation import PointSums, run_dynamic
 
 
@@ -111,7 +111,7 @@ class TestRK2Order:
     def test_order(self, scheme, expected):
         dts = np.array([0.2, 0.1, 0.05])
         errs = np.array([self._error(scheme, dt) for dt in dts])
-        rate = observed_order(dts, errs)
+        rate = observed_order(dts, np.array(errs))
         print(f"{scheme}: dt {dts} errors {errs} observed order {rate:.2f}")
         assert abs(rate - expected) < 0.2, f"observed order {rate:.2f}, expected {expected}"
 
@@ -242,10 +242,12 @@ def test_restart_is_bit_for_bit(tmp_path):
 def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
     """The dense cluster with time.tol: a checkpoint mid-way holds the step control too."""
     full, half = tmp_path / "full", tmp_path / "half"
-    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5)), full, progress=lambda m: None)
-    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 0.5, 0.1, 0.5)), half, progress=lambda m: None)
-    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5)), half, restart=half / "run.h5",
-                progress=lambda m: None)
+    def scene(t_end):  # the plain multirate step (the default): the sub-steps adapt
+        return parse_scene(cluster_raw(0.05, 0.2, t_end, 0.1, 0.5))
+
+    run_dynamic(scene(1.0), full, progress=lambda m: None)
+    run_dynamic(scene(0.5), half, progress=lambda m: None)
+    run_dynamic(scene(1.0), half, restart=half / "run.h5", progress=lambda m: None)
     a, sa = _snapshots(full / "run.h5")
     b, sb = _snapshots(half / "run.h5")
     assert a.keys() == b.keys()
@@ -327,54 +329,67 @@ class TestStiffBonds:
         assert abs(self._final(True) - exact) < 1e-3 * exact
 
 
-def cluster_raw(dt, tol, t_end, every=None, checkpoint=None):
+def cluster_raw(dt, tol, t_end, every=None, checkpoint=None, cluster_radius=0.0):
     """40 free cells within 1.5a of a wall cell at the origin, in uniform flow (unbounded)."""
-    rng = np.random.default_rng(2)
-    p = rng.normal(size=(40, 3))
-    p *= (1.5 * rng.random(40) ** (1 / 3) / np.linalg.norm(p, axis=1))[:, None]
-    place = [{"position": [0.0, 0.0, 0.0], "state": "wall"}]
-    place += [{"position": [float(v) for v in q], "state": "free"} for q in p]
-    return {"domain": {"flow": [1.0, 0.0, 0.0]}, "cells": {"radius": 1.0, "place": place},
-            "adhesion": {"k": 100.0, "c": 1000.0, "r_ad": 3.0, "r_det": 1e3},
-            "time": {"t_end": t_end, "dt": dt, "tol": tol},
-            "output": {"every": every or t_end, "checkpoint_every": checkpoint or t_end}}
+    return cluster_scene_raw(dt=dt, tol=tol, t_end=t_end, every=every, checkpoint_every=checkpoint,
+                             cluster_radius=cluster_radius)
 
 
 class TestDenseCluster:
     """40 cells within 1.5a, bonded to each other and to a wall cell, in uniform flow (unbounded).
 
-    The cluster's collective mobility is ~40 times a cell's own, and the multirate step takes
-    the other cells' flow explicitly: at dt = 0.05 (lambda dt = 10 for the cluster mode) fixed
-    steps diverge, as the paper run did at t* ~ 537 (docs/dynamics.md). The adaptive rk2 step
-    (time.tol = 0.2a) must stay on the converged trajectory (fixed dt = 0.05 / 32) to tol.
+    The cluster's collective mobility is ~20 times a cell's own. The plain multirate step
+    (time.cluster_radius = 0, the default) takes the other cells' flow explicitly and diverges at
+    dt = 0.05, as the paper run did at t* ~ 537 (docs/dynamics.md). Two remedies must each
+    stay on the converged trajectory (fixed dt = 0.05 / 32, plain): the adaptive sub-steps of
+    time.tol = 0.2a to within tol, and the cluster gain with fixed steps to within 0.1a.
     """
 
     T = 2.0
 
-    def _run(self, dt, tol):
-        dyn, st = make(parse_scene(cluster_raw(dt, tol, self.T)))
-        run_steps(dyn, st, int(round(self.T / dt)))
+    def _run(self, dt, tol, cluster_radius=0.0, T=None):
+        T = T or self.T
+        dyn, st = make(parse_scene(cluster_raw(dt, tol, T, cluster_radius=cluster_radius)))
+        run_steps(dyn, st, int(round(T / dt)))
         return st, dyn
 
     @classmethod
-    def reference(cls):
-        if not hasattr(cls, "_ref"):
-            st, _ = cls._run(cls, 0.05 / 32, 0.0)
+    def reference(cls, T=None):
+        T = T or cls.T
+        refs = cls.__dict__.get("_refs", {})
+        if T not in refs:
+            st, _ = cls._run(cls, 0.05 / 32, 0.0, 0.0, T)
             assert st.bonds.m == 40 * 41 // 2  # every pair came within r_ad
-            cls._ref = st.cells.pos
-        return cls._ref
+            refs[T] = st.cells.pos
+            cls._refs = refs
+        return refs[T]
 
-    def test_fixed_steps_diverge(self):
-        st, _ = self._run(0.05, 0.0)
+    def test_plain_fixed_steps_diverge(self):
+        st, _ = self._run(0.05, 0.0, cluster_radius=0.0)
         assert np.abs(st.cells.pos - self.reference()).max() > 10.0
 
     def test_adaptive_steps_hold(self):
-        st, dyn = self._run(0.05, 0.2)
+        st, dyn = self._run(0.05, 0.2, cluster_radius=0.0)
         err = np.abs(st.cells.pos - self.reference()).max()
         print(f"adaptive: {dyn.counts['steps']} sub-steps for 40 steps, "
               f"{dyn.counts['rejected']} rejected, error {err:.3g} a")
         assert err < 0.2, err
         assert dyn.counts["rejected"] > 0 and dyn.counts["steps"] > 40
+
+    def test_cluster_gain_holds_fixed_steps(self):
+        st, dyn = self._run(0.05, 0.0, cluster_radius=4.0)
+        err = np.abs(st.cells.pos - self.reference()).max()
+        assert err < 0.1, err
+
+    def test_cluster_gain_order(self):
+        """The gain's step converges at order >= 1 here (stiff modes: order reduction from 2)."""
+        T = 0.5
+        dts = np.array([0.05, 0.025, 0.0125])
+        errs = [np.abs(self._run(dt, 0.0, 4.0, T)[0].cells.pos - self.reference(T)).max()
+                for dt in dts]
+        rate = observed_order(dts, np.array(errs))
+        print(f"cluster gain: dt {dts} errors {errs} observed order {rate:.2f}")
+        assert rate > 1.0, f"observed order {rate:.2f} < 1 (errors {errs})"
 
 
 def test_pair_mobility_is_rpy():
