@@ -352,11 +352,11 @@ class Dynamics:
         F0, _ = self.forces(cells, bonds, x0, s0, rows)
         u0 = np.zeros_like(x0)
         u0[mob] = self.hydro(cells, x0, F0, mob) - back * F0[mob]
-        xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h)  # predictor
+        xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h, mob)  # predictor
         Fp, _ = self.forces(cells, bonds, xp, sp, rows)
         u1 = np.zeros_like(x0)
         u1[mob] = self.hydro(cells, xp, Fp, mob) - back * Fp[mob]
-        x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h)
+        x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h, mob)
         return x1, s1, _difference(x1[mob], xp[mob], s1, sp)
 
     def _speed(self, x0, x1, mob, st: RunState, h: float) -> None:
@@ -374,17 +374,28 @@ class Dynamics:
                       f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt "
                       f"or time.tol")
 
-    def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt):
+    def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt, mob=None):
         """Integrate dX/dt = u(t) + gm F(X), dx2/dt = f/c over dt by n Heun sub-steps.
 
         u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility.
+        With walls, the mobile rows mob are moved out of the bodies after every sub-step
+        (walls.push_out, as between steps): a bonded cell pulled onto a pillar then slides
+        along it within the step instead of sinking in and being put back at the step's end,
+        a kick that the stiff bonds turned into a transient in every following step.
         """
         t0 = time.perf_counter()
         Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
-        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0),
-                           np.ascontiguousarray(rows), np.ascontiguousarray(bonds.rest),
-                           float(self.ad.k), 1.0 / float(self.ad.c), gm, u0, u1, float(dt),
-                           int(n), Ly, Lz)
+        args = (np.ascontiguousarray(rows), np.ascontiguousarray(bonds.rest), float(self.ad.k),
+                1.0 / float(self.ad.c), gm)
+        x, s = np.ascontiguousarray(x0), np.ascontiguousarray(s0)
+        if not self.analytic or mob is None or not len(mob):
+            x, s = _local_heun(x, s, *args, u0, u1, float(dt), int(n), Ly, Lz)
+        else:
+            for j in range(n):
+                ua = u0 + (u1 - u0) * (j / n)
+                ub = u0 + (u1 - u0) * ((j + 1) / n)
+                x, s = _local_heun(x, s, *args, ua, ub, float(dt) / n, 1, Ly, Lz)
+                x[mob] = push_out(self.analytic, x[mob], self.box, self.radius)[0]
         self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
 

@@ -525,3 +525,35 @@ def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
     assert eig.min() > 0.0 and asym < 0.08, (eig / m_self, asym)
     M0 = _mobility(override(sc, "quadrature.cell_blob", 0.0), pos)
     assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).min() < -0.1 * m_self
+
+
+def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
+    """The multirate step's local part keeps mobile cells out of a pillar at every sub-step.
+
+    A cell bonded to a wall cell on the upstream face is driven into the face at 20 U (the
+    flow term of the local part, frozen): without walls.push_out after every sub-step it
+    would end 0.9a inside; it must end touching the face.
+    """
+    from pbem.simulation import build_flow
+    from pbem.walls import nearest_wall
+
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
+    place = [{"position": [7.0, 5.0, 5.0], "state": "wall"},   # on the face x = 8
+             {"position": [6.9, 6.5, 5.0], "state": "free"}]   # 1.1a from it
+    sc = parse_scene(dict(box_scene(t_end=1.0, rate=0.0, dt=0.05, bodies=[PILLAR],
+                                    place=place).raw))
+    solver, flow = build_flow(sc, progress=lambda m: None)
+    try:
+        dyn = Dynamics(sc, flow)
+        st = initial_state(sc, None, dyn)
+        assert st.bonds.m == 1
+        rows = st.cells.rows(st.bonds.pairs)
+        mob = np.flatnonzero(st.cells.state != C.WALL)
+        gm = np.where(st.cells.state != C.WALL, dyn.mobility, 0.0)
+        u = np.zeros((st.cells.n, 3))
+        u[mob, 0] = 20.0
+        x, s = dyn._local(rows, st.bonds, st.cells.pos, st.bonds.damper, gm, u, u, 10, 0.05, mob)
+    finally:
+        solver.destroy()
+    d, _ = nearest_wall([sc.bodies[0]], x[mob], sc.box)
+    assert abs(d[0] - 1.0) < 1e-9, d  # touching the face, not inside it
