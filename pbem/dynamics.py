@@ -545,19 +545,26 @@ class Dynamics:
         return {"force": F, "connected": conn}, {"tension": f, "length": r}
 
 
+@njit(cache=True, inline="always")
+def _separation(x, i, j, Ly, Lz):
+    """Return x[j] - x[i] as three scalars, minimum image in y and z when Ly, Lz > 0."""
+    dx = x[j, 0] - x[i, 0]
+    dy = x[j, 1] - x[i, 1]
+    dz = x[j, 2] - x[i, 2]
+    if Ly > 0.0:
+        dy -= Ly * np.rint(dy / Ly)
+    if Lz > 0.0:
+        dz -= Lz * np.rint(dz / Lz)
+    return dx, dy, dz
+
+
 @njit(cache=True)
 def _bond_forces(x, s, rows, rest, k, Ly, Lz, F, f):
     """Fill F (n, 3) with the net bond forces and f (m,) with the tensions (cells.net_forces)."""
     F[:] = 0.0
     for b in range(rows.shape[0]):
         i, j = rows[b, 0], rows[b, 1]
-        dx = x[j, 0] - x[i, 0]
-        dy = x[j, 1] - x[i, 1]
-        dz = x[j, 2] - x[i, 2]
-        if Ly > 0.0:
-            dy -= Ly * np.rint(dy / Ly)
-        if Lz > 0.0:
-            dz -= Lz * np.rint(dz / Lz)
+        dx, dy, dz = _separation(x, i, j, Ly, Lz)
         r = math.sqrt(dx * dx + dy * dy + dz * dz)
         fb = k * (r - rest[b] - s[b])
         f[b] = fb
@@ -607,13 +614,7 @@ def _rpy_row_bound(p, a, rc, Ly, Lz, out):
         for j in range(n):
             if j == i:
                 continue
-            dx = p[j, 0] - p[i, 0]
-            dy = p[j, 1] - p[i, 1]
-            dz = p[j, 2] - p[i, 2]
-            if Ly > 0.0:
-                dy -= Ly * np.rint(dy / Ly)
-            if Lz > 0.0:
-                dz -= Lz * np.rint(dz / Lz)
+            dx, dy, dz = _separation(p, i, j, Ly, Lz)
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
             if r >= rc:
                 continue

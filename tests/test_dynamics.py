@@ -217,6 +217,20 @@ def _snapshots(path):
     return out, ser
 
 
+def _assert_same_run(full, half):
+    """Assert equal snapshots and series in DIR/run.h5 of two runs; return the series."""
+    a, sa = _snapshots(full / "run.h5")
+    b, sb = _snapshots(half / "run.h5")
+    assert a.keys() == b.keys()
+    for k in a:
+        assert a[k][0] == b[k][0]
+        for n in a[k][1]:
+            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
+    for n in sa:
+        assert np.array_equal(sa[n], sb[n]), n
+    return sa
+
+
 def test_restart_is_bit_for_bit(tmp_path):
     """Stop at t = 10, restart to 20: identical snapshots and series to a run never stopped."""
     place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
@@ -227,15 +241,7 @@ def test_restart_is_bit_for_bit(tmp_path):
     run_dynamic(box_scene(t_end=10.0, place=place), half, progress=lambda m: None)
     run_dynamic(box_scene(t_end=20.0, place=place), half, restart=half / "run.h5",
                 progress=lambda m: None)
-    a, sa = _snapshots(full / "run.h5")
-    b, sb = _snapshots(half / "run.h5")
-    assert a.keys() == b.keys()
-    for k in a:
-        assert a[k][0] == b[k][0]
-        for n in a[k][1]:
-            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
-    for n in sa:
-        assert np.array_equal(sa[n], sb[n]), n
+    sa = _assert_same_run(full, half)
     assert sa["n_bonds"].max() > 0  # the run did exercise bonds
 
 
@@ -248,14 +254,7 @@ def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
     run_dynamic(scene(1.0), full, progress=lambda m: None)
     run_dynamic(scene(0.5), half, progress=lambda m: None)
     run_dynamic(scene(1.0), half, restart=half / "run.h5", progress=lambda m: None)
-    a, sa = _snapshots(full / "run.h5")
-    b, sb = _snapshots(half / "run.h5")
-    assert a.keys() == b.keys()
-    for k in a:
-        for n in a[k][1]:
-            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
-    for n in sa:
-        assert np.array_equal(sa[n], sb[n]), n
+    sa = _assert_same_run(full, half)
     assert sa["substeps"][sa["t"] > 0.5].max() > 1  # the step control was active after the stop
 
 
@@ -273,14 +272,7 @@ def test_restart_with_walls_is_bit_for_bit(tmp_path, monkeypatch):
     run_dynamic(box_scene(t_end=6.0, **kw), full, progress=lambda m: None)
     run_dynamic(box_scene(t_end=3.0, **kw), half, progress=lambda m: None)
     run_dynamic(box_scene(t_end=6.0, **kw), half, restart=half / "run.h5", progress=lambda m: None)
-    a, sa = _snapshots(full / "run.h5")
-    b, sb = _snapshots(half / "run.h5")
-    assert a.keys() == b.keys()
-    for k in a:
-        for n in a[k][1]:
-            assert np.array_equal(a[k][1][n], b[k][1][n]), (k, n)
-    for n in sa:
-        assert np.array_equal(sa[n], sb[n]), n
+    sa = _assert_same_run(full, half)
     assert sa["n_bonds"].max() > 0
 
 
