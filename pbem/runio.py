@@ -175,11 +175,11 @@ class RunFile:
             self._columns = cols
         else:
             extra = sorted(set(row) - set(self._columns))
-            if extra and self._restarted and not set(self._columns) - set(row):
+            missing = sorted(set(self._columns) - set(row))
+            if extra and self._restarted and not missing:
                 self._add_columns(extra, row)
-            if set(row) != set(self._columns):
-                extra = sorted(set(row) - set(self._columns))
-                missing = sorted(set(self._columns) - set(row))
+                extra = []
+            if extra or missing:
                 raise ValueError(f"series row keys differ from the first row's: "
                                  f"missing {missing}, unexpected {extra}")
             values = {k: _series_value(k, v, self._columns[k]) for k, v in row.items()}
