@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .errors import InputError, SolverError
+from .errors import InputError, Interrupted, SolverError
 
 
 def _init_petsc(petsc_args: list[str]) -> None:
@@ -80,6 +80,11 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
     except SolverError as e:
         print(f"pbem: solver failed: {e}", file=sys.stderr)
         return 1
+    except Interrupted as e:
+        if e.run_file:  # rank 0 speaks
+            print(f"pbem: {e}, after writing a checkpoint there; continue with "
+                  f"--restart {e.run_file}", file=sys.stderr)
+        return e.status
     st = s.get("streamer", {})
     d = s.get("dynamics", {})
     if st:

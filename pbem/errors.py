@@ -12,3 +12,19 @@ class InputError(Exception):
 
 class SolverError(RuntimeError):
     """The linear solver failed (singular factorisation, no convergence): one line, exit 1."""
+
+
+class Interrupted(Exception):
+    """A run stopped by SIGINT/SIGTERM after a whole step, with a checkpoint at time `t` written."""
+
+    def __init__(self, signum: int, t: float, run_file: str):
+        import signal
+
+        self.signum, self.t, self.run_file = int(signum), float(t), str(run_file)
+        self.signame = signal.Signals(self.signum).name
+        super().__init__(f"stopped by {self.signame} at t = {self.t:g}")
+
+    @property
+    def status(self) -> int:
+        """Return the shell's status for a process ended by this signal (128 + signal number)."""
+        return 128 + self.signum

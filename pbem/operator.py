@@ -198,6 +198,21 @@ def _one_line(err: Exception) -> str:
 
 # --------------------------------------------------------------------------- constraints
 
+def any_rank(flag: bool, comm=None) -> bool:
+    """Return True on every rank if flag is True on any rank (collective; no MPI call on one rank)."""
+    PETSc = _petsc()
+    comm = PETSc.COMM_WORLD if comm is None else comm
+    if comm.getSize() == 1:
+        return bool(flag)
+    # petsc4py has no allreduce without mpi4py: a one-entry-per-rank Vec's max norm is one
+    v = PETSc.Vec().createMPI((1, None), comm=comm)
+    try:
+        v.getArray()[0] = 1.0 if flag else 0.0
+        return v.norm(PETSc.NormType.NORM_INFINITY) > 0.5
+    finally:
+        v.destroy()
+
+
 def normal_constraints(normals: np.ndarray, weights: np.ndarray, body: np.ndarray,
                        scale: float) -> list[tuple[np.ndarray, np.ndarray]]:
     """Return [(u_c, w_c)] for each body c: u_c = scale * normals on c, w_c^T f = sum a_i n_i.f_i.

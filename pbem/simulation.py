@@ -12,6 +12,7 @@ import json
 import math
 import os
 import shutil
+import signal
 import sys
 import time
 from pathlib import Path
@@ -21,7 +22,7 @@ import numpy as np
 
 from . import cells as C
 from .dynamics import CoupledFlow, Dynamics, RunState, initial_state
-from .errors import InputError
+from .errors import InputError, Interrupted
 from .scene import Scene
 
 RUN_FILE = "run.h5"
@@ -193,6 +194,45 @@ def write_cell_file(path: Path, p: np.ndarray, comment: str) -> None:
 
 
 # ---------------------------------------------------------------------------- progress
+class StopRequest:
+    """Catch SIGINT and SIGTERM during the step loop so the run ends after a whole step.
+
+    The first signal only sets `signum`; the loop then writes a checkpoint and raises
+    Interrupted. A second one restores the previous handlers and raises KeyboardInterrupt at
+    once (the last checkpoint written stays valid: checkpoints are replaced atomically).
+    Outside the main thread (no handlers possible) it never requests a stop.
+    """
+
+    SIGNALS = ("SIGINT", "SIGTERM")
+
+    def __init__(self):
+        self.signum = 0
+        self._old = {}
+
+    def __enter__(self) -> "StopRequest":
+        import threading
+
+        if threading.current_thread() is threading.main_thread():
+            for name in self.SIGNALS:
+                sig = getattr(signal, name)
+                self._old[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        if self.signum:
+            self._restore()
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def _restore(self) -> None:
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+        self._old = {}
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
+
+
 class Progress:
     """A progress bar on a terminal, plain log lines every 30 s otherwise."""
 
@@ -282,8 +322,19 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
             wsrc = "checkpoint"
         setup_s = time.perf_counter() - t_setup
         rf = _open_run_file(scene, target, restart, st, rank0)
+        agree = None
+        if solver is not None and solver.op is not None and solver.op.ranks > 1:
+            from .operator import any_rank
+
+            agree = lambda flag: any_rank(flag, solver.op.comm)  # noqa: E731 - all ranks stop together
         try:
-            summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None)
+            summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None, agree=agree)
+        except Interrupted:
+            if rf is not None:
+                rf.close()
+                rf = None
+                write_xdmf(target)  # ParaView plays what was written before the stop
+            raise
         finally:
             if rf is not None:
                 rf.close()
@@ -328,8 +379,13 @@ def _open_run_file(scene: Scene, target: Path, restart, st: RunState, rank0: boo
     return rf
 
 
-def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool) -> dict:
-    """Step to t_end, writing series rows and snapshots every output.every, checkpoints."""
+def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
+          agree: Callable[[bool], bool] | None = None) -> dict:
+    """Step to t_end, writing series rows and snapshots every output.every, checkpoints.
+
+    SIGINT or SIGTERM ends the loop after the current step with a checkpoint there
+    (Interrupted); `agree` makes every MPI rank stop at the same step.
+    """
     dt = scene.time.dt
     n_end = scene.time.n_steps
     n_out = scene.output.every_steps(dt)
@@ -355,20 +411,32 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool) 
     t0 = time.perf_counter()
     n0 = st.step
     max_cells = st.cells.n
-    while st.step < n_end:
-        dyn.advance(st)
-        st.step += 1
-        dyn.events(st)
-        max_cells = max(max_cells, st.cells.n)
-        if st.step % n_out == 0:
-            output()
-        if st.step % n_ck == 0 or st.step == n_end:
-            checkpoint()
-        m = dyn.metrics(st) if bar.tty or st.step % 50 == 0 else None
-        if m is not None:
-            bar.update(st.step, f"t={st.step * dt:.2f} cells {st.cells.n} bonds {st.bonds.m} "
-                                f"N {m['n_adherent']} l_st {m['streamer_length']:.1f}"
-                                + (f" dt/{1 << st.level}" if st.level else ""))
+    with StopRequest() as stop:
+        if n_end > st.step:  # after the handlers are in place: a signal from now on is caught
+            progress(f"stepping t = {st.step * dt:g} -> {n_end * dt:g} ({n_end - st.step} steps "
+                     f"of {dt:g}); Ctrl-C or SIGTERM stops after the current step with a "
+                     "checkpoint")
+        while st.step < n_end:
+            dyn.advance(st)
+            st.step += 1
+            dyn.events(st)
+            max_cells = max(max_cells, st.cells.n)
+            if st.step % n_out == 0:
+                output()
+            on_grid = st.step % n_ck == 0 or st.step == n_end
+            if on_grid:
+                checkpoint()
+            if agree(bool(stop.signum)) if agree is not None else stop.signum:
+                if not on_grid:
+                    checkpoint()
+                bar.close()
+                raise Interrupted(stop.signum or signal.SIGTERM, st.step * dt,
+                                  rf.path if rf is not None else "")
+            m = dyn.metrics(st) if bar.tty or st.step % 50 == 0 else None
+            if m is not None:
+                bar.update(st.step, f"t={st.step * dt:.2f} cells {st.cells.n} bonds {st.bonds.m} "
+                                    f"N {m['n_adherent']} l_st {m['streamer_length']:.1f}"
+                                    + (f" dt/{1 << st.level}" if st.level else ""))
     bar.close()
     wall_s = time.perf_counter() - t0
     return {"steps": st.step - n0, "loop_s": wall_s, "max_cells": max_cells,

@@ -228,6 +228,34 @@ def test_cell_run_outputs_restart_and_plot(tmp_path):
     assert r.returncode == 2 and "DIR" in r.stderr
 
 
+def test_sigterm_ends_a_cell_run_with_a_checkpoint_it_resumes_from(tmp_path):
+    """SIGTERM mid-run: one line naming the restart, status 143, run.h5 resumes to t_end."""
+    import h5py
+    import signal
+
+    out = tmp_path / "o"
+    p = subprocess.Popen([*PBEM, "run", str(_cell_scene(tmp_path, t_end=1e4, dt=0.01)),
+                          "--out", str(out)], stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in p.stderr:  # the handlers are in place once the loop announces itself
+        lines.append(line)
+        if "stepping t = 0" in line:
+            p.send_signal(signal.SIGTERM)
+            break
+    rest = p.stderr.read()
+    assert p.wait(timeout=120) == 128 + signal.SIGTERM, "".join(lines) + rest
+    assert "Traceback" not in rest and len(rest.strip().splitlines()) == 1, rest
+    assert "stopped by SIGTERM" in rest and f"--restart {out / 'run.h5'}" in rest
+    with h5py.File(out / "run.h5", "r") as h:
+        t_stop = float(rest.split("at t = ")[1].split(",")[0])
+        assert h["series/t"][-1] <= t_stop
+    r = run("run", str(_cell_scene(tmp_path, t_end=t_stop + 1.0, dt=0.01)), "--out", str(out),
+            "--restart", str(out / "run.h5"))
+    assert r.returncode == 0, r.stderr
+    with h5py.File(out / "run.h5", "r") as h:
+        assert h["series/t"][-1] == 0.5 * int((t_stop + 1.0) / 0.5 + 1e-9)  # every = 0.5
+
+
 def test_bad_restart_file_is_one_line(tmp_path):
     sc = _cell_scene(tmp_path)
     bad = tmp_path / "junk.h5"

@@ -258,6 +258,42 @@ def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
     assert sa["substeps"][sa["t"] > 0.5].max() > 1  # the step control was active after the stop
 
 
+def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(tmp_path,
+                                                                               monkeypatch):
+    """SIGINT at step 73 (off the output and checkpoint grids): checkpoint there; resume exact."""
+    import os
+    import signal
+
+    from pbem.errors import Interrupted
+
+    place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
+             {"position": [8.0, 3.0, 4.0], "state": "wall"}]
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    run_dynamic(box_scene(t_end=12.0, place=place), full, progress=lambda m: None)
+    events = Dynamics.events
+
+    def events_then_signal(self, st):
+        events(self, st)
+        if st.step == 73:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(Dynamics, "events", events_then_signal)
+    with pytest.raises(Interrupted) as e:
+        run_dynamic(box_scene(t_end=12.0, place=place), cut, progress=lambda m: None)
+    assert e.value.signum == signal.SIGINT and e.value.t == pytest.approx(7.3)
+    assert e.value.status == 130 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    from pbem.runio import read_checkpoint, read_series
+
+    assert int(read_checkpoint(cut / "run.h5")[1]["step"]) == 73
+    assert read_series(cut / "run.h5")["t"][-1] == 7.0 and (cut / "run.xdmf").is_file()
+    assert not (cut / "summary.json").exists()
+    monkeypatch.setattr(Dynamics, "events", events)
+    run_dynamic(box_scene(t_end=12.0, place=place), cut, restart=cut / "run.h5",
+                progress=lambda m: None)
+    sa = _assert_same_run(full, cut)
+    assert sa["n_bonds"].max() > 0
+
+
 PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
 
 

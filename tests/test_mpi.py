@@ -101,3 +101,32 @@ def test_cell_run_one_and_two_ranks_agree(tmp_path):
             assert pa.shape == pb.shape and np.abs(pa - pb).max() < 1e-8, k
     s2 = json.loads((tmp_path / "two" / "summary.json").read_text())
     assert s2["ranks"] == 2 and s2["dynamics"]["solves"] > 0
+
+
+@pytest.mark.mpi
+@pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
+def test_sigterm_stops_both_ranks_at_one_step(tmp_path):
+    """SIGTERM to mpiexec: the ranks agree on the step (no hang), one message, a checkpoint."""
+    import signal
+    import time
+
+    from pbem.runio import read_checkpoint
+
+    (tmp_path / "s.toml").write_text(CELL_SCENE.replace("t_end = 1.0", "t_end = 1000.0"))
+    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
+               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
+               OMPI_MCA_rmaps_base_oversubscribe="1")
+    out = tmp_path / "two"
+    p = subprocess.Popen(["mpiexec", "-n", "2", sys.executable, "-m", "pbem.cli", "run",
+                          str(tmp_path / "s.toml"), "--out", str(out)], env=env,
+                         stderr=subprocess.PIPE, text=True)
+    for line in p.stderr:
+        if "stepping t = 0" in line:  # rank 0 has its handlers in place (rank 1 is silent)
+            time.sleep(1.0)  # rank 1 is at most one collective behind
+            p.send_signal(signal.SIGTERM)
+            break
+    rest = p.stderr.read()
+    assert p.wait(timeout=120) != 0
+    assert rest.count("stopped by SIGTERM") == 1 and "Traceback" not in rest, rest
+    t_stop = float(rest.split("at t = ")[1].split(",")[0])
+    assert int(read_checkpoint(out / "run.h5")[1]["step"]) == round(t_stop / 0.1)
