@@ -24,7 +24,7 @@ from numba import njit, prange
 
 from . import cells as C
 from .scene import Scene
-from .walls import downstream_face, nearest_wall, push_out
+from .walls import body_table, downstream_face, nearest_wall, push_out, push_out_rows
 
 INV8PI = 1.0 / (8.0 * math.pi)
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
@@ -181,6 +181,9 @@ class Dynamics:
         self.radius = scene.cells.radius
         self.mobility = 1.0 / (6.0 * math.pi * self.radius)
         self.analytic = [b for b in scene.bodies if b.kind in ("pillar", "sphere")]
+        # the same bodies for the compiled sub-steps: kinds, params, periodic lengths (0: none)
+        self._walls = (*body_table(self.analytic),
+                       np.array(scene.box if scene.box is not None else (0.0, 0.0, 0.0), float))
         self.wall_adhesion = wall_adhesion  # Appendix A.1 pre-run: stick to walls, no bonds
         face = downstream_face(scene.bodies, scene.box)
         self.x_face = face
@@ -385,17 +388,12 @@ class Dynamics:
         """
         t0 = time.perf_counter()
         Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
-        args = (np.ascontiguousarray(rows), np.ascontiguousarray(bonds.rest), float(self.ad.k),
-                1.0 / float(self.ad.c), gm)
-        x, s = np.ascontiguousarray(x0), np.ascontiguousarray(s0)
-        if not self.analytic or mob is None or not len(mob):
-            x, s = _local_heun(x, s, *args, u0, u1, float(dt), int(n), Ly, Lz)
-        else:
-            for j in range(n):
-                ua = u0 + (u1 - u0) * (j / n)
-                ub = u0 + (u1 - u0) * ((j + 1) / n)
-                x, s = _local_heun(x, s, *args, ua, ub, float(dt) / n, 1, Ly, Lz)
-                x[mob] = push_out(self.analytic, x[mob], self.box, self.radius)[0]
+        push = (np.ascontiguousarray(mob, np.int64) if self.analytic and mob is not None
+                else np.zeros(0, np.int64))
+        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0),
+                           np.ascontiguousarray(rows), np.ascontiguousarray(bonds.rest),
+                           float(self.ad.k), 1.0 / float(self.ad.c), gm, u0, u1, float(dt),
+                           int(n), Ly, Lz, push, *self._walls, float(self.radius))
         self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
 
@@ -578,8 +576,12 @@ def _bond_forces(x, s, rows, rest, k, Ly, Lz, F, f):
 
 
 @njit(cache=True)
-def _local_heun(x0, s0, rows, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz):
-    """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c."""
+def _local_heun(x0, s0, rows, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz, push, kinds, par, box,
+                clearance):
+    """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c.
+
+    After each sub-step the rows `push` are moved out of the bodies (walls.push_out_rows).
+    """
     N, m = x0.shape[0], s0.shape[0]
     x, s = x0.copy(), s0.copy()
     xa, sa = np.empty_like(x), np.empty_like(s)
@@ -602,6 +604,8 @@ def _local_heun(x0, s0, rows, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz):
                 x[i, c] += (0.5 * h) * (va + vb)
         for b in range(m):
             s[b] += (0.5 * h) * ((fa[b] + fb[b]) * inv_c)
+        if push.shape[0]:
+            push_out_rows(x, push, kinds, par, box, clearance)
     return x, s
 
 

@@ -2,14 +2,20 @@
 
 Pillars (square or circular, z-spanning) and spheres are handled analytically with their
 periodic images; imported meshes are not (cells near them are not projected). Vectorised
-numpy; no meshing needed.
+numpy, and the same projection compiled (`body_table`, `push_out_rows`) for the time step's
+sub-steps; no meshing needed.
 """
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
+from numba import njit
 
 from .scene import Body
+
+SPHERE, CIRCLE, SQUARE = 0, 1, 2  # body kinds of body_table
 
 
 def _wrap(d: np.ndarray, L: float | None) -> np.ndarray:
@@ -95,3 +101,88 @@ def downstream_face(bodies, box) -> float | None:
             hx = b.half_extent_xy()[0]
             xs.append(b.center[0] + hx)
     return max(xs) if xs else None
+
+
+def body_table(bodies) -> tuple[np.ndarray, np.ndarray]:
+    """Return (kinds (B,) int64, params (B, 4): centre x, y, z and radius or half side) of the
+    analytic bodies, in scene order, for push_out_rows."""
+    kinds, par = [], []
+    for b in bodies:
+        if b.kind == "sphere":
+            kinds.append(SPHERE)
+            par.append([b.center[0], b.center[1], b.center[2], b.radius])
+        elif b.kind == "pillar":
+            circle = b.section == "circle"
+            kinds.append(CIRCLE if circle else SQUARE)
+            par.append([b.center[0], b.center[1], 0.0, b.radius if circle else b.side / 2])
+    return np.array(kinds, np.int64), np.array(par, float).reshape(-1, 4)
+
+
+@njit(cache=True, inline="always")
+def _wrapped(d, L):
+    return d - L * np.rint(d / L) if L > 0.0 else d
+
+
+@njit(cache=True)
+def _nearest(x, y, z, kinds, par, box, nrm):
+    """Return the signed distance of (x, y, z) to the nearest body; its outward normal in nrm (3,)."""
+    best = np.inf
+    for b in range(kinds.shape[0]):
+        dx = _wrapped(x - par[b, 0], box[0])
+        dy = _wrapped(y - par[b, 1], box[1])
+        nx = ny = nz = 0.0
+        if kinds[b] == SPHERE:
+            dz = _wrapped(z - par[b, 2], box[2])
+            r = math.sqrt(dx * dx + dy * dy + dz * dz)
+            if r > 0.0:
+                nx, ny, nz = dx / r, dy / r, dz / r
+            else:
+                nx = 1.0
+            d = r - par[b, 3]
+        elif kinds[b] == CIRCLE:
+            r = math.hypot(dx, dy)
+            if r > 0.0:
+                nx, ny = dx / r, dy / r
+            else:
+                nx = 1.0
+            d = r - par[b, 3]
+        else:
+            h = par[b, 3]
+            ox, oy = abs(dx) - h, abs(dy) - h
+            sx = 1.0 if dx >= 0.0 else -1.0
+            sy = 1.0 if dy >= 0.0 else -1.0
+            if ox <= 0.0 and oy <= 0.0:
+                d = max(ox, oy)
+                if ox >= oy:
+                    nx = sx
+                else:
+                    ny = sy
+            else:
+                ex, ey = max(ox, 0.0), max(oy, 0.0)
+                d = math.hypot(ex, ey)
+                nx, ny = sx * ex / d, sy * ey / d
+        if d < best:
+            best = d
+            nrm[0], nrm[1], nrm[2] = nx, ny, nz
+    return best
+
+
+@njit(cache=True)
+def push_out_rows(p, rows, kinds, par, box, clearance) -> int:
+    """Move p[rows] (in place) to at least `clearance` from every body, as push_out; return how many moved.
+
+    box (3,): the periodic lengths, 0 where not periodic.
+    """
+    nrm = np.empty(3)
+    moved = 0
+    for i in rows:
+        hit = False
+        for _ in range(4):
+            d = _nearest(p[i, 0], p[i, 1], p[i, 2], kinds, par, box, nrm)
+            if not d < clearance * (1.0 - 1e-12):
+                break
+            hit = True
+            for c in range(3):
+                p[i, c] += (clearance - d) * nrm[c]
+        moved += hit
+    return moved

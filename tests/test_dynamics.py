@@ -555,6 +555,29 @@ def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
     assert np.linalg.eigvalsh(0.5 * (M0 + M0.T)).min() < -0.1 * m_self
 
 
+def test_compiled_push_out_matches_numpy():
+    """walls.push_out_rows (the sub-steps' projection) = walls.push_out, with periodic images."""
+    from pbem.walls import body_table, nearest_wall, push_out, push_out_rows
+
+    raw = {"domain": {"box": [20.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]},
+           "bodies": [PILLAR, {"kind": "pillar", "name": "c", "section": "circle",
+                               "center": [1.0, 8.0], "radius": 1.5},
+                      {"kind": "sphere", "name": "s", "center": [17.0, 2.0, 9.0], "radius": 1.2}]}
+    sc = parse_scene(raw)
+    rng = np.random.default_rng(4)
+    p = rng.uniform(0.0, 1.0, (4000, 3)) * np.array(sc.box)
+    p[:8] = [[10.0, 5.0, 1.0], [12.0, 7.0, 3.0], [1.0, 8.0, 0.0], [17.0, 2.0, 9.0],
+             [-1.0, 5.0, 2.0], [19.5, 9.5, 0.1], [21.0, 8.0, 5.0], [10.0, 3.0, 4.0]]
+    ref, n_ref = push_out(sc.bodies, p, sc.box, 1.0)
+    q = p.copy()
+    rows = np.arange(0, len(p), 2)  # only these move
+    n = push_out_rows(q, rows, *body_table(sc.bodies), np.array(sc.box, float), 1.0)
+    assert np.allclose(q[rows], ref[rows], rtol=0, atol=1e-12)
+    assert np.array_equal(q[1::2], p[1::2])
+    assert n == push_out(sc.bodies, p[rows], sc.box, 1.0)[1] and n > 50 and n_ref > 2 * n - 50
+    assert nearest_wall(sc.bodies, q[rows], sc.box)[0].min() >= 1.0 - 1e-9
+
+
 def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
     """The multirate step's local part keeps mobile cells out of a pillar at every sub-step.
 
