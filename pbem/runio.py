@@ -463,6 +463,15 @@ def series_figure(series: dict[str, np.ndarray]):
         for ax in (ax1, ax2):
             ax.text(0.5, 0.92, note, transform=ax.transAxes, ha="center", va="top",
                     color="0.35")
+    from .metrics import dissociations
+
+    events = dissociations(t, lst) if len(t) > 1 else []
+    for k, e in enumerate(events):  # each descent into a low, shaded on both panels
+        for ax in (ax1, ax2):
+            ax.axvspan(e.t_fall, e.t_low, color="C3", alpha=0.25, lw=0,
+                       label="dissociation (pbem.metrics)" if k == 0 and ax is ax1 else None)
+    if events:
+        ax1.legend(loc="upper left", fontsize=8, frameon=False)
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.3)
     fig.tight_layout()

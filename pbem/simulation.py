@@ -446,6 +446,7 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
 def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float, wsrc: str) -> dict:
     """Return summary.json: the static solve's fields plus `streamer` and `dynamics`."""
     from .api import summary_dict
+    from .metrics import dissociation_summary
     from .runio import read_series
 
     s = summary_dict(solver.solution()) if solver is not None else {
@@ -462,6 +463,7 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "max_length": float(np.max(ser["streamer_length"])) if len(t) else None,
         "units": "length a; N = cells joined to a wall cell through bonds",
         "downstream_face_x": dyn.x_face,
+        "dissociations": dissociation_summary(ser),  # Fig. 3b's falls of l_st (pbem.metrics)
     }
     steps = max(loop["steps"], 1)
     tm = {k: v for k, v in flow.timers.items()}

@@ -202,6 +202,7 @@ def test_cell_run_outputs_restart_and_plot(tmp_path):
         assert (out / f).is_file(), f
     s = json.loads((out / "summary.json").read_text())
     assert s["streamer"]["window"][0] == 0.5 and s["dynamics"]["steps_this_run"] == 20
+    assert s["streamer"]["dissociations"]["count"] == 0  # one bond that holds: l_st never falls
     with h5py.File(out / "run.h5", "r") as h:
         assert list(h["series/t"][()]) == [0.0, 0.5, 1.0, 1.5, 2.0]
     before = (out / "run.h5").read_bytes()
