@@ -83,6 +83,8 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
 
         solver = WallSolver(scene, prefix=prefix, mesh_dir=mesh_dir, progress=progress,
                             condition=False)
+        if solver.info.get("rank", 0) != 0:
+            progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
         green = solver.green
         sums = PointSums(green, tol)
         wtol = solver.quad.wall_sum_tol
