@@ -26,6 +26,10 @@ from . import cells as C
 from .scene import Scene
 from .walls import body_table, downstream_face, nearest_wall, push_out, push_out_rows
 
+from .numba_cache import drop_stale  # noqa: E402
+
+drop_stale(__file__, "walls.py")  # _local_heun compiles walls.push_out_rows into this cache
+
 INV8PI = 1.0 / (8.0 * math.pi)
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
