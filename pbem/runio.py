@@ -77,6 +77,15 @@ class RunFile:
         self._next_k = 0
         self._restarted = False  # reopened by open_for_restart: new columns may be added
 
+    def root_attrs(self) -> dict[str, Any]:
+        """Return the file's root attributes (scene_toml, seed, restarts, ...)."""
+        return {k: self._f.attrs[k] for k in self._f.attrs}
+
+    def set_root_attrs(self, attrs: dict) -> None:
+        """Set root attributes (scalars and strings, as create takes them)."""
+        for k, v in _scalar_attrs(attrs, "run attrs").items():
+            self._f.attrs[k] = v
+
     # -- opening ----------------------------------------------------------------------------
     @classmethod
     def create(cls, path: str | Path, attrs: dict) -> "RunFile":

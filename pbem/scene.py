@@ -687,6 +687,7 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: 
         "t_end = 1600.0",
         "dt = 0.05",
         'scheme = "rk2"',
+        "cluster_radius = 4.0          # the clogged gaps' dense clusters (docs/dynamics.md)",
         "",
         "[output]",
         "every = 1.0                   # snapshot and series interval (t*)",

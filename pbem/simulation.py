@@ -28,11 +28,22 @@ from .scene import Scene
 RUN_FILE = "run.h5"
 
 
+# what a restart may change: the end time, and the step control (a new trajectory from the
+# checkpoint on, recorded in run.h5's `restarts`); anything else is another run
+RESTART_MAY_CHANGE = ("t_end", "tol", "cluster_radius")
+
+
 def scene_key(scene: Scene) -> str:
-    """Return the scene as canonical JSON without time.t_end (a restart may extend a run)."""
+    """Return the scene as canonical JSON without the [time] keys a restart may change."""
     raw = json.loads(json.dumps(scene.raw, default=str))
-    raw.get("time", {}).pop("t_end", None)
+    for k in RESTART_MAY_CHANGE:
+        raw.get("time", {}).pop(k, None)
     return json.dumps(raw, sort_keys=True)
+
+
+def _time_controls(scene: Scene) -> dict:
+    """Return the step-control values a restart may change (time.tol, time.cluster_radius)."""
+    return {"tol": scene.time.tol, "cluster_radius": scene.time.cluster_radius}
 
 
 # ---------------------------------------------------------------------------- set-up
@@ -281,7 +292,8 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
     arrays, attrs = read_checkpoint(restart)
     if root.get("scene_key") != scene_key(scene):
         raise InputError("--restart", f"{restart} was written for a different scene (only "
-                                      "time.t_end may change on a restart)")
+                                      "time.t_end, time.tol and time.cluster_radius may change "
+                                      "on a restart)")
     t_ck = int(attrs["step"]) * scene.time.dt
     if t_ck > scene.time.t_end + 1e-9:
         raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "
@@ -378,7 +390,23 @@ def _open_run_file(scene: Scene, target: Path, restart, st: RunState, rank0: boo
         tmp.replace(target)
     rf = RunFile.open_for_restart(target)
     rf.truncate_after(st.step * scene.time.dt)
+    _record_restart(rf, scene, st.step * scene.time.dt)
     return rf
+
+
+def _record_restart(rf, scene: Scene, t: float) -> None:
+    """Append {t, step control before -> after} to run.h5's `restarts`; keep the scene current."""
+    from .scene import parse_scene
+
+    attrs = rf.root_attrs()
+    before = _time_controls(parse_scene(json.loads(attrs["scene_toml"])))
+    now = _time_controls(scene)
+    log = json.loads(attrs["restarts"]) if "restarts" in attrs else []
+    log = [r for r in log if r["t"] < t - 1e-9]  # restarts after the checkpoint were undone
+    log.append({"t": t, "changed": {k: [before[k], now[k]] for k in now if before[k] != now[k]}})
+    rf.set_root_attrs({"restarts": json.dumps(log),
+                       "scene_toml": json.dumps(scene.raw, default=str)})
+    rf.flush()
 
 
 def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,

@@ -294,6 +294,28 @@ def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(
     assert sa["n_bonds"].max() > 0
 
 
+def test_restart_may_change_the_step_control_and_records_it(tmp_path):
+    """time.cluster_radius 0 -> 4 on a restart at t = 0.5: accepted, recorded, takes effect."""
+    import json
+
+    from pbem.runio import read_root_attrs
+
+    full, cut = tmp_path / "full", tmp_path / "cut"
+    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5)), full, progress=lambda m: None)
+    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 0.5, 0.1, 0.5)), cut, progress=lambda m: None)
+    run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5, cluster_radius=4.0)), cut,
+                restart=cut / "run.h5", progress=lambda m: None)
+    attrs = read_root_attrs(cut / "run.h5")
+    assert json.loads(attrs["restarts"]) == [{"t": 0.5, "changed": {"cluster_radius": [0.0, 4.0]}}]
+    assert json.loads(attrs["scene_toml"])["time"]["cluster_radius"] == 4.0
+    a, sa = _snapshots(full / "run.h5")
+    b, sb = _snapshots(cut / "run.h5")
+    assert a.keys() == b.keys()
+    for k in a:  # identical to the checkpoint, the gain's trajectory after it
+        same = np.array_equal(a[k][1]["position"], b[k][1]["position"])
+        assert same == (a[k][0] <= 0.5 + 1e-9), (k, a[k][0])
+
+
 PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
 
 
