@@ -386,9 +386,10 @@ class Dynamics:
 
         u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility.
         With walls, the mobile rows mob are moved out of the bodies after every sub-step
-        (walls.push_out_rows, the projection of walls.push_out between steps): a bonded cell pulled onto a pillar then slides
-        along it within the step instead of sinking in and being put back at the step's end,
-        a kick that the stiff bonds turned into a transient in every following step.
+        (walls.push_out_rows, the projection walls.push_out makes between steps): a bonded
+        cell pulled onto a pillar then slides along it within the step instead of sinking in
+        and being put back at the step's end, a kick that the stiff bonds turned into a
+        transient in every following step.
         """
         t0 = time.perf_counter()
         Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
