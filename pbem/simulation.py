@@ -42,8 +42,8 @@ def scene_key(scene: Scene) -> str:
 
 
 def _time_controls(scene: Scene) -> dict:
-    """Return the step-control values a restart may change (time.tol, time.cluster_radius)."""
-    return {"tol": scene.time.tol, "cluster_radius": scene.time.cluster_radius}
+    """Return the step-control values a restart may change (RESTART_MAY_CHANGE but t_end)."""
+    return {k: getattr(scene.time, k) for k in RESTART_MAY_CHANGE if k != "t_end"}
 
 
 # ---------------------------------------------------------------------------- set-up
@@ -390,7 +390,7 @@ def _open_run_file(scene: Scene, target: Path, restart, st: RunState, rank0: boo
         tmp.replace(target)
     rf = RunFile.open_for_restart(target)
     rf.truncate_after(st.step * scene.time.dt)
-    _record_restart(rf, scene, st.step * scene.time.dt)
+    _record_restart(rf, scene, round(st.step * scene.time.dt, 9))  # no float noise in the log
     return rf
 
 
