@@ -24,11 +24,11 @@ from numba import njit, prange
 
 from . import cells as C
 from .scene import Scene
-from .walls import body_table, downstream_face, nearest_wall, push_out, push_out_rows
+from .walls import body_table, downstream_face, nearest_body, nearest_wall, push_out, push_out_cell
 
 from .numba_cache import drop_stale  # noqa: E402
 
-drop_stale(__file__, "walls.py")  # _local_heun compiles walls.push_out_rows into this cache
+drop_stale(__file__, "walls.py")  # _local_heun compiles walls.push_out_cell into this cache
 
 INV8PI = 1.0 / (8.0 * math.pi)
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
@@ -188,6 +188,7 @@ class Dynamics:
         # the same bodies for the compiled sub-steps: kinds, params, periodic lengths (0: none)
         self._walls = (*body_table(self.analytic),
                        np.array(scene.box if scene.box is not None else (0.0, 0.0, 0.0), float))
+        self.push_margin = float(self.radius)  # _local_heun: test far cells after this move
         self.wall_adhesion = wall_adhesion  # Appendix A.1 pre-run: stick to walls, no bonds
         face = downstream_face(scene.bodies, scene.box)
         self.x_face = face
@@ -386,19 +387,22 @@ class Dynamics:
 
         u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility.
         With walls, the mobile rows mob are moved out of the bodies after every sub-step
-        (walls.push_out_rows, the projection walls.push_out makes between steps): a bonded
+        (walls.push_out_cell, the projection walls.push_out makes between steps): a bonded
         cell pulled onto a pillar then slides along it within the step instead of sinking in
         and being put back at the step's end, a kick that the stiff bonds turned into a
         transient in every following step.
         """
         t0 = time.perf_counter()
         Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
-        push = (np.ascontiguousarray(mob, np.int64) if self.analytic and mob is not None
-                else np.zeros(0, np.int64))
-        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0),
-                           np.ascontiguousarray(rows), np.ascontiguousarray(bonds.rest),
-                           float(self.ad.k), 1.0 / float(self.ad.c), gm, u0, u1, float(dt),
-                           int(n), Ly, Lz, push, *self._walls, float(self.radius))
+        push = np.zeros(len(x0), np.bool_)
+        if self.analytic and mob is not None:
+            push[mob] = True
+        rows = np.ascontiguousarray(rows, np.int64)
+        ptr, ends = incidence(rows, len(x0))
+        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0), rows, ptr, ends,
+                           np.ascontiguousarray(bonds.rest), float(self.ad.k),
+                           1.0 / float(self.ad.c), gm, u0, u1, float(dt), int(n), Ly, Lz, push,
+                           *self._walls, float(self.radius), self.push_margin)
         self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
 
@@ -554,83 +558,136 @@ def _separation(x, i, j, Ly, Lz):
     dx = x[j, 0] - x[i, 0]
     dy = x[j, 1] - x[i, 1]
     dz = x[j, 2] - x[i, 2]
-    if Ly > 0.0:
+    # the test first spares the division for the (usual) pairs within half a period
+    if Ly > 0.0 and abs(dy) > 0.5 * Ly:
         dy -= Ly * np.rint(dy / Ly)
-    if Lz > 0.0:
+    if Lz > 0.0 and abs(dz) > 0.5 * Lz:
         dz -= Lz * np.rint(dz / Lz)
     return dx, dy, dz
 
 
-@njit(cache=True)
-def _bond_forces(x, s, rows, rest, k, Ly, Lz, F, f):
-    """Fill F (n, 3) with the net bond forces and f (m,) with the tensions (cells.net_forces)."""
-    F[:] = 0.0
-    for b in range(rows.shape[0]):
-        i, j = rows[b, 0], rows[b, 1]
-        dx, dy, dz = _separation(x, i, j, Ly, Lz)
+def incidence(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (ptr (n+1,), ends (2m,)): cell i's bond ends are ends[ptr[i]:ptr[i+1]], in bond order.
+
+    An end e is bond e // 2, cell i being its first cell when e is even.
+    """
+    flat = np.ascontiguousarray(rows, np.int64).reshape(-1)
+    ends = np.argsort(flat, kind="stable").astype(np.int64)
+    ptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(flat, minlength=n), out=ptr[1:])
+    return ptr, ends
+
+
+@njit(cache=True, parallel=True)
+def _bond_terms(x, s, rows, rest, k, Ly, Lz, T, f):
+    """Fill f (m,) with the tensions and T (m, 3) with each bond's force on its first cell."""
+    for b in prange(rows.shape[0]):
+        dx, dy, dz = _separation(x, rows[b, 0], rows[b, 1], Ly, Lz)
         r = math.sqrt(dx * dx + dy * dy + dz * dz)
         fb = k * (r - rest[b] - s[b])
         f[b] = fb
         t = fb / max(r, 1e-300)
-        F[i, 0] += t * dx
-        F[i, 1] += t * dy
-        F[i, 2] += t * dz
-        F[j, 0] -= t * dx
-        F[j, 1] -= t * dy
-        F[j, 2] -= t * dz
+        T[b, 0], T[b, 1], T[b, 2] = t * dx, t * dy, t * dz
 
 
-@njit(cache=True)
-def _local_heun(x0, s0, rows, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz, push, kinds, par, box,
-                clearance):
+@njit(cache=True, inline="always")
+def _gather(T, ptr, ends, i, F):
+    """Set F[i] to the net bond force on cell i: its bonds' terms in bond order (as a serial sum)."""
+    F[i, 0] = F[i, 1] = F[i, 2] = 0.0
+    for e in ends[ptr[i]:ptr[i + 1]]:
+        b = e >> 1
+        if e & 1:
+            F[i, 0] -= T[b, 0]
+            F[i, 1] -= T[b, 1]
+            F[i, 2] -= T[b, 2]
+        else:
+            F[i, 0] += T[b, 0]
+            F[i, 1] += T[b, 1]
+            F[i, 2] += T[b, 2]
+
+
+@njit(cache=True, parallel=True)
+def _local_heun(x0, s0, rows, ptr, ends, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
+                par, box, clearance, margin):
     """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c.
 
-    After each sub-step the rows `push` are moved out of the bodies (walls.push_out_rows).
+    After each sub-step the cells with push[i] are moved out of the bodies (walls.push_out_cell).
+    A cell that starts at clearance + margin or more from every body is only tested once it
+    has moved margin from its start: before that it cannot be within clearance (the distance
+    is 1-Lipschitz), so the result is that of testing every cell at every sub-step.
     """
     N, m = x0.shape[0], s0.shape[0]
     x, s = x0.copy(), s0.copy()
     xa, sa = np.empty_like(x), np.empty_like(s)
     Fa, Fb = np.zeros((N, 3)), np.zeros((N, 3))
+    T = np.zeros((m, 3))
     fa, fb = np.zeros(m), np.zeros(m)
+    near = np.zeros(N, np.bool_)
+    for i in prange(N):
+        if push[i]:
+            near[i] = nearest_body(x0[i, 0], x0[i, 1], x0[i, 2], kinds, par, box)[0] < clearance + margin
+    far2 = (0.9 * margin) ** 2  # below this squared displacement a far cell stays out of reach
     h = dt / n
     for step in range(n):
         wa, wb = step / n, (step + 1) / n
-        _bond_forces(x, s, rows, rest, k, Ly, Lz, Fa, fa)
-        for i in range(N):
+        _bond_terms(x, s, rows, rest, k, Ly, Lz, T, fa)
+        for b in prange(m):
+            sa[b] = s[b] + h * (fa[b] * inv_c)
+        for i in prange(N):
+            _gather(T, ptr, ends, i, Fa)
             for c in range(3):
                 xa[i, c] = x[i, c] + h * (u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c])
-        for b in range(m):
-            sa[b] = s[b] + h * (fa[b] * inv_c)
-        _bond_forces(xa, sa, rows, rest, k, Ly, Lz, Fb, fb)
-        for i in range(N):
+        _bond_terms(xa, sa, rows, rest, k, Ly, Lz, T, fb)
+        for b in prange(m):
+            s[b] += (0.5 * h) * ((fa[b] + fb[b]) * inv_c)
+        for i in prange(N):
+            _gather(T, ptr, ends, i, Fb)
             for c in range(3):
                 va = u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c]
                 vb = u0[i, c] + (u1[i, c] - u0[i, c]) * wb + gm[i] * Fb[i, c]
                 x[i, c] += (0.5 * h) * (va + vb)
-        for b in range(m):
-            s[b] += (0.5 * h) * ((fa[b] + fb[b]) * inv_c)
-        if push.shape[0]:
-            push_out_rows(x, push, kinds, par, box, clearance)
+            if push[i]:
+                if not near[i]:
+                    d2 = ((x[i, 0] - x0[i, 0]) ** 2 + (x[i, 1] - x0[i, 1]) ** 2
+                          + (x[i, 2] - x0[i, 2]) ** 2)
+                    near[i] = d2 >= far2
+                if near[i]:
+                    push_out_cell(x, i, kinds, par, box, clearance)
     return x, s
 
 
 @njit(cache=True, parallel=True)
 def _rpy_row_bound(p, a, rc, Ly, Lz, out):
-    """Fill out (n,) with sum over j != i within rc of |M_ij| 6 pi a for RPY (free space)."""
+    """Fill out (n,) with sum over j != i within rc of |M_ij| 6 pi a for RPY (free space).
+
+    Candidates come from a window of width 2 rc in x (p sorted by x); each row is summed in
+    ascending j, as a double loop would.
+    """
     n = p.shape[0]
+    order = np.argsort(p[:, 0])
+    xs = p[order, 0]
     for i in prange(n):
-        acc = 0.0
-        for j in range(n):
+        lo = np.searchsorted(xs, p[i, 0] - rc, side="left")
+        hi = np.searchsorted(xs, p[i, 0] + rc, side="right")
+        js = np.empty(hi - lo, np.int64)
+        terms = np.empty(hi - lo)
+        k = 0
+        for j in order[lo:hi]:
             if j == i:
                 continue
             dx, dy, dz = _separation(p, i, j, Ly, Lz)
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
             if r >= rc:
                 continue
+            js[k] = j
             if r < 2.0 * a:  # overlap form: largest eigenvalue along the line of centres
-                acc += 1.0 - 3.0 * r / (16.0 * a)
+                terms[k] = 1.0 - 3.0 * r / (16.0 * a)
             else:  # (1/8 pi r)(2 - 4a^2/3r^2) along the line of centres, over 1/(6 pi a)
-                acc += 0.75 * a / r * (2.0 - 4.0 * a * a / (3.0 * r * r))
+                terms[k] = 0.75 * a / r * (2.0 - 4.0 * a * a / (3.0 * r * r))
+            k += 1
+        acc = 0.0
+        for e in np.argsort(js[:k]):
+            acc += terms[e]
         out[i] = acc
 
 

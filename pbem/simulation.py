@@ -15,6 +15,7 @@ import shutil
 import signal
 import sys
 import time
+from collections import deque
 from pathlib import Path
 from typing import Any, Callable
 
@@ -246,6 +247,20 @@ class StopRequest:
         self._restore()
 
 
+ETA_WINDOW = 600.0  # s of wall time the progress line's rate is measured over
+
+
+def duration(s: float) -> str:
+    """Return s seconds as '42 s', '17 min' or '3.4 h' ('?' when not finite)."""
+    if not math.isfinite(s):
+        return "?"
+    if s < 120.0:
+        return f"{s:.0f} s"
+    if s < 7200.0:
+        return f"{s / 60.0:.0f} min"
+    return f"{s / 3600.0:.1f} h"
+
+
 class Progress:
     """A progress bar on a terminal, plain log lines every 30 s otherwise."""
 
@@ -257,6 +272,7 @@ class Progress:
         self.t0 = self.last = time.perf_counter()
         self.start = start
         self.every = 0.5 if self.tty else 30.0
+        self.samples: deque[tuple[float, int]] = deque([(self.t0, start)])  # (time, done)
 
     def update(self, done: int, text: str) -> None:
         now = time.perf_counter()
@@ -264,9 +280,15 @@ class Progress:
             return
         self.last = now
         frac = done / self.total
-        rate = (done - self.start) / max(now - self.t0, 1e-9)
+        # the rate over the last ETA_WINDOW s: a run whose cost per step changes (a slow patch,
+        # more cells) is not judged by its start
+        while len(self.samples) > 1 and now - self.samples[1][0] >= ETA_WINDOW:
+            self.samples.popleft()
+        t_ref, d_ref = self.samples[0]
+        self.samples.append((now, done))
+        rate = (done - d_ref) / max(now - t_ref, 1e-9)
         eta = (self.total - done) / rate if rate > 0 else float("inf")
-        eta_s = f"{eta:.0f} s" if math.isfinite(eta) else "?"
+        eta_s = duration(eta)
         if self.tty:
             w = 24
             bar = "#" * int(w * frac) + "-" * (w - int(w * frac))

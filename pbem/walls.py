@@ -124,9 +124,9 @@ def _wrapped(d, L):
 
 
 @njit(cache=True)
-def _nearest(x, y, z, kinds, par, box, nrm):
-    """Return the signed distance of (x, y, z) to the nearest body; its outward normal in nrm (3,)."""
-    best = np.inf
+def nearest_body(x, y, z, kinds, par, box):
+    """Return (signed distance, outward normal nx, ny, nz) of (x, y, z) to the nearest body."""
+    best, bx, by, bz = np.inf, 0.0, 0.0, 0.0
     for b in range(kinds.shape[0]):
         dx = _wrapped(x - par[b, 0], box[0])
         dy = _wrapped(y - par[b, 1], box[1])
@@ -162,9 +162,23 @@ def _nearest(x, y, z, kinds, par, box, nrm):
                 d = math.hypot(ex, ey)
                 nx, ny = sx * ex / d, sy * ey / d
         if d < best:
-            best = d
-            nrm[0], nrm[1], nrm[2] = nx, ny, nz
-    return best
+            best, bx, by, bz = d, nx, ny, nz
+    return best, bx, by, bz
+
+
+@njit(cache=True)
+def push_out_cell(p, i, kinds, par, box, clearance) -> bool:
+    """Move p[i] (in place) to at least `clearance` from every body, as push_out; return whether it moved."""
+    hit = False
+    for _ in range(4):
+        d, nx, ny, nz = nearest_body(p[i, 0], p[i, 1], p[i, 2], kinds, par, box)
+        if not d < clearance * (1.0 - 1e-12):
+            break
+        hit = True
+        p[i, 0] += (clearance - d) * nx
+        p[i, 1] += (clearance - d) * ny
+        p[i, 2] += (clearance - d) * nz
+    return hit
 
 
 @njit(cache=True)
@@ -173,16 +187,7 @@ def push_out_rows(p, rows, kinds, par, box, clearance) -> int:
 
     box (3,): the periodic lengths, 0 where not periodic.
     """
-    nrm = np.empty(3)
     moved = 0
     for i in rows:
-        hit = False
-        for _ in range(4):
-            d = _nearest(p[i, 0], p[i, 1], p[i, 2], kinds, par, box, nrm)
-            if not d < clearance * (1.0 - 1e-12):
-                break
-            hit = True
-            for c in range(3):
-                p[i, c] += (clearance - d) * nrm[c]
-        moved += hit
+        moved += push_out_cell(p, i, kinds, par, box, clearance)
     return moved

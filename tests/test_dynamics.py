@@ -630,3 +630,98 @@ def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
         solver.destroy()
     d, _ = nearest_wall([sc.bodies[0]], x[mob], sc.box)
     assert abs(d[0] - 1.0) < 1e-9, d  # touching the face, not inside it
+
+
+def _sub_step_inputs(n_cells, n_bonds, seed, box):
+    """Random cells (outside a 4a pillar at (10, 5)), bonds between near pairs, and flow terms."""
+    from pbem.walls import nearest_wall
+
+    rng = np.random.default_rng(seed)
+    L = np.array(box)
+    pos = rng.uniform(0.0, 1.0, (4 * n_cells, 3)) * L
+    pos = pos[nearest_wall(parse_scene({"domain": {"box": list(box)},
+                                        "bodies": [PILLAR]}).bodies, pos, box)[0] > 1.0][:n_cells]
+    d = pos[None] - pos[:, None]
+    d -= L * np.rint(d / L)
+    i, j = np.nonzero(np.triu(np.einsum("ijk,ijk->ij", d, d) < 9.0, 1))
+    pick = rng.permutation(len(i))[:n_bonds]
+    rows = np.stack([i[pick], j[pick]], axis=1)
+    bonds = C.BondSet(rows.copy(), rng.uniform(0.5, 2.5, len(rows)), rng.uniform(-0.3, 0.3, len(rows)))
+    u0 = rng.normal(0.0, 20.0, pos.shape)
+    return pos, rows, bonds, u0, u0 + rng.normal(0.0, 5.0, pos.shape)
+
+
+def test_sub_steps_net_forces_are_the_bond_sum():
+    """The compiled local part (gathered per cell) = one Heun step with cells.net_forces."""
+    box = (20.0, 10.0, 10.0)
+    sc = parse_scene({"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]},
+                      "adhesion": {"k": 30.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
+                      "time": {"t_end": 1.0, "dt": 0.05}})
+    pos, rows, bonds, u0, u1 = _sub_step_inputs(300, 900, 5, box)
+    dyn = Dynamics(sc, None)
+    gm = np.full(len(pos), dyn.mobility)
+    gm[:10] = 0.0  # wall cells
+    u0[:10] = u1[:10] = 0.0
+    h = 0.01
+    x, s = dyn._local(rows, bonds, pos, bonds.damper, gm, u0, u1, 1, h, None)
+
+    def rate(p, sd, u):
+        d, r = C.bond_geometry(p, rows, box)
+        f = C.tension(r, bonds.rest, sd, sc.adhesion.k)
+        return u + gm[:, None] * C.net_forces(len(p), rows, d, r, f), f / sc.adhesion.c
+    va, ga = rate(pos, bonds.damper, u0)
+    vb, gb = rate(pos + h * va, bonds.damper + h * ga, u1)
+    assert np.abs(x - (pos + 0.5 * h * (va + vb))).max() < 1e-12 * np.abs(pos).max()
+    assert np.abs(s - (bonds.damper + 0.5 * h * (ga + gb))).max() < 1e-14
+    assert np.array_equal(x[:10], pos[:10]) and len(np.unique(rows)) > 250
+
+
+def test_sub_steps_test_far_cells_only_once_they_have_moved():
+    """Skipping the wall test for cells that start beyond clearance + margin changes nothing.
+
+    Cells driven at up to ~60 U over dt = 0.05 cross the margin and reach the pillar within
+    the step; the result must equal testing every cell after every sub-step, bit for bit.
+    """
+    from pbem.walls import nearest_wall
+
+    box = (20.0, 10.0, 10.0)
+    sc = parse_scene({"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]}, "bodies": [PILLAR],
+                      "adhesion": {"k": 30.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
+                      "time": {"t_end": 1.0, "dt": 0.05}})
+    pos, rows, bonds, u0, u1 = _sub_step_inputs(400, 600, 6, box)
+    u0 *= 3.0
+    u1 *= 3.0
+    dyn = Dynamics(sc, None)
+    mob = np.arange(len(pos))
+    gm = np.full(len(pos), dyn.mobility)
+    out = {}
+    for margin in (np.inf, 1.0, 0.25):
+        dyn.push_margin = margin
+        out[margin] = dyn._local(rows, bonds, pos, bonds.damper, gm, u0, u1, 8, 0.05, mob)
+    for margin in (1.0, 0.25):
+        assert np.array_equal(out[margin][0], out[np.inf][0]), margin
+        assert np.array_equal(out[margin][1], out[np.inf][1]), margin
+    d0 = nearest_wall(sc.bodies, pos, box)[0]
+    d1 = nearest_wall(sc.bodies, out[1.0][0], box)[0]
+    touching = np.abs(d1 - 1.0) < 1e-9
+    assert d1.min() > 1.0 - 1e-9 and (touching & (d0 > 2.0)).sum() >= 5, (touching & (d0 > 2.0)).sum()
+
+
+def test_cluster_gain_bound_is_the_pair_sum():
+    """_rpy_row_bound (an x window) = the sum over all pairs within rc, min image in y and z."""
+    from pbem.dynamics import _rpy_row_bound
+
+    rng = np.random.default_rng(7)
+    L = np.array([30.0, 10.0, 12.0])
+    p = rng.uniform(0.0, 1.0, (400, 3)) * L
+    p[:40] = p[40:80] + rng.normal(0.0, 0.8, (40, 3))  # overlapping pairs (< 2a) too
+    rc, a = 4.0, 1.0
+    out = np.zeros(len(p))
+    _rpy_row_bound(p, a, rc, L[1], L[2], out)
+    d = p[None] - p[:, None]
+    d[..., 1:] -= L[1:] * np.rint(d[..., 1:] / L[1:])
+    r = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
+    with np.errstate(divide="ignore"):
+        term = np.where(r < 2 * a, 1 - 3 * r / (16 * a), 0.75 * a / r * (2 - 4 * a * a / (3 * r * r)))
+    want = np.where((r < rc) & ~np.eye(len(p), dtype=bool), term, 0.0).sum(axis=1)
+    assert np.abs(out - want).max() < 1e-12 * want.max() and (r[:40, 40:80] < 2 * a).any()

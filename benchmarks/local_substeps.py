@@ -1,0 +1,109 @@
+"""Time of the multirate step's local part (the bond sub-steps) and of the cluster gain on a run's state.
+
+Usage: .venv/bin/python benchmarks/local_substeps.py [RUN.h5] [--t 860] [--reps 5]
+                                                     [--out benchmarks/results/local_substeps.txt]
+
+Loads the run's snapshot nearest --t (default: the paper run, out/streamers-coarse/run.h5),
+and times, median of --reps:
+- `Dynamics._local`: the sub-steps of one predictor or corrector (the step's count from the
+  cluster gain), with flow terms of 3 a per unit time (random, fixed seed), on all numba
+  threads and on one (the ratio is the parallel speed-up, measured in the same run);
+- the same without the wall contact (what the contact tests cost);
+- `Dynamics.cluster_gain` (the x-window pair sum).
+No flow solve: nothing but the state and the scene is needed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+os.environ.setdefault("HDF5_USE_FILE_LOCKING", "FALSE")  # readable while the run writes
+
+import numba
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+from pbem import cells as C  # noqa: E402
+from pbem.dynamics import Dynamics, RunState  # noqa: E402
+from pbem.figures import _scene_of, nearest_snapshot  # noqa: E402
+from pbem.runio import read_snapshot  # noqa: E402
+
+
+def median_ms(fn, reps: int) -> float:
+    fn()  # compile / warm caches
+    ts = []
+    for _ in range(reps):
+        t0 = time.perf_counter()
+        fn()
+        ts.append(time.perf_counter() - t0)
+    return 1e3 * float(np.median(ts))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("run", nargs="?", type=Path, default=ROOT / "out/streamers-coarse/run.h5")
+    ap.add_argument("--t", type=float, default=860.0)
+    ap.add_argument("--reps", type=int, default=5)
+    ap.add_argument("--out", type=Path, default=ROOT / "benchmarks/results/local_substeps.txt")
+    args = ap.parse_args()
+    if not args.run.is_file():
+        sys.exit(f"{args.run}: no such file (run ./run/streamers first, or pass a run file)")
+    scene = _scene_of(args.run)
+    snap = read_snapshot(args.run, nearest_snapshot(args.run, args.t))
+    k = scene.adhesion.k
+    rest = snap.extra_bonds["length"] - snap.extra_bonds["tension"] / k
+    cells = C.CellSet(snap.ids.astype(np.int64), snap.positions.astype(float).copy(),
+                      snap.states.astype(np.int8), int(snap.ids.max()) + 1)
+    bonds = C.BondSet(snap.bonds.astype(np.int64).reshape(-1, 2), rest, np.zeros(len(rest)))
+    st = RunState(0, cells, bonds, np.random.default_rng(1))
+    dyn = Dynamics(scene, None)
+    gain = dyn.cluster_gain(st)
+    n_sub = dyn.substeps(st, dyn.dt, gain)
+    mob = np.flatnonzero(cells.state != C.WALL)
+    rows = cells.rows(bonds.pairs)
+    gm = np.zeros(cells.n)
+    gm[mob] = dyn.mobility * gain[mob]
+    rng = np.random.default_rng(3)
+    u0 = np.zeros_like(cells.pos)
+    u0[mob] = rng.normal(0.0, 3.0, (len(mob), 3))
+    u1 = u0 + np.where(u0 != 0.0, rng.normal(0.0, 1.0, u0.shape), 0.0)
+
+    def local():
+        dyn._local(rows, bonds, cells.pos, bonds.damper, gm, u0, u1, n_sub, dyn.dt, mob)
+
+    threads = numba.get_num_threads()
+    res = {"local": median_ms(local, args.reps)}
+    walls, dyn.analytic = dyn.analytic, []
+    res["local_no_walls"] = median_ms(local, args.reps)
+    dyn.analytic = walls
+    numba.set_num_threads(1)
+    res["local_1"] = median_ms(local, args.reps)
+    numba.set_num_threads(threads)
+    res["gain"] = median_ms(lambda: dyn.cluster_gain(st), args.reps)
+
+    cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
+                if ln.startswith("model name")), platform.processor())
+    lines = [f"# local_substeps.py  {time.strftime('%Y-%m-%d %H:%M')}  {platform.node()}  "
+             f"{os.cpu_count()} cores  {cpu}",
+             f"# {args.run} at t* = {snap.t:g}: {cells.n} cells, {bonds.m} bonds, "
+             f"{n_sub} sub-steps per dt = {dyn.dt:g}; median of {args.reps}, ms",
+             f"  local part, {threads} threads        {res['local']:8.1f}",
+             f"  local part, no wall contact       {res['local_no_walls']:8.1f}",
+             f"  local part, 1 thread              {res['local_1']:8.1f}"
+             f"   ({res['local_1'] / res['local']:.2f} x the {threads}-thread time)",
+             f"  cluster gain                      {res['gain']:8.1f}"]
+    text = "\n".join(lines)
+    print(text)
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    args.out.write_text(text + "\n")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,34 @@
+"""The progress line: its ETA follows the recent rate, and durations read as s, min or h."""
+
+from __future__ import annotations
+
+import io
+
+from pbem import simulation as S
+
+
+def test_eta_uses_the_rate_of_the_last_window(monkeypatch):
+    """10 steps/s for 2000 s, then 1 step/s: after ETA_WINDOW s at the new rate the ETA is
+    (steps left) / 1 s, not the run's mean rate."""
+    clock = [0.0]
+    monkeypatch.setattr(S.time, "perf_counter", lambda: clock[0])
+    lines = []
+    p = S.Progress(lines.append, total=100_000, what="run", stream=io.StringIO())
+    done = 0
+    for _ in range(200):  # 10 s per update
+        clock[0] += 10.0
+        done += 100
+        p.update(done, "")
+    for _ in range(70):
+        clock[0] += 10.0
+        done += 10
+        p.update(done, "")
+    left = 100_000 - done
+    assert lines[-1].endswith(f"ETA {S.duration(left / 1.0)}"), lines[-1]
+    mean = done / clock[0]
+    assert S.duration(left / mean) != S.duration(left / 1.0)
+
+
+def test_duration_units():
+    assert [S.duration(x) for x in (5.2, 119.0, 600.0, 7199.0, 9000.0, float("inf"))] == \
+        ["5 s", "119 s", "10 min", "120 min", "2.5 h", "?"]
