@@ -98,6 +98,29 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
     return 0
 
 
+def streamer_line(h5: Path) -> str:
+    """Return one line of the streamer's time averages and dissociations so far (partial runs too)."""
+    from .figures import _scene_of
+    from .metrics import streamer_summary
+    from .runio import read_series
+    from .walls import downstream_face
+
+    scene = _scene_of(h5)
+    ser = read_series(h5)
+    t = ser.get("t", [])
+    reached = float(t[-1]) if len(t) else 0.0
+    st = streamer_summary(ser, scene.output.average_from, scene.time.t_end,
+                          downstream_face(scene.bodies, scene.box))
+    if not st["rows_averaged"]:
+        return (f"streamer: no rows yet in the averaging window t* >= {scene.output.average_from:g} "
+                f"(output.average_from); the run is at t* = {reached:g} of {scene.time.t_end:g}")
+    dis = st["dissociations"]
+    return (f"streamer: mean length {st['mean_length']:.3g} a, mean adherent cells "
+            f"{st['mean_adherent']:.4g} over t* in [{st['window'][0]:g}, {st['window'][1]:g}] "
+            f"({st['rows_averaged']} rows); {dis['count']} dissociation(s); the run is at "
+            f"t* = {reached:g} of {scene.time.t_end:g}")
+
+
 def plot(run_dir: str, snapshots: str | None = None) -> int:
     """Draw DIR/streamer.png from DIR/run.h5 (and snapshot pictures at the given times)."""
     from .api import log
@@ -114,6 +137,7 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
             raise InputError("--snapshots", f"must be numbers like 120,240,400, got {snapshots!r}") from None
     p = plot_run(d)
     log(f"wrote {p}")
+    log(streamer_line(d / "run.h5"))
     if times:
         from .figures import plot_snapshot
 

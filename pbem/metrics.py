@@ -1,4 +1,4 @@
-"""Quantities read off a run's time series: dissociation events of the streamer (Fig. 3b).
+"""Quantities read off a run's time series: time averages (Figs 4-5) and dissociation events (Fig. 3b).
 
 Plain numpy on the arrays of /series (pbem.runio.read_series); no PETSc, no files.
 """
@@ -89,4 +89,25 @@ def dissociation_summary(series: dict, drop: float = DROP_A,
         "events": [asdict(e) for e in ev],
         "criterion": (f"l_st falls from a peak P by >= max({drop:g} a, {fraction:g} P); the "
                       f"event's low L ends when l_st regrows by max({drop:g} a, {fraction:g} L)"),
+    }
+
+
+def streamer_summary(series: dict, t_from: float, t_to: float, x_face: float | None) -> dict:
+    """Return summary.json's `streamer`: means of l_st (a) and N over the rows with t in [t_from, t_to].
+
+    series: /series of run.h5 as a dict of arrays; x_face: the downstream face l_st counts from.
+    """
+    t = np.asarray(series.get("t", []), float)
+    sel = (t >= t_from - 1e-9) & (t <= t_to + 1e-9)
+
+    def mean(k):
+        return float(np.mean(np.asarray(series[k])[sel])) if sel.any() else None
+
+    return {
+        "mean_length": mean("streamer_length"), "mean_adherent": mean("n_adherent"),
+        "window": [t_from, float(t[sel].max()) if sel.any() else t_to], "rows_averaged": int(sel.sum()),
+        "max_length": float(np.max(series["streamer_length"])) if len(t) else None,
+        "units": "length a; N = cells joined to a wall cell through bonds",
+        "downstream_face_x": x_face,
+        "dissociations": dissociation_summary(series),  # Fig. 3b's falls of l_st
     }

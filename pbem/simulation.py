@@ -498,25 +498,14 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
 def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float, wsrc: str) -> dict:
     """Return summary.json: the static solve's fields plus `streamer` and `dynamics`."""
     from .api import summary_dict
-    from .metrics import dissociation_summary
+    from .metrics import streamer_summary
     from .runio import read_series
 
     s = summary_dict(solver.solution()) if solver is not None else {
         "pbem_version": __import__("pbem").__version__, "bodies": [], "box": scene.box,
         "flow": list(scene.flow)}
-    ser = read_series(target)
-    t = np.asarray(ser.get("t", []), float)
-    t0, t1 = scene.output.average_from, scene.time.t_end
-    sel = (t >= t0 - 1e-9) & (t <= t1 + 1e-9)
-    mean = lambda k: float(np.mean(np.asarray(ser[k])[sel])) if sel.any() else None  # noqa: E731
-    s["streamer"] = {
-        "mean_length": mean("streamer_length"), "mean_adherent": mean("n_adherent"),
-        "window": [t0, float(t[sel].max()) if sel.any() else t1], "rows_averaged": int(sel.sum()),
-        "max_length": float(np.max(ser["streamer_length"])) if len(t) else None,
-        "units": "length a; N = cells joined to a wall cell through bonds",
-        "downstream_face_x": dyn.x_face,
-        "dissociations": dissociation_summary(ser),  # Fig. 3b's falls of l_st (pbem.metrics)
-    }
+    s["streamer"] = streamer_summary(read_series(target), scene.output.average_from,
+                                     scene.time.t_end, dyn.x_face)
     steps = max(loop["steps"], 1)
     tm = {k: v for k, v in flow.timers.items()}
     tm.update({k: v for k, v in dyn.timers.items()})

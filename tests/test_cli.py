@@ -222,6 +222,10 @@ def test_cell_run_outputs_restart_and_plot(tmp_path):
     (out / "streamer.png").unlink()
     r = run("plot", str(out), "--snapshots", "1.2")
     assert r.returncode == 0 and (out / "streamer.png").stat().st_size > 5000
+    st = json.loads((out / "summary.json").read_text())["streamer"]  # the t_end = 3 run's
+    line = next(ln for ln in (r.stdout + r.stderr).splitlines() if "streamer: mean length" in ln)
+    assert f"mean length {st['mean_length']:.3g} a" in line and f"({st['rows_averaged']} rows)" in line
+    assert "the run is at t* = 3 of 3" in line, line
     assert (out / "snapshot_t1.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"  # nearest: t = 1
     r = run("plot", str(out), "--snapshots", "soon")
     assert r.returncode == 2 and "--snapshots" in r.stderr
