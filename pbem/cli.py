@@ -68,11 +68,15 @@ def _parser() -> argparse.ArgumentParser:
 
     c = sub.add_parser("converge", help="error against run time for one accuracy knob",
                        description="Solve SCENE once per value of KEY and write "
-                                   "DIR/convergence.csv and DIR/convergence.png.",
+                                   "DIR/convergence.csv and DIR/convergence.png. A scene with "
+                                   "[time] (cells) is run to t_end once per value, into "
+                                   "DIR/runs/KEY=V/, and its cells' final positions are "
+                                   "compared with the most accurate run's.",
                        epilog=EPILOG_PETSC, allow_abbrev=False)
     c.add_argument("scene")
     c.add_argument("--vary", required=True, metavar="KEY=V1,V2,...",
-                   help="e.g. mesh.size=2,1.4,1 or ewald.tol=1e-3,1e-5,1e-7")
+                   help="e.g. mesh.size=2,1.4,1, ewald.tol=1e-3,1e-5,1e-7 or (cells) "
+                        "time.dt=0.04,0.02,0.01")
     c.add_argument("--out", required=True, metavar="DIR")
     c.add_argument("--reference", choices=["auto", "finest"], default="auto",
                    help="auto: the analytic reference when the scene has one, else the finest run")

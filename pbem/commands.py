@@ -245,6 +245,16 @@ def converge(scene_path: str, vary: str, out: str, petsc_args: list[str],
     if len(values) < 2:
         raise InputError("--vary", "needs at least two values")
     scenes = [override(scene, key, v) for v in values]  # validates every value before any run
+    if scene.dynamic:
+        from .converge import run_cell_convergence
+
+        outp = Path(out)
+        if (outp / "runs").exists():
+            raise InputError("--out", f"{outp / 'runs'} exists: choose a new folder "
+                                      "(the cell runs are not overwritten)")
+        outp = prepare_out(out)
+        _init_petsc_for(scene, petsc_args)
+        return run_cell_convergence(scenes, key, values, outp)
     if not scene.bodies:
         raise InputError("bodies", "the scene has no bodies: there is nothing to converge")
     outp = prepare_out(out)

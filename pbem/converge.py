@@ -1,15 +1,21 @@
-"""Error against run time for one accuracy knob (pbem converge)."""
+"""Error against run time for one accuracy knob (pbem converge).
+
+Static scenes: the body forces against an analytic reference or the most accurate run.
+Cell runs (scenes with [time]): the cells' final positions against the most accurate run.
+"""
 
 from __future__ import annotations
 
 import csv
 import math
+import tempfile
+import time
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from .scene import Scene
+from .scene import Scene, override
 
 # 1/K for a simple cubic array of spheres (Hasimoto 1959, Sangani & Acrivos 1982),
 # valid for small volume fraction phi: drag = 6 pi mu a U K, U the cell-averaged velocity.
@@ -119,7 +125,105 @@ def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
     return 0
 
 
-def _plot(rows, key, ref_name, order, path: Path) -> None:
+def final_cells(run_h5: Path) -> tuple[float, np.ndarray, np.ndarray, int]:
+    """Return (t, ids (n,), positions (n, 3), bonds) of a cell run's last snapshot."""
+    import h5py
+
+    from .runio import read_snapshot
+
+    with h5py.File(run_h5, "r") as f:
+        k = max(int(x) for x in f["snapshots"])
+    snap = read_snapshot(run_h5, k)
+    return (snap.t, snap.ids.astype(np.int64), snap.positions.astype(float),
+            len(np.asarray(snap.bonds).reshape(-1, 2)))
+
+
+def position_error(ids, pos, ref_ids, ref_pos, box) -> tuple[float, int]:
+    """Return (largest |x - x_ref| over the cells in both (a), how many cells are in one only).
+
+    Minimum image in y and z for a box (cells do not wrap in x).
+    """
+    common, ia, ib = np.intersect1d(ids, ref_ids, return_indices=True)
+    d = pos[ia] - ref_pos[ib]
+    if box is not None:
+        L = np.array(box[1:], float)
+        d[:, 1:] -= L * np.rint(d[:, 1:] / L)
+    err = float(np.sqrt((d ** 2).sum(axis=1)).max()) if len(common) else float("nan")
+    return err, len(ids) + len(ref_ids) - 2 * len(common)
+
+
+def run_cell_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path) -> int:
+    """Run each cell scene to t_end, compare the final positions with the most accurate run;
+    write convergence.csv/.json/.png; return 0.
+
+    The runs share their seed, so their influx is the same; where bond events (a bond that
+    forms or breaks in one run and not in another) or cells leaving differ, the comparison
+    measures that, not the knob's error, and the line says so.
+    """
+    from .api import log
+    from .io import write_json
+    from .simulation import run_dynamic
+
+    # warm-up: one step of the first scene, so that no run pays for loading compiled kernels
+    s0 = scenes[0]
+    dt = s0.time.dt
+    warm = s0
+    for k, v in (("time.t_end", dt), ("output.every", dt), ("output.checkpoint_every", dt),
+                 ("output.average_from", 0.0)):
+        warm = override(warm, k, v)
+    with tempfile.TemporaryDirectory() as tmp:
+        run_dynamic(warm, Path(tmp), progress=lambda m: None)
+    runs = []
+    for s, v in zip(scenes, values):
+        log(f"converge: {key} = {v}")
+        rd = out / "runs" / f"{key}={v}"
+        rd.mkdir(parents=True, exist_ok=True)
+        t0 = time.perf_counter()
+        summ = run_dynamic(s, rd, progress=lambda m: None)
+        runs.append((v, time.perf_counter() - t0, summ, final_cells(rd / "run.h5")))
+    ref_idx = _most_accurate_index(key, values)
+    _, ref_ids, ref_pos, ref_bonds = runs[ref_idx][3]
+    ref_name = f"most accurate run ({key} = {values[ref_idx]})"
+    rows = []
+    for i, (v, wall_s, summ, (t, ids, pos, nb)) in enumerate(runs):
+        err, unmatched = (None, 0) if i == ref_idx else position_error(ids, pos, ref_ids, ref_pos,
+                                                                       scenes[i].box)
+        d = summ.get("dynamics", {})
+        rows.append({"value": v, "t": t, "cells": len(ids), "bonds": nb, "error": err,
+                     "unmatched_cells": unmatched, "bonds_differ": nb != ref_bonds,
+                     "time_s": wall_s, "loop_s": d.get("loop_s"),
+                     "substeps": d.get("mean_substeps")})
+    xs = np.array([float(r["value"]) for r in rows if r["error"] is not None])
+    es = np.array([r["error"] for r in rows if r["error"] is not None])
+    order = observed_order(xs, es)
+    with open(out / ".convergence.csv.tmp", "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow([key, "cells", "bonds", "position_error_a", "time_s", "loop_s",
+                    "mean_substeps", "unmatched_cells", "bonds_differ"])
+        for r in rows:
+            w.writerow([r["value"], r["cells"], r["bonds"],
+                        "" if r["error"] is None else f"{r['error']:.6e}",
+                        f"{r['time_s']:.4f}", f"{r['loop_s']:.4f}", f"{r['substeps']:.3f}",
+                        r["unmatched_cells"], int(r["bonds_differ"])])
+    (out / ".convergence.csv.tmp").replace(out / "convergence.csv")
+    write_json(out / "convergence.json", {"key": key, "reference": ref_name,
+                                          "observed_order": order, "rows": rows,
+                                          "error": "largest |x - x_ref| of the cells at t_end, a"})
+    _plot(rows, key, ref_name, order, out / "convergence.png",
+          ylabel="largest cell position error at t_end (a)")
+    print(f"{key:>12} {'cells':>6} {'bonds':>6} {'error (a)':>11} {'time (s)':>9}")
+    for r in rows:
+        e = "reference" if r["error"] is None else f"{r['error']:.3e}"
+        flag = "  (bond events or cells differ from the reference)" if (
+            r["unmatched_cells"] or r["bonds_differ"]) else ""
+        print(f"{r['value']!s:>12} {r['cells']:>6} {r['bonds']:>6} {e:>11} {r['time_s']:9.2f}{flag}")
+    print(f"reference: {ref_name}; observed order of the error in {key}: {order:.2f}")
+    log(f"wrote {out / 'convergence.csv'} and {out / 'convergence.png'}")
+    return 0
+
+
+def _plot(rows, key, ref_name, order, path: Path,
+          ylabel: str = "relative error of the body forces") -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -149,7 +253,7 @@ def _plot(rows, key, ref_name, order, path: Path) -> None:
         for axis in (a.xaxis, a.yaxis):
             axis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("run time (s)")
-    ax.set_ylabel("relative error of the body forces")
+    ax.set_ylabel(ylabel)
     ax.set_title("error against run time", fontsize=10)
     bx.set_xlabel(key)
     bx.set_title(f"error against {key}", fontsize=10)

@@ -48,3 +48,51 @@ def test_observed_order_and_hasimoto_limits():
     h = np.array([1.0, 0.5, 0.25])
     assert abs(observed_order(h, 3 * h ** 2) - 2.0) < 1e-12
     assert hasimoto_K(1e-9) > 1 and abs(hasimoto_K(1e-9) - 1) < 2e-3  # K -> 1 + 1.76 phi^1/3
+
+
+BOND = """[domain]
+flow = [1.0, 0.0, 0.0]
+[cells]
+radius = 1.0
+[[cells.place]]
+position = [0.0, 0.0, 0.0]
+state = "wall"
+[[cells.place]]
+position = [2.5, 0.0, 0.0]
+state = "free"
+[[cells.place]]
+position = [0.0, 2.5, 0.0]
+state = "free"
+[adhesion]
+k = 10.0
+c = 20.0
+r_ad = 3.0
+r_det = 12.0
+[time]
+t_end = 0.8
+dt = 0.04
+tol = 0.0
+[output]
+every = 0.8
+checkpoint_every = 0.8
+"""
+
+
+def test_converge_time_step_of_a_cell_run_is_second_order(tmp_path):
+    """time.dt of a cell run (two cells held by Maxwell bonds in uniform flow, fixed steps):
+    the final positions against the dt = 0.0025 run converge at RK2's order 2 (the reference's
+    own error, 1/16 of the finest compared run's, biases the fitted order by about +0.03)."""
+    (tmp_path / "b.toml").write_text(BOND)
+    r = pbem("converge", str(tmp_path / "b.toml"), "--vary", "time.dt=0.04,0.02,0.01,0.0025",
+             "--out", str(tmp_path / "c"))
+    assert r.returncode == 0, r.stderr
+    rows = list(csv.DictReader(open(tmp_path / "c" / "convergence.csv")))
+    assert [float(x["time.dt"]) for x in rows] == [0.04, 0.02, 0.01, 0.0025]
+    assert rows[-1]["position_error_a"] == "" and all(x["bonds"] == "2" for x in rows)
+    info = json.loads((tmp_path / "c" / "convergence.json").read_text())
+    assert abs(info["observed_order"] - 2.0) < 0.1, (info["observed_order"], rows)
+    assert "observed order of the error in time.dt" in r.stdout
+    assert len(list((tmp_path / "c" / "runs").glob("*/run.h5"))) == 4
+    r = pbem("converge", str(tmp_path / "b.toml"), "--vary", "time.dt=0.04,0.02",
+             "--out", str(tmp_path / "c"))  # the runs are there: refuse, touch nothing
+    assert r.returncode == 2 and "--out" in r.stderr and len(r.stderr.splitlines()) == 1
