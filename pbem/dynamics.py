@@ -613,8 +613,8 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, inv_c, gm, u0, u1, dt, n, Ly, 
 
     After each sub-step the cells with push[i] are moved out of the bodies (walls.push_out_cell).
     A cell that starts at clearance + margin or more from every body is only tested once it
-    has moved margin from its start: before that it cannot be within clearance (the distance
-    is 1-Lipschitz), so the result is that of testing every cell at every sub-step.
+    has moved 0.9 margin from its start: before that it cannot be within clearance (the
+    distance is 1-Lipschitz), so the result is that of testing every cell at every sub-step.
     """
     N, m = x0.shape[0], s0.shape[0]
     x, s = x0.copy(), s0.copy()
