@@ -75,6 +75,12 @@ def main() -> None:
     u0[mob] = rng.normal(0.0, 3.0, (len(mob), 3))
     u1 = u0 + np.where(u0 != 0.0, rng.normal(0.0, 1.0, u0.shape), 0.0)
 
+    # the sub-steps each mobile cell alone would need: ceil(lambda_i dt), lambda_i = g q k/(6 pi a) + k/c
+    q = np.bincount(rows.ravel(), minlength=cells.n)
+    lam = gain * q * k * dyn.mobility + k / scene.adhesion.c
+    need = np.ceil(lam[mob] * dyn.dt)
+    pct = {p: float(np.percentile(need, p)) for p in (50, 90, 99)}
+
     def local():
         dyn._local(rows, bonds, cells.pos, bonds.damper, gm, u0, u1, n_sub, dyn.dt, mob)
 
@@ -94,6 +100,8 @@ def main() -> None:
              f"{os.cpu_count()} cores  {cpu}",
              f"# {args.run} at t* = {snap.t:g}: {cells.n} cells, {bonds.m} bonds, "
              f"{n_sub} sub-steps per dt = {dyn.dt:g}; median of {args.reps}, ms",
+             f"# sub-steps a cell alone would need: median {pct[50]:g}, 90 % {pct[90]:g}, "
+             f"99 % {pct[99]:g}, most {need.max():g}; cells needing > 32: {int((need > 32).sum())}",
              f"  local part, {threads} threads        {res['local']:8.1f}",
              f"  local part, no wall contact       {res['local_no_walls']:8.1f}",
              f"  local part, 1 thread              {res['local_1']:8.1f}"
