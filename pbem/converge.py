@@ -125,6 +125,9 @@ def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
     return 0
 
 
+CELL_SECTIONS = ("time", "adhesion", "cells", "output")  # scene sections build_flow does not read
+
+
 def final_cells(run_h5: Path) -> tuple[float, np.ndarray, np.ndarray, int]:
     """Return (t, ids (n,), positions (n, 3), bonds) of a cell run's last snapshot."""
     import h5py
@@ -162,25 +165,33 @@ def run_cell_convergence(scenes: list[Scene], key: str, values: list[Any], out: 
     """
     from .api import log
     from .io import write_json
-    from .simulation import run_dynamic
+    from .simulation import build_flow, run_dynamic
 
-    # warm-up: one step of the first scene, so that no run pays for loading compiled kernels
-    s0 = scenes[0]
-    dt = s0.time.dt
-    warm = s0
-    for k, v in (("time.t_end", dt), ("output.every", dt), ("output.checkpoint_every", dt),
-                 ("output.average_from", 0.0)):
-        warm = override(warm, k, v)
-    with tempfile.TemporaryDirectory() as tmp:
-        run_dynamic(warm, Path(tmp), progress=lambda m: None)
-    runs = []
-    for s, v in zip(scenes, values):
-        log(f"converge: {key} = {v}")
-        rd = out / "runs" / f"{key}={v}"
-        rd.mkdir(parents=True, exist_ok=True)
-        t0 = time.perf_counter()
-        summ = run_dynamic(s, rd, progress=lambda m: None)
-        runs.append((v, time.perf_counter() - t0, summ, final_cells(rd / "run.h5")))
+    # a knob of the cells or the stepping leaves the walls and sums as they are: build them
+    # once (each run's time is then its stepping); other knobs rebuild them per run
+    shared = key.split(".", 1)[0] in CELL_SECTIONS
+    built = build_flow(scenes[0], progress=lambda m: None) if shared else None
+    try:
+        # warm-up: one step of the first scene, so that no run pays for loading compiled kernels
+        s0 = scenes[0]
+        dt = s0.time.dt
+        warm = s0
+        for k, v in (("time.t_end", dt), ("output.every", dt), ("output.checkpoint_every", dt),
+                     ("output.average_from", 0.0)):
+            warm = override(warm, k, v)
+        with tempfile.TemporaryDirectory() as tmp:
+            run_dynamic(warm, Path(tmp), progress=lambda m: None, built=built)
+        runs = []
+        for s, v in zip(scenes, values):
+            log(f"converge: {key} = {v}")
+            rd = out / "runs" / f"{key}={v}"
+            rd.mkdir(parents=True, exist_ok=True)
+            t0 = time.perf_counter()
+            summ = run_dynamic(s, rd, progress=lambda m: None, built=built)
+            runs.append((v, time.perf_counter() - t0, summ, final_cells(rd / "run.h5")))
+    finally:
+        if built is not None and built[0] is not None:
+            built[0].destroy()
     ref_idx = _most_accurate_index(key, values)
     _, ref_ids, ref_pos, ref_bonds = runs[ref_idx][3]
     ref_name = f"most accurate run ({key} = {values[ref_idx]})"

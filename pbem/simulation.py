@@ -329,8 +329,12 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
 
 
 def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix: str = "",
-                progress: Callable[[str], None] | None = None) -> dict:
-    """Run the cells of a scene to time.t_end; write run.h5/.xdmf, summary.json, streamer.png."""
+                progress: Callable[[str], None] | None = None, built=None) -> dict:
+    """Run the cells of a scene to time.t_end; write run.h5/.xdmf, summary.json, streamer.png.
+
+    built: (solver, flow) of build_flow for a scene with the same walls and sums (only
+    [time], [adhesion], [cells] or [output] differ), reused and left to the caller to destroy.
+    """
     from .api import default_mesh_dir, log
     from .runio import RunFile, plot_run, write_xdmf
 
@@ -344,7 +348,10 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
         raise InputError("--out", f"{target} exists: choose a new folder, or continue it with "
                                   f"--restart {target}")
     t_setup = time.perf_counter()
-    solver, flow = build_flow(scene, prefix=prefix, progress=progress)
+    solver, flow = built if built is not None else build_flow(scene, prefix=prefix, progress=progress)
+    owned = solver if built is None else None  # destroyed here
+    flow.timers.clear()  # this run's own timings and counts, also when the flow is reused
+    flow.counts.clear()
     rank0 = solver is None or solver.info.get("rank", 0) == 0
     if not rank0:
         progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
@@ -387,8 +394,8 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
                      f"{out / 'summary.json'}")
         return summary
     finally:
-        if solver is not None:
-            solver.destroy()
+        if owned is not None:
+            owned.destroy()
 
 
 def _open_run_file(scene: Scene, target: Path, restart, st: RunState, rank0: bool):
