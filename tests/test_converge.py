@@ -96,3 +96,32 @@ def test_converge_time_step_of_a_cell_run_is_second_order(tmp_path):
     r = pbem("converge", str(tmp_path / "b.toml"), "--vary", "time.dt=0.04,0.02",
              "--out", str(tmp_path / "c"))  # the runs are there: refuse, touch nothing
     assert r.returncode == 2 and "--out" in r.stderr and len(r.stderr.splitlines()) == 1
+
+
+def test_cell_convergence_with_walls_built_once_is_the_separate_runs(tmp_path, monkeypatch):
+    """time.dt leaves the walls as they are: the runs that share one factored operator end
+    where runs that build their own do, bit for bit."""
+    from pbem.converge import final_cells, run_cell_convergence
+    from pbem.scene import override, parse_scene
+    from pbem.simulation import run_dynamic
+
+    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
+    raw = {"domain": {"box": [20.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]}, "ewald": {"tol": 1e-4},
+           "mesh": {"size": 2.0},
+           "bodies": [{"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0],
+                       "side": 4.0}],
+           "cells": {"radius": 1.0, "influx_rate": 4.0, "seed": 2,
+                     "place": [{"position": [7.0, 5.0, 5.0], "state": "wall"},
+                               {"position": [5.5, 5.5, 5.0], "state": "free"}]},
+           "adhesion": {"k": 10.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
+           "time": {"t_end": 1.0, "dt": 0.1, "tol": 0.0},
+           "output": {"every": 1.0, "checkpoint_every": 1.0}}
+    base = parse_scene(raw)
+    scenes = [override(base, "time.dt", v) for v in (0.1, 0.05)]
+    assert run_cell_convergence(scenes, "time.dt", [0.1, 0.05], tmp_path / "c") == 0
+    for v, sc in zip(("0.1", "0.05"), scenes):
+        run_dynamic(sc, tmp_path / f"own{v}", progress=lambda m: None)
+        shared = final_cells(tmp_path / "c" / "runs" / f"time.dt={v}" / "run.h5")
+        own = final_cells(tmp_path / f"own{v}" / "run.h5")
+        assert np.array_equal(shared[1], own[1]) and np.array_equal(shared[2], own[2]), v
+    assert shared[3] == 1  # the bond to the wall cell formed and held
