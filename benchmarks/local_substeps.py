@@ -80,6 +80,10 @@ def main() -> None:
     lam = gain * q * k * dyn.mobility + k / scene.adhesion.c
     need = np.ceil(lam[mob] * dyn.dt)
     pct = {p: float(np.percentile(need, p)) for p in (50, 90, 99)}
+    # the bond work if each bond took its cells' count, rounded up to a power of two (levels)
+    per_cell = np.zeros(cells.n)
+    per_cell[mob] = 2.0 ** np.ceil(np.log2(np.maximum(need, 1.0)))
+    level_work = float(per_cell[rows].max(axis=1).sum()) / (len(rows) * n_sub) if len(rows) else 1.0
 
     def local():
         dyn._local(rows, bonds, cells.pos, bonds.damper, gm, u0, u1, n_sub, dyn.dt, mob)
@@ -101,7 +105,8 @@ def main() -> None:
              f"# {args.run} at t* = {snap.t:g}: {cells.n} cells, {bonds.m} bonds, "
              f"{n_sub} sub-steps per dt = {dyn.dt:g}; median of {args.reps}, ms",
              f"# sub-steps a cell alone would need: median {pct[50]:g}, 90 % {pct[90]:g}, "
-             f"99 % {pct[99]:g}, most {need.max():g}; cells needing > 32: {int((need > 32).sum())}",
+             f"99 % {pct[99]:g}, most {need.max():g}; cells needing > 32: {int((need > 32).sum())}; "
+             f"bond work by levels (powers of 2): {level_work:.2f} of one count for all",
              f"  local part, {threads} threads        {res['local']:8.1f}",
              f"  local part, no wall contact       {res['local_no_walls']:8.1f}",
              f"  local part, 1 thread              {res['local_1']:8.1f}"
