@@ -2,7 +2,7 @@
 
 Pillars (square or circular, z-spanning) and spheres are handled analytically with their
 periodic images; imported meshes are not (cells near them are not projected). Vectorised
-numpy, and the same projection compiled (`body_table`, `push_out_rows`) for the time step's
+numpy, and the same projection compiled (`body_table`, `push_out_cell`; `push_out_rows` loops it over rows) for the time step's
 sub-steps; no meshing needed.
 """
 
@@ -105,7 +105,7 @@ def downstream_face(bodies, box) -> float | None:
 
 def body_table(bodies) -> tuple[np.ndarray, np.ndarray]:
     """Return (kinds (B,) int64, params (B, 4): centre x, y, z and radius or half side) of the
-    analytic bodies, in scene order, for push_out_rows."""
+    analytic bodies, in scene order, for push_out_cell and push_out_rows."""
     kinds, par = [], []
     for b in bodies:
         if b.kind == "sphere":
