@@ -34,6 +34,7 @@ INV8PI = 1.0 / (8.0 * math.pi)
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
+MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)step
 
 
 class CoupledFlow:
@@ -179,7 +180,9 @@ class Dynamics:
         self.last_error = 0.0  # the last sub-step's error indicator, a (see _difference)
         self.last_substeps = 1  # sub-steps taken by the last step dt (adaptive rk2)
         self.tol_warned = False
-        self.counts: dict[str, int] = defaultdict(int)  # steps (sub-steps taken), rejected
+        self.counts: dict[str, int] = defaultdict(int)  # steps (sub-steps taken), rejected, located
+        self.pending = {"broken": 0, "formed": 0}  # bond events located within the last step
+        self.last_event_time = None  # time of the last located bond event (time.locate_events)
         self.fast_warned = False
         self.ad = scene.adhesion
         self.radius = scene.cells.radius
@@ -286,9 +289,10 @@ class Dynamics:
         """
         tol = self.scene.time.tol
         self.last_max_speed, self.last_substeps = 0.0, 0  # over this step's sub-steps
+        t = st.step * self.dt
         if tol <= 0 or self.scene.time.scheme != "rk2":
             x1, s1, err = self._try(st, self.dt)
-            self._commit(st, x1, s1, err, self.dt)
+            self._take(st, x1, s1, err, self.dt, t)
             return
         ticks, done = 1 << MAX_LEVEL, 0
         while done < ticks:
@@ -306,13 +310,95 @@ class Dynamics:
                 self.warn(f"warning: at t = {st.step * self.dt:g} the error indicator "
                           f"{err:.3g} a exceeds time.tol = {tol:g} even at dt / {1 << MAX_LEVEL}; "
                           f"taken anyway")
-            self._commit(st, x1, s1, err, h)
+            self._take(st, x1, s1, err, h, t + done * (self.dt / ticks))
             done += ticks >> lev
             if st.grown:  # the doubled sub-step held
                 st.wait, st.grown = max(1, st.wait // 2), 0
             st.streak = st.streak + 1 if 5.0 * err < tol else 0
             if lev > 0 and st.streak >= st.wait and done % (ticks >> (lev - 1)) == 0:
                 st.level, st.streak, st.grown = lev - 1, 0, 1
+
+    def _take(self, st: RunState, x1, s1, err: float, h: float, t: float) -> None:
+        """Commit a tried (sub-)step h from time t; with time.locate_events split it at bond events.
+
+        Without location a bond breaks, or forms, at the end of the first step past its
+        threshold, so its time is known to within a step and the trajectory is first order
+        after it. With it, the step is retaken to the first event (_first_event, the event's
+        time to O(h^2)), the event is applied there (_bond_events) and the rest of the step
+        is tried afresh; up to MAX_SPLITS times, after which events() handles the rest at the
+        step's end. Each located event costs two more tries (4 flow evaluations).
+        """
+        if self.scene.time.locate_events and not self.wall_adhesion:
+            for _ in range(MAX_SPLITS):
+                ev = self._first_event(st, x1)
+                if ev is None:
+                    break
+                theta, brk, form = ev
+                hs = theta * h
+                if hs > 1e-12 * h:
+                    xs, ss, es = self._try(st, hs)
+                    self._commit(st, xs, ss, es, hs)
+                t, h = t + hs, h - hs
+                self._bond_events(st, brk, form)
+                self.counts["located"] += 1
+                self.last_event_time = t
+                x1, s1, err = self._try(st, h)
+        self._commit(st, x1, s1, err, h)
+
+    def _first_event(self, st: RunState, x1: np.ndarray):
+        """Return (theta, bond mask (m,), pairs (k, 2) ids) of a tried step's first bond event, or None.
+
+        theta in [0, 1) is the fraction of the step where a bond's length passes r_det or a
+        pair that may bond comes within r_ad, interpolated linearly in the centre distance
+        between the step's ends; the mask and the pairs are the events at that theta (ties
+        to 1e-9 come together).
+        """
+        cells, bonds, box, ad = st.cells, st.bonds, self.box, self.ad
+        th_b = np.full(bonds.m, np.inf)
+        if bonds.m:
+            rows = cells.rows(bonds.pairs)
+            _, r0 = C.bond_geometry(cells.pos, rows, box)
+            _, r1 = C.bond_geometry(x1, rows, box)
+            cross = (r1 > ad.r_det) & (r0 <= ad.r_det)
+            th_b[cross] = (ad.r_det - r0[cross]) / (r1[cross] - r0[cross])
+        ids, d1 = C.new_bonds(C.CellSet(cells.ids, x1, cells.state, cells.next_id), bonds,
+                              ad.r_ad, box)
+        th_f = np.zeros(len(ids))
+        if len(ids):
+            _, d0 = C.bond_geometry(cells.pos, cells.rows(ids), box)
+            far = d0 > ad.r_ad  # the others are due now (a cell just became bonded)
+            th_f[far] = (d0[far] - ad.r_ad) / (d0[far] - d1[far])
+        theta = min(th_b.min(initial=np.inf), th_f.min(initial=np.inf))
+        if not theta < 1.0:
+            return None
+        tie = theta * (1.0 + 1e-9) + 1e-15
+        return theta, th_b <= tie, ids[th_f <= tie]
+
+    def _bond_events(self, st: RunState, brk: np.ndarray, form: np.ndarray) -> None:
+        """Break the bonds brk (m,) and all beyond r_det; form the pairs form (k, 2) ids and all within r_ad."""
+        cells, bonds, box, ad = st.cells, st.bonds, self.box, self.ad
+        if bonds.m:
+            _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
+            gone = brk | (r > ad.r_det)
+            bonds.keep(~gone)
+            st.n_detachments += int(gone.sum())
+            self.pending["broken"] += int(gone.sum())
+        C.update_states(cells, bonds)
+        pairs, rest = C.new_bonds(cells, bonds, ad.r_ad, box)
+        if len(form):  # the located pairs, a rounding away from r_ad; still allowed to bond
+            n = np.int64(cells.next_id + 1)
+            extra = form[~np.isin(form[:, 0] * n + form[:, 1], pairs[:, 0] * n + pairs[:, 1])]
+            have = bonds.pairs[:, 0] * n + bonds.pairs[:, 1] if bonds.m else np.zeros(0, np.int64)
+            extra = extra[~np.isin(extra[:, 0] * n + extra[:, 1], have)]
+            si, sj = cells.state[cells.rows(extra[:, 0])], cells.state[cells.rows(extra[:, 1])]
+            extra = extra[((si != C.FREE) | (sj != C.FREE)) & ~((si == C.WALL) & (sj == C.WALL))]
+            if len(extra):
+                _, r = C.bond_geometry(cells.pos, cells.rows(extra), box)
+                pairs, rest = np.concatenate([pairs, extra]), np.concatenate([rest, r])
+        if len(pairs):
+            bonds.add(pairs, rest)
+            self.pending["formed"] += len(pairs)
+        C.update_states(cells, bonds)
 
     def _commit(self, st: RunState, x1, s1, err: float, h: float) -> None:
         """Take a tried (sub-)step: new positions and dashpots, its speed and indicator."""
@@ -437,7 +523,8 @@ class Dynamics:
         """Apply the between-step events at the new time; return their counts."""
         t0 = time.perf_counter()
         cells, bonds, box = st.cells, st.bonds, self.box
-        ev = {"pushed": 0, "left": 0, "broken": 0, "formed": 0, "entered": 0, "stuck": 0}
+        ev = {"pushed": 0, "left": 0, "entered": 0, "stuck": 0, **self.pending}
+        self.pending = {"broken": 0, "formed": 0}
         mob = cells.state != C.WALL
         if self.analytic and mob.any():
             p, k = push_out(self.analytic, cells.pos[mob], box, self.radius)
@@ -466,14 +553,14 @@ class Dynamics:
             if bonds.m:
                 _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
                 keep = r <= self.ad.r_det
-                ev["broken"] = int((~keep).sum())
+                ev["broken"] += int((~keep).sum())
                 st.n_detachments += ev["broken"]
                 bonds.keep(keep)
             C.update_states(cells, bonds)
             pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box)
             if len(pairs):
                 bonds.add(pairs, rest)
-                ev["formed"] = len(pairs)
+                ev["formed"] += len(pairs)
             C.update_states(cells, bonds)
         ev["entered"] = self.influx(st)
         if (bonds.m and self.warn is not None and not self.stiff_warned

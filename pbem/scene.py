@@ -33,7 +33,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall"}
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius"}
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "euler")
@@ -112,6 +112,7 @@ class TimeSpec:
     scheme: str = "rk2"
     tol: float = 0.2  # rk2: largest error indicator per sub-step, a; 0 = fixed steps dt
     cluster_radius: float = 0.0  # rk2: cells within it set the local mobility gain, a; 0 = off
+    locate_events: bool = False  # split a step at each bond's break or formation (Dynamics._take)
 
     @property
     def n_steps(self) -> int:
@@ -324,7 +325,11 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     tol = _num(tm.get("tol", TimeSpec.tol), "time.tol", nonneg=True)
     crad = _num(tm.get("cluster_radius", TimeSpec.cluster_radius), "time.cluster_radius",
                 nonneg=True)
-    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad)
+    locate = tm.get("locate_events", TimeSpec.locate_events)
+    if not isinstance(locate, bool):
+        raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
+    time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
+                         locate_events=locate)
 
     out = _table(raw.get("output", {}), "output")
     _check_keys(out, _OUTPUT_KEYS, "output.")

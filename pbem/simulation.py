@@ -31,7 +31,7 @@ RUN_FILE = "run.h5"
 
 # what a restart may change: the end time, and the step control (a new trajectory from the
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
-RESTART_MAY_CHANGE = ("t_end", "tol", "cluster_radius")
+RESTART_MAY_CHANGE = ("t_end", "tol", "cluster_radius", "locate_events")
 
 
 def scene_key(scene: Scene) -> str:
@@ -314,8 +314,8 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
     arrays, attrs = read_checkpoint(restart)
     if root.get("scene_key") != scene_key(scene):
         raise InputError("--restart", f"{restart} was written for a different scene (only "
-                                      "time.t_end, time.tol and time.cluster_radius may change "
-                                      "on a restart)")
+                                      "time.t_end, time.tol, time.cluster_radius and "
+                                      "time.locate_events may change on a restart)")
     t_ck = int(attrs["step"]) * scene.time.dt
     if t_ck > scene.time.t_end + 1e-9:
         raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "

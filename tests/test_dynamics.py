@@ -15,7 +15,7 @@ from pbem.simulation import PointSums, run_dynamic
 
 
 def bond_scene(k=10.0, c=20.0, r0=2.5, r_ad=3.0, r_det=12.0, dt=0.01, t_end=1.0,
-               scheme="rk2", every=None, extra_cells=(), tol=0.0):
+               scheme="rk2", every=None, extra_cells=(), tol=0.0, locate=False):
     """A wall cell at the origin and a cell r0 downstream in uniform flow U = 1 (unbounded).
 
     Fixed steps dt by default (tol = 0): these tests measure the scheme itself.
@@ -25,7 +25,8 @@ def bond_scene(k=10.0, c=20.0, r0=2.5, r_ad=3.0, r_det=12.0, dt=0.01, t_end=1.0,
     raw = {"domain": {"flow": [1.0, 0.0, 0.0]},
            "cells": {"radius": 1.0, "place": place},
            "adhesion": {"k": k, "c": c, "r_ad": r_ad, "r_det": r_det},
-           "time": {"t_end": t_end, "dt": dt, "scheme": scheme, "tol": tol},
+           "time": {"t_end": t_end, "dt": dt, "scheme": scheme, "tol": tol,
+                    "locate_events": locate},
            "output": {"every": every or t_end, "checkpoint_every": t_end}}
     return parse_scene(raw)
 
@@ -116,6 +117,73 @@ class TestRK2Order:
         assert abs(rate - expected) < 0.2, f"observed order {rate:.2f}, expected {expected}"
 
 
+class TestLocatedEvents:
+    """time.locate_events: a step split at each break or formation is second order through it.
+
+    References: the single bond's break time t_b from its two ODEs, after which the free
+    cell moves at U (x(T) = r_det + U (T - t_b)); and a free cell that drifts onto a wall
+    cell from 6.03a upstream, bonds at r_ad at t_f = 3.03 (off the step grid) and then
+    follows the same ODEs with U = -1 in its distance to the wall cell.
+    """
+
+    # r_det = 4a: the break comes at t_b = 2.2, while the creep still curves (tau = 0.97);
+    # at 12a (TestSingleBond) r(t) is linear by then, and the located break exact to rounding
+    k, c, r0, r_det, t_f = 10.0, 20.0, 2.5, 4.0, 3.03
+
+    def _t_break(self):
+        from scipy.optimize import brentq
+
+        return brentq(lambda t: single_bond_exact(t, self.k, self.c, self.r0) - self.r_det,
+                      0.0, 200.0)
+
+    def _break_error(self, dt, locate, T=5.0):
+        dyn, st = make(bond_scene(self.k, self.c, self.r0, r_det=self.r_det, dt=dt, t_end=T,
+                                  locate=locate))
+        run_steps(dyn, st, int(round(T / dt)))
+        assert st.bonds.m == 0 and st.n_detachments == 1
+        return abs(cell_x(st, 1) - (self.r_det + T - self._t_break())), dyn
+
+    def _formation_error(self, dt, locate, T=5.0):
+        r_ad = 3.0
+        dyn, st = make(bond_scene(self.k, self.c, r0=-(r_ad + self.t_f), r_ad=r_ad,
+                                  r_det=self.r_det, dt=dt, t_end=T, locate=locate))
+        assert st.bonds.m == 0
+        run_steps(dyn, st, int(round(T / dt)))
+        assert st.bonds.m == 1
+        exact = -single_bond_exact(T - self.t_f, self.k, self.c, r_ad, U=-1.0)
+        return abs(cell_x(st, 1) - exact), dyn, st
+
+    def test_break_time_to_second_order(self):
+        t_b = self._t_break()
+        errs = []
+        for dt in (0.04, 0.02, 0.01):
+            _, dyn = self._break_error(dt, True)
+            assert dyn.counts["located"] == 1
+            errs.append(abs(dyn.last_event_time - t_b))
+        rate = observed_order(np.array([0.04, 0.02, 0.01]), np.array(errs))
+        print(f"break time errors {errs}, observed order {rate:.2f}")
+        assert rate > 1.8, f"observed order of the break time {rate:.2f}, expected 2"
+
+    @pytest.mark.parametrize("event", ["break", "formation"])
+    def test_order_through_event(self, event):
+        dts = np.array([0.2, 0.1, 0.05])
+        err = self._break_error if event == "break" else self._formation_error
+        located = np.array([err(dt, True)[0] for dt in dts])
+        at_end = np.array([err(dt, False)[0] for dt in dts])
+        rate, rate_end = observed_order(dts, located), observed_order(dts, at_end)
+        print(f"{event}: located {located} order {rate:.2f}; at the step's end {at_end} "
+              f"order {rate_end:.2f}")
+        assert abs(rate - 2.0) < 0.25, f"observed order {rate:.2f} with located events, expected 2"
+        assert located[-1] < at_end[-1]
+
+    def test_formation_rest_length_is_r_ad(self):
+        _, dyn, st = self._formation_error(0.1, True)
+        assert st.bonds.rest[0] == pytest.approx(3.0, abs=1e-3)
+        assert dyn.last_event_time == pytest.approx(self.t_f, abs=1e-9)  # linear motion: exact
+        _, _, st = self._formation_error(0.1, False)
+        assert st.bonds.rest[0] < 3.0 - 1e-3  # found at the end of the step past r_ad
+
+
 class TestThresholds:
     """Bonds form strictly below r_ad (one of the pair producing EPS) and break beyond r_det."""
 
@@ -153,12 +221,13 @@ class TestThresholds:
         assert st.bonds.m == 0 and st.n_detachments == 1 and st.n_shed == 1
 
 
-def box_scene(t_end=20.0, rate=4.0, dt=0.1, bodies=(), place=(), seed=3, box=(20.0, 10.0, 10.0)):
+def box_scene(t_end=20.0, rate=4.0, dt=0.1, bodies=(), place=(), seed=3, box=(20.0, 10.0, 10.0),
+              locate=False):
     raw = {"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]},
            "ewald": {"tol": 1e-5},
            "cells": {"radius": 1.0, "influx_rate": rate, "seed": seed, "place": list(place)},
            "adhesion": {"k": 10.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
-           "time": {"t_end": t_end, "dt": dt},
+           "time": {"t_end": t_end, "dt": dt, "locate_events": locate},
            "output": {"every": 1.0, "checkpoint_every": 5.0}}
     if bodies:
         raw["bodies"] = list(bodies)
@@ -231,18 +300,20 @@ def _assert_same_run(full, half):
     return sa
 
 
-def test_restart_is_bit_for_bit(tmp_path):
+@pytest.mark.parametrize("locate", [False, True])
+def test_restart_is_bit_for_bit(tmp_path, locate):
     """Stop at t = 10, restart to 20: identical snapshots and series to a run never stopped."""
     place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
              {"position": [8.0, 3.0, 4.0], "state": "wall"}]
     full = tmp_path / "full"
     half = tmp_path / "half"
-    run_dynamic(box_scene(t_end=20.0, place=place), full, progress=lambda m: None)
-    run_dynamic(box_scene(t_end=10.0, place=place), half, progress=lambda m: None)
-    run_dynamic(box_scene(t_end=20.0, place=place), half, restart=half / "run.h5",
+    run_dynamic(box_scene(t_end=20.0, place=place, locate=locate), full, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=10.0, place=place, locate=locate), half, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=20.0, place=place, locate=locate), half, restart=half / "run.h5",
                 progress=lambda m: None)
     sa = _assert_same_run(full, half)
     assert sa["n_bonds"].max() > 0  # the run did exercise bonds
+    assert sa["n_detachments"][-1] > 0
 
 
 def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
