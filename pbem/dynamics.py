@@ -24,7 +24,9 @@ from numba import njit, prange
 
 from . import cells as C
 from .scene import Scene
-from .walls import body_table, downstream_face, nearest_body, nearest_wall, push_out, push_out_cell
+from .errors import InputError
+from .walls import (body_table, downstream_face, mesh_bodies, mesh_distance, nearest_body,
+                    nearest_wall, push_out, push_out_cell, push_out_mesh)
 
 from .numba_cache import drop_stale  # noqa: E402
 
@@ -188,6 +190,8 @@ class Dynamics:
         self.radius = scene.cells.radius
         self.mobility = 1.0 / (6.0 * math.pi * self.radius)
         self.analytic = [b for b in scene.bodies if b.kind in ("pillar", "sphere")]
+        # closed imported bodies: cells are kept off them between steps (walls.push_out_mesh)
+        self.meshed = mesh_bodies(scene.bodies, getattr(getattr(flow, "solver", None), "mesh", None))
         # the same bodies for the compiled sub-steps: kinds, params, periodic lengths (0: none)
         self._walls = (*body_table(self.analytic),
                        np.array(scene.box if scene.box is not None else (0.0, 0.0, 0.0), float))
@@ -531,6 +535,11 @@ class Dynamics:
             cells.pos[mob] = p
             ev["pushed"] = k
             st.n_pushed += k
+        if self.meshed is not None and mob.any():
+            p, k = push_out_mesh(self.meshed, cells.pos[mob], box, self.radius)
+            cells.pos[mob] = p
+            ev["pushed"] += k
+            st.n_pushed += k
         if box is not None:
             for a in (1, 2):
                 cells.pos[:, a] = np.mod(cells.pos[:, a], box[a])
@@ -544,9 +553,9 @@ class Dynamics:
                 st.n_left += ev["left"]
         if self.wall_adhesion:
             free = np.flatnonzero(cells.state == C.FREE)
-            if len(free) and self.analytic:
-                d, _ = nearest_wall(self.analytic, cells.pos[free], box)
-                stick = free[d <= self.ad.r_ad_wall]
+            if len(free) and (self.analytic or self.meshed is not None):
+                stick = free[self._wall_distance(cells.pos[free], self.ad.r_ad_wall)
+                             <= self.ad.r_ad_wall]
                 cells.state[stick] = C.WALL
                 ev["stuck"] = len(stick)
         else:
@@ -608,9 +617,18 @@ class Dynamics:
         for _ in range(10000):
             y, z = rng.random(2) * np.array(box[1:])
             p = np.array([0.0, y, z])
-            if not self.analytic or nearest_wall(self.analytic, p, box)[0][0] >= self.radius:
+            if self._wall_distance(p[None, :], self.radius)[0] >= self.radius:
                 return p
         raise RuntimeError("no room at the inlet x = 0: the bodies cover it")
+
+    def _wall_distance(self, p: np.ndarray, cutoff: float) -> np.ndarray:
+        """Return the signed distance (P,) of points p (P, 3) to the nearest body; inf beyond cutoff of a mesh."""
+        d = np.full(len(p), np.inf)
+        if self.analytic:
+            d = nearest_wall(self.analytic, p, self.box)[0]
+        if self.meshed is not None:
+            d = np.minimum(d, mesh_distance(self.meshed, p, self.box, cutoff)[0])
+        return d
 
     # ------------------------------------------------------------------ metrics
     def metrics(self, st: RunState) -> dict:
@@ -976,6 +994,11 @@ def initial_state(scene: Scene, wall_positions: np.ndarray | None, dyn: Dynamics
                   np.array([codes[p.state] for p in cs.place], np.int8))
     if wall_positions is not None and len(wall_positions):
         cells.add(wall_positions, C.WALL)
+    if cs.place and dyn.meshed is not None:  # analytic bodies are checked by parse_scene
+        d, _, body = mesh_distance(dyn.meshed, cells.pos[:len(cs.place)], scene.box, 0.0)
+        for i in np.flatnonzero(d < 0.0)[:1]:
+            raise InputError(f"cells.place[{i}].position", f"{list(cs.place[i].position)} is "
+                                                           f"inside body {dyn.meshed.names[body[i]]!r}")
     st = RunState(0, cells, C.BondSet(), np.random.default_rng(cs.seed))
     pairs, rest = C.new_bonds(cells, st.bonds, scene.adhesion.r_ad, scene.box)
     if len(pairs):
