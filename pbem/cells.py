@@ -138,18 +138,26 @@ def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
     return p[np.lexsort((p[:, 1], p[:, 0]))]  # deterministic order
 
 
-def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box) -> tuple[np.ndarray, np.ndarray]:
-    """Return (pairs (k, 2) ids, rest (k,)) of the bonds that form now (§2.3).
+def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps") -> np.ndarray:
+    """Return which pairs of states (k,), (k,) may form a bond under [adhesion] pairs.
 
-    A pair not yet bonded forms a bond when closer than r_ad and at least one of the two is
-    wall-adherent or bonded (they produce EPS); wall-wall pairs never bond (both are fixed).
+    "eps": at least one of the two is wall-adherent or bonded (they produce EPS), so two
+    bonded cells that come close bond too; "free-eps": one is free and the other produces
+    EPS, so a cell bonds only when it is captured. Wall-wall pairs never bond (both fixed).
     """
+    if pairs == "free-eps":
+        return (si == FREE) != (sj == FREE)
+    return ((si != FREE) | (sj != FREE)) & ~((si == WALL) & (sj == WALL))
+
+
+def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
+              pairs: str = "eps") -> tuple[np.ndarray, np.ndarray]:
+    """Return (ids (k, 2), rest (k,)) of the bonds that form now (§2.3): pairs closer than r_ad
+    that are not bonded yet and may bond (may_bond)."""
     p = candidate_pairs(cells.pos, r_ad, box)
     if len(p) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
-    si, sj = cells.state[p[:, 0]], cells.state[p[:, 1]]
-    ok = ((si != FREE) | (sj != FREE)) & ~((si == WALL) & (sj == WALL))
-    p = p[ok]
+    p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs)]
     ids = cells.ids[p]  # rows are id-sorted, so ids[:, 0] < ids[:, 1]
     if bonds.m and len(ids):
         n = np.int64(cells.next_id + 1)

@@ -366,7 +366,7 @@ class Dynamics:
             cross = (r1 > ad.r_det) & (r0 <= ad.r_det)
             th_b[cross] = (ad.r_det - r0[cross]) / (r1[cross] - r0[cross])
         ids, d1 = C.new_bonds(C.CellSet(cells.ids, x1, cells.state, cells.next_id), bonds,
-                              ad.r_ad, box)
+                              ad.r_ad, box, ad.pairs)
         th_f = np.zeros(len(ids))
         if len(ids):
             _, d0 = C.bond_geometry(cells.pos, cells.rows(ids), box)
@@ -388,14 +388,14 @@ class Dynamics:
             st.n_detachments += int(gone.sum())
             self.pending["broken"] += int(gone.sum())
         C.update_states(cells, bonds)
-        pairs, rest = C.new_bonds(cells, bonds, ad.r_ad, box)
+        pairs, rest = C.new_bonds(cells, bonds, ad.r_ad, box, ad.pairs)
         if len(form):  # the located pairs, a rounding away from r_ad; still allowed to bond
             n = np.int64(cells.next_id + 1)
             extra = form[~np.isin(form[:, 0] * n + form[:, 1], pairs[:, 0] * n + pairs[:, 1])]
             have = bonds.pairs[:, 0] * n + bonds.pairs[:, 1] if bonds.m else np.zeros(0, np.int64)
             extra = extra[~np.isin(extra[:, 0] * n + extra[:, 1], have)]
             si, sj = cells.state[cells.rows(extra[:, 0])], cells.state[cells.rows(extra[:, 1])]
-            extra = extra[((si != C.FREE) | (sj != C.FREE)) & ~((si == C.WALL) & (sj == C.WALL))]
+            extra = extra[C.may_bond(si, sj, ad.pairs)]
             if len(extra):
                 _, r = C.bond_geometry(cells.pos, cells.rows(extra), box)
                 pairs, rest = np.concatenate([pairs, extra]), np.concatenate([rest, r])
@@ -566,7 +566,7 @@ class Dynamics:
                 st.n_detachments += ev["broken"]
                 bonds.keep(keep)
             C.update_states(cells, bonds)
-            pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box)
+            pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs)
             if len(pairs):
                 bonds.add(pairs, rest)
                 ev["formed"] += len(pairs)
@@ -1000,7 +1000,8 @@ def initial_state(scene: Scene, wall_positions: np.ndarray | None, dyn: Dynamics
             raise InputError(f"cells.place[{i}].position", f"{list(cs.place[i].position)} is "
                                                            f"inside body {dyn.meshed.names[body[i]]!r}")
     st = RunState(0, cells, C.BondSet(), np.random.default_rng(cs.seed))
-    pairs, rest = C.new_bonds(cells, st.bonds, scene.adhesion.r_ad, scene.box)
+    pairs, rest = C.new_bonds(cells, st.bonds, scene.adhesion.r_ad, scene.box,
+                              scene.adhesion.pairs)
     if len(pairs):
         st.bonds.add(pairs, rest)
     C.update_states(cells, st.bonds)

@@ -32,7 +32,8 @@ _TOP_KEYS = {"domain", "ewald", "mesh", "quadrature", "bodies", "cells", "adhesi
 _CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_file",
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
-_ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall"}
+_ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs"}
+BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
 _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -101,6 +102,8 @@ class AdhesionSpec:
     r_ad: float = 3.0                   # bonds form below this centre distance (a)
     r_det: float = 12.0                 # and break beyond this one (a)
     r_ad_wall: float = 1.0              # Appendix A.1: a flowing cell this close to a wall sticks
+    pairs: str = "eps"                  # "eps": any pair with a wall or bonded cell bonds;
+                                        # "free-eps": only a free cell with one (capture only)
 
 
 @dataclass(frozen=True)
@@ -352,6 +355,10 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if r_det <= r_ad:
         raise InputError("adhesion.r_det", f"must be > adhesion.r_ad = {r_ad:g}, got {r_det:g}")
     r_w = _num(ad.get("r_ad_wall", d.r_ad_wall), "adhesion.r_ad_wall", positive=True)
+    pairs = ad.get("pairs", d.pairs)
+    if pairs not in BOND_PAIRS:
+        raise InputError("adhesion.pairs", f"must be one of {', '.join(map(repr, BOND_PAIRS))}, "
+                                           f"got {pairs!r}")
 
     ce = _table(raw.get("cells", {}), "cells")
     _check_keys(ce, _CELLS_KEYS, "cells.")
@@ -406,7 +413,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     scene.cells = CellsSpec(radius=radius, influx_rate=rate, seed=seed, wall_adherent=n_wall,
                             wall_adherent_file=wfile, wall_adherent_dt=w_dt,
                             place=tuple(placed))
-    scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w)
+    scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w, pairs=pairs)
     scene.time = time_spec
     scene.output = OutputSpec(every=every, checkpoint_every=ck, average_from=avg)
 

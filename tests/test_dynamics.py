@@ -211,6 +211,26 @@ class TestThresholds:
         assert [tuple(p) for p in st.bonds.pairs] == [(0, 1), (1, 2)]
         assert np.isin(st.connected, [1, 2]).all() and len(st.connected) == 2
 
+    @pytest.mark.parametrize("pairs, bonded_pair_bonds", [("eps", True), ("free-eps", False)])
+    def test_which_pairs_bond(self, pairs, bonded_pair_bonds):
+        """Two bonded cells that come within r_ad bond under "eps" only; capture under both."""
+        from pbem.scene import override
+
+        # wall cells at y = 0 and y = 6, each holding one cell (2.5a and 2.2a off), 5a apart
+        extra = [{"position": [0.0, 6.0, 0.0], "state": "wall"},
+                 {"position": [2.0, 5.0, 0.0], "state": "free"}]
+        sc = override(bond_scene(r0=2.5, extra_cells=extra), "adhesion.pairs", pairs)
+        dyn, st = make(sc)
+        assert st.bonds.m == 2 and list(st.cells.state) == [C.WALL, C.BONDED, C.WALL, C.BONDED]
+        st.cells.pos[3] = [2.5, 2.0, 0.0]  # 2a from cell 1, 4.7a from its wall cell, 3.2a from 0
+        dyn.events(st)
+        pairs_now = [tuple(p) for p in st.bonds.pairs]
+        assert ((1, 3) in pairs_now) == bonded_pair_bonds
+        st.cells.add(np.array([[2.5, 1.0, 1.0]]), C.FREE)  # a free cell 1.4a from 1 and 3
+        dyn.events(st)
+        got = {tuple(p) for p in st.bonds.pairs}
+        assert {(1, 4), (3, 4)} <= got and (0, 4) in got  # captured by everything within r_ad
+
     def test_break_beyond_r_det(self):
         dyn, st = make(bond_scene(r0=2.0, r_ad=3.0, r_det=3.5))
         st.cells.pos[1, 0] = 3.4999

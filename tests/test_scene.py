@@ -122,6 +122,7 @@ def dyn(**kw):
     (lambda s: s["time"].update(tol="big"), "time.tol"),
     (lambda s: s["time"].update(cluster_radius=-1.0), "time.cluster_radius"),
     (lambda s: s["time"].update(locate_events="yes"), "time.locate_events"),
+    (lambda s: s["adhesion"].update(pairs="all"), "adhesion.pairs"),
     (lambda s: s["cells"]["place"][0].update(position=[25.0, 25.0, 3.0]), "cells.place[0].position"),
     (lambda s: s["cells"]["place"][0].update(position=[60.0, 5.0, 5.0]), "cells.place[0].position"),
     (lambda s: s["cells"]["place"][0].update(position=[5.0, -1.0, 5.0]), "cells.place[0].position"),
