@@ -185,7 +185,7 @@ class TestLocatedEvents:
 
 
 class TestThresholds:
-    """Bonds form strictly below r_ad (one of the pair producing EPS) and break beyond r_det."""
+    """Bonds form within r_ad (one of the pair producing EPS) and break beyond r_det."""
 
     @pytest.mark.parametrize("r0, bonded", [(2.999, True), (3.001, False)])
     def test_formation_radius(self, r0, bonded):
