@@ -562,8 +562,9 @@ class Dynamics:
             if bonds.m:
                 _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
                 keep = r <= self.ad.r_det
-                ev["broken"] += int((~keep).sum())
-                st.n_detachments += ev["broken"]
+                k = int((~keep).sum())  # the located ones are counted already (_bond_events)
+                ev["broken"] += k
+                st.n_detachments += k
                 bonds.keep(keep)
             C.update_states(cells, bonds)
             pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs)

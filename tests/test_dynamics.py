@@ -176,6 +176,21 @@ class TestLocatedEvents:
         assert abs(rate - 2.0) < 0.25, f"observed order {rate:.2f} with located events, expected 2"
         assert located[-1] < at_end[-1]
 
+    def test_two_located_breaks_are_counted_once(self):
+        """Two bonds that break at different times, each inside a step: two detachments."""
+        extra = [{"position": [0.0, 20.0, 0.0], "state": "wall"},
+                 {"position": [2.0, 20.0, 0.0], "state": "free"}]
+        dyn, st = make(bond_scene(self.k, self.c, self.r0, r_det=self.r_det, dt=0.1, t_end=5.0,
+                                  extra_cells=extra, locate=True))
+        assert st.bonds.m == 2
+        counted = 0
+        for _ in range(50):
+            dyn.advance(st)
+            st.step += 1
+            counted += dyn.events(st)["broken"]
+        assert dyn.counts["located"] == 2 and st.bonds.m == 0
+        assert st.n_detachments == 2 and counted == 2
+
     def test_formation_rest_length_is_r_ad(self):
         _, dyn, st = self._formation_error(0.1, True)
         assert st.bonds.rest[0] == pytest.approx(3.0, abs=1e-3)
