@@ -152,7 +152,7 @@ def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps") -> np.ndarray:
 
 def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
               pairs: str = "eps") -> tuple[np.ndarray, np.ndarray]:
-    """Return (ids (k, 2), rest (k,)) of the bonds that form now (§2.3): pairs closer than r_ad
+    """Return (ids (k, 2), rest (k,)) of the bonds that form now (§2.3): pairs within r_ad
     that are not bonded yet and may bond (may_bond)."""
     p = candidate_pairs(cells.pos, r_ad, box)
     if len(p) == 0:

@@ -99,7 +99,7 @@ class AdhesionSpec:
 
     k: float = 100.0                    # k* = k / (mu U)
     c: float = 1000.0                   # c* = c / (mu a)
-    r_ad: float = 3.0                   # bonds form below this centre distance (a)
+    r_ad: float = 3.0                   # bonds form within this centre distance (a)
     r_det: float = 12.0                 # and break beyond this one (a)
     r_ad_wall: float = 1.0              # Appendix A.1: a flowing cell this close to a wall sticks
     pairs: str = "eps"                  # "eps": any pair with a wall or bonded cell bonds;
