@@ -150,6 +150,19 @@ def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps") -> np.ndarray:
     return ((si != FREE) | (sj != FREE)) & ~((si == WALL) & (sj == WALL))
 
 
+def pair_keys(ids: np.ndarray, next_id: int) -> np.ndarray:
+    """Return one int64 key (k,) per id pair (k, 2), distinct for ids up to next_id."""
+    n = np.int64(next_id + 1)
+    return ids[:, 0] * n + ids[:, 1]
+
+
+def drop_pairs(ids: np.ndarray, other: np.ndarray, next_id: int) -> np.ndarray:
+    """Return the rows of the id pairs ids (k, 2) that are not in other (m, 2), order kept."""
+    if len(ids) == 0 or len(other) == 0:
+        return ids
+    return ids[~np.isin(pair_keys(ids, next_id), pair_keys(other, next_id))]
+
+
 def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
               pairs: str = "eps") -> tuple[np.ndarray, np.ndarray]:
     """Return (ids (k, 2), rest (k,)) of the bonds that form now (§2.3): pairs within r_ad
@@ -160,9 +173,8 @@ def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
     p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs)]
     ids = cells.ids[p]  # rows are id-sorted, so ids[:, 0] < ids[:, 1]
     if bonds.m and len(ids):
-        n = np.int64(cells.next_id + 1)
-        have = np.isin(ids[:, 0] * n + ids[:, 1], bonds.pairs[:, 0] * n + bonds.pairs[:, 1])
-        ids, p = ids[~have], p[~have]
+        new = ~np.isin(pair_keys(ids, cells.next_id), pair_keys(bonds.pairs, cells.next_id))
+        ids, p = ids[new], p[new]
     _, r = bond_geometry(cells.pos, p, box)
     return ids, r
 

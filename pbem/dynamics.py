@@ -390,10 +390,8 @@ class Dynamics:
         C.update_states(cells, bonds)
         pairs, rest = C.new_bonds(cells, bonds, ad.r_ad, box, ad.pairs)
         if len(form):  # the located pairs, a rounding away from r_ad; still allowed to bond
-            n = np.int64(cells.next_id + 1)
-            extra = form[~np.isin(form[:, 0] * n + form[:, 1], pairs[:, 0] * n + pairs[:, 1])]
-            have = bonds.pairs[:, 0] * n + bonds.pairs[:, 1] if bonds.m else np.zeros(0, np.int64)
-            extra = extra[~np.isin(extra[:, 0] * n + extra[:, 1], have)]
+            extra = C.drop_pairs(C.drop_pairs(form, pairs, cells.next_id), bonds.pairs,
+                                 cells.next_id)
             si, sj = cells.state[cells.rows(extra[:, 0])], cells.state[cells.rows(extra[:, 1])]
             extra = extra[C.may_bond(si, sj, ad.pairs)]
             if len(extra):

@@ -246,6 +246,19 @@ class TestThresholds:
         got = {tuple(p) for p in st.bonds.pairs}
         assert {(1, 4), (3, 4)} <= got and (0, 4) in got  # captured by everything within r_ad
 
+    def test_drop_pairs_is_the_set_difference(self):
+        """drop_pairs keeps, in order, exactly the pairs not in the other list (keys distinct)."""
+        rng = np.random.default_rng(5)
+        next_id = 40
+        ij = np.sort(rng.integers(0, next_id + 1, (300, 2)), axis=1)
+        ij = ij[ij[:, 0] < ij[:, 1]]
+        ids, other = ij[:150], ij[100:]
+        assert len(np.unique(C.pair_keys(ij, next_id))) == len({tuple(p) for p in ij})
+        keep = C.drop_pairs(ids, other, next_id)
+        gone = {tuple(p) for p in other}
+        assert [tuple(p) for p in keep] == [tuple(p) for p in ids if tuple(p) not in gone]
+        assert C.drop_pairs(ids, other[:0], next_id) is ids
+
     def test_break_beyond_r_det(self):
         dyn, st = make(bond_scene(r0=2.0, r_ad=3.0, r_det=3.5))
         st.cells.pos[1, 0] = 3.4999
