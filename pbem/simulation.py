@@ -265,8 +265,11 @@ class Progress:
     """A progress bar on a terminal, plain log lines every 30 s otherwise."""
 
     def __init__(self, progress: Callable[[str], None], total: int, what: str,
-                 start: int = 0, stream=None):
+                 start: int = 0, stream=None, per_unit: float | None = None):
+        """per_unit: counts per unit of simulated time (steps: 1/dt); then the line also
+        gives the wall time per unit of simulated time, at the recent rate."""
         self.progress, self.total, self.what = progress, max(total, 1), what
+        self.per_unit = per_unit
         self.stream = stream or sys.stderr
         self.tty = hasattr(self.stream, "isatty") and self.stream.isatty()
         self.t0 = self.last = time.perf_counter()
@@ -289,6 +292,8 @@ class Progress:
         rate = (done - d_ref) / max(now - t_ref, 1e-9)
         eta = (self.total - done) / rate if rate > 0 else float("inf")
         eta_s = duration(eta)
+        if self.per_unit and rate > 0:
+            eta_s = f"{duration(self.per_unit / rate)} per unit time, ETA {eta_s}"
         if self.tty:
             w = 24
             bar = "#" * int(w * frac) + "-" * (w - int(w * frac))
@@ -466,7 +471,7 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
     if fresh:
         output()
         checkpoint()
-    bar = Progress(progress, n_end, "run", start=st.step)
+    bar = Progress(progress, n_end, "run", start=st.step, per_unit=1.0 / dt)
     t0 = time.perf_counter()
     n0 = st.step
     max_cells = st.cells.n

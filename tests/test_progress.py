@@ -32,3 +32,15 @@ def test_eta_uses_the_rate_of_the_last_window(monkeypatch):
 def test_duration_units():
     assert [S.duration(x) for x in (5.2, 119.0, 600.0, 7199.0, 9000.0, float("inf"))] == \
         ["5 s", "119 s", "10 min", "120 min", "2.5 h", "?"]
+
+
+def test_line_gives_wall_time_per_unit_of_simulated_time(monkeypatch):
+    """2 steps/s at dt = 0.05 (20 steps per unit time) is 10 s per unit time."""
+    clock = [0.0]
+    monkeypatch.setattr(S.time, "perf_counter", lambda: clock[0])
+    lines = []
+    p = S.Progress(lines.append, total=10_000, what="run", stream=io.StringIO(), per_unit=20.0)
+    for k in range(1, 11):
+        clock[0] += 60.0
+        p.update(120 * k, "t=1")
+    assert lines[-1].endswith(f"10 s per unit time, ETA {S.duration((10_000 - 1200) / 2.0)}"), lines[-1]
