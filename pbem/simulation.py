@@ -291,16 +291,16 @@ class Progress:
         self.samples.append((now, done))
         rate = (done - d_ref) / max(now - t_ref, 1e-9)
         eta = (self.total - done) / rate if rate > 0 else float("inf")
-        eta_s = duration(eta)
+        tail = f"ETA {duration(eta)}"
         if self.per_unit and rate > 0:
-            eta_s = f"{duration(self.per_unit / rate)} per unit time, ETA {eta_s}"
+            tail = f"{duration(self.per_unit / rate)} per unit time, {tail}"
         if self.tty:
             w = 24
             bar = "#" * int(w * frac) + "-" * (w - int(w * frac))
-            self.stream.write(f"\r{self.what} [{bar}] {100 * frac:5.1f}% {text} ETA {eta_s}   ")
+            self.stream.write(f"\r{self.what} [{bar}] {100 * frac:5.1f}% {text} {tail}   ")
             self.stream.flush()
         else:
-            self.progress(f"{self.what} {100 * frac:.1f}% {text}, ETA {eta_s}")
+            self.progress(f"{self.what} {100 * frac:.1f}% {text}, {tail}")
 
     def close(self) -> None:
         if self.tty:

@@ -44,3 +44,19 @@ def test_line_gives_wall_time_per_unit_of_simulated_time(monkeypatch):
         clock[0] += 60.0
         p.update(120 * k, "t=1")
     assert lines[-1].endswith(f"10 s per unit time, ETA {S.duration((10_000 - 1200) / 2.0)}"), lines[-1]
+
+
+def test_terminal_line_names_the_eta_once(monkeypatch):
+    clock = [0.0]
+    monkeypatch.setattr(S.time, "perf_counter", lambda: clock[0])
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    out = Tty()
+    p = S.Progress(lambda msg: None, total=1000, what="run", stream=out, per_unit=20.0)
+    clock[0] += 10.0
+    p.update(20, "t=1")
+    line = out.getvalue().split("\r")[-1]
+    assert line.count("ETA") == 1 and "10 s per unit time, ETA" in line, line
