@@ -43,7 +43,8 @@ def test_line_gives_wall_time_per_unit_of_simulated_time(monkeypatch):
     for k in range(1, 11):
         clock[0] += 60.0
         p.update(120 * k, "t=1")
-    assert lines[-1].endswith(f"10 s per unit time, ETA {S.duration((10_000 - 1200) / 2.0)}"), lines[-1]
+    assert lines[-1].endswith(f"t=1, 10 s per unit time, ETA {S.duration((10_000 - 1200) / 2.0)}"), lines[-1]
+    assert lines[-1].count("ETA") == 1, lines[-1]
 
 
 def test_terminal_line_names_the_eta_once(monkeypatch):
