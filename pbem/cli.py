@@ -66,6 +66,17 @@ def _parser() -> argparse.ArgumentParser:
                     help="also draw the snapshots nearest these times (Fig. 2: side and top "
                          "view) into DIR/snapshot_t<T>.png")
 
+    k = sub.add_parser("compact", help="a small restartable copy of a cell run's run.h5",
+                       description="Copy RUN.h5's series, its latest checkpoint and the "
+                                   "snapshots at multiples of --every into OUT.h5 (compressed). "
+                                   "`pbem run SCENE --out DIR --restart OUT.h5` continues it.",
+                       allow_abbrev=False)
+    k.add_argument("src", metavar="RUN.h5")
+    k.add_argument("dst", metavar="OUT.h5")
+    k.add_argument("--every", type=float, default=10.0, metavar="T",
+                   help="keep the snapshots at t = 0, T, 2T, ... (default 10) and the last one "
+                        "before the checkpoint")
+
     c = sub.add_parser("converge", help="error against run time for one accuracy knob",
                        description="Solve SCENE once per value of KEY and write "
                                    "DIR/convergence.csv and DIR/convergence.png. A scene with "
@@ -122,6 +133,10 @@ def main(argv: list[str] | None = None) -> int:
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
             return commands.plot(args.dir, args.snapshots)
+        if args.cmd == "compact":
+            if petsc_args:
+                raise InputError(petsc_args[0], "unexpected argument")
+            return commands.compact(args.src, args.dst, args.every)
         if args.cmd == "mesh":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

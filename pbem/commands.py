@@ -146,6 +146,30 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
     return 0
 
 
+def compact(src: str, dst: str, every: float) -> int:
+    """Write a compressed, restartable copy of a run file keeping the snapshots every `every` in t."""
+    from .api import log
+    from .figures import _scene_of
+    from .runio import copy_run, read_checkpoint
+
+    if not every > 0:
+        raise InputError("--every", f"must be > 0, got {every:g}")
+    s = Path(src)
+    _, attrs = read_checkpoint(s, key="RUN.h5")
+    scene = _scene_of(s)
+    t_ck = int(attrs["step"]) * scene.time.dt
+    tol = 1e-6 * every
+
+    def keep(t: float) -> bool:
+        return abs(t - every * round(t / every)) <= tol
+
+    got = copy_run(s, Path(dst), keep, t_ck)
+    log(f"wrote {dst}: series, the checkpoint at t = {t_ck:g} and {got['snapshots']} of "
+        f"{got['of']} snapshots ({got['bytes'] / 2**20:.1f} MiB); continue it with "
+        f"pbem run SCENE --out DIR --restart {dst}")
+    return 0
+
+
 def _slice(sol, outp: Path, z0: float, spacing: float | None) -> None:
     """Evaluate the velocity on the plane z = z0 and write slice.h5/.xdmf/.png (rank 0)."""
     import time

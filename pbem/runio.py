@@ -416,6 +416,73 @@ def read_snapshot(path: str | Path, k: int, key: str | None = None) -> Snapshot:
                         extra_bonds={n: g[n][()] for n in eb})
 
 
+def copy_run(src: str | Path, dst: str | Path, keep, t_checkpoint: float,
+             key: str = "RUN.h5") -> dict[str, int]:
+    """Copy a run file's attrs, series, latest checkpoint and the snapshots keep(t) accepts.
+
+    The last snapshot at or before t_checkpoint is kept too, so that a restart from the copy
+    numbers its snapshots as the original run does. The copy is gzip-compressed and restartable (`pbem run --restart dst`); it is written
+    beside dst and renamed over it only when complete, so a failure leaves dst as it was.
+    Returns {"snapshots": kept, "of": stored, "bytes": size of dst}.
+    """
+    import h5py
+
+    src, dst = Path(src), Path(dst)
+    if dst.exists() and os.path.samefile(src, dst):
+        raise InputError("DST", f"{dst} is the source file; choose another name")
+    tmp = dst.with_name(dst.name + ".tmp")
+    with _open_read(src, key) as f:
+        _check_layout(f, src, key)
+        _, (arrays, attrs) = _pick_checkpoint(f, src, key)
+        snaps = f["snapshots"]
+        names = sorted(n for n in snaps if "t" in snaps[n].attrs)
+        ts = [float(snaps[n].attrs["t"]) for n in names]
+        before = [n for n, t in zip(names, ts) if t <= t_checkpoint + 1e-9]
+        kept = [n for n, t in zip(names, ts) if keep(t) or (before and n == before[-1])]
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            with h5py.File(tmp, "w", libver=_LIBVER, fs_strategy="fsm", fs_persist=True) as g:
+                for k, v in f.attrs.items():
+                    g.attrs[k] = v
+                f.copy(f["series"], g, name="series")  # resizable columns, as the run made them
+                s = g.create_group("snapshots")
+                for k, v in snaps.attrs.items():
+                    s.attrs[k] = v
+                for n in kept:
+                    _copy_group(snaps[n], s.create_group(n), last_attr="t")
+                c = g.create_group(_CKPT)
+                for name, a in arrays.items():
+                    _dataset(c, name, a)
+                for k, v in attrs.items():
+                    c.attrs[k] = v
+                c.attrs[_MANIFEST] = json.dumps({k: [a.dtype.str, list(a.shape)]
+                                                 for k, a in arrays.items()})
+                c.attrs[_COMPLETE] = True
+            tmp.replace(dst)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+    return {"snapshots": len(kept), "of": len(names), "bytes": dst.stat().st_size}
+
+
+def _copy_group(a, b, last_attr: str) -> None:
+    """Copy group a's datasets (compressed) and attrs into b, attr last_attr written last."""
+    for name, ds in a.items():
+        _dataset(b, name, ds[()])
+    for k, v in a.attrs.items():
+        if k != last_attr:
+            b.attrs[k] = v
+    b.attrs[last_attr] = a.attrs[last_attr]
+
+
+def _dataset(g, name: str, a) -> None:
+    a = np.asarray(a)
+    if a.ndim and a.size > 64:
+        g.create_dataset(name, data=a, compression="gzip", shuffle=True)
+    else:
+        g.create_dataset(name, data=a)
+
+
 def write_xdmf(h5path: str | Path) -> Path:
     """(Re)write the XDMF beside a run file from its complete snapshots; return its path."""
     h5path = Path(h5path)

@@ -364,6 +364,54 @@ def test_restart_is_bit_for_bit(tmp_path, locate):
     assert sa["n_detachments"][-1] > 0
 
 
+def test_restart_from_a_compacted_copy_is_bit_for_bit(tmp_path):
+    """`pbem compact` keeps series, checkpoint and every 4th snapshot; a restart from it into a
+    new folder continues bit for bit as the run never stopped, with the same snapshot numbers."""
+    from pbem.cli import main
+
+    place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
+             {"position": [8.0, 3.0, 4.0], "state": "wall"}]
+    full, half, cont = tmp_path / "full", tmp_path / "half", tmp_path / "cont"
+    run_dynamic(box_scene(t_end=16.0, place=place), full, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=9.0, place=place), half, progress=lambda m: None)
+    carry = tmp_path / "carry" / "run-small.h5"
+    assert main(["compact", str(half / "run.h5"), str(carry), "--every", "4"]) == 0
+    a, _ = _snapshots(half / "run.h5")
+    b, _ = _snapshots(carry)
+    # t = 0, 4, 8 by the rule, and t = 9, the last before the checkpoint at t_end
+    assert sorted(t for t, _ in b.values()) == [0.0, 4.0, 8.0, 9.0]
+    for k in b:
+        assert all(np.array_equal(b[k][1][n], a[k][1][n]) for n in a[k][1])
+    run_dynamic(box_scene(t_end=16.0, place=place), cont, restart=carry, progress=lambda m: None)
+    f, sf = _snapshots(full / "run.h5")
+    c, sc = _snapshots(cont / "run.h5")
+    assert set(c) == set(b) | {k for k in f if f[k][0] > 9.0}
+    for k in c:
+        assert c[k][0] == f[k][0]
+        for n in f[k][1]:
+            assert np.array_equal(c[k][1][n], f[k][1][n]), (k, n)
+    for n in sf:
+        assert np.array_equal(sf[n], sc[n]), n
+    assert sf["n_bonds"].max() > 0
+
+
+def test_compact_refuses_bad_input(tmp_path, capsys):
+    """A missing source, --every <= 0, or the source as destination: one line, status 2."""
+    from pbem.cli import main
+
+    run = tmp_path / "r"
+    run_dynamic(box_scene(t_end=2.0), run, progress=lambda m: None)
+    src = run / "run.h5"
+    before = src.read_bytes()
+    assert main(["compact", str(tmp_path / "nope.h5"), str(tmp_path / "x.h5")]) == 2
+    assert main(["compact", str(src), str(tmp_path / "x.h5"), "--every", "0"]) == 2
+    assert main(["compact", str(src), str(src)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 3 and all(e.startswith("pbem: error: ") for e in err), err
+    assert "--every" in err[1] and "DST" in err[2]
+    assert src.read_bytes() == before and not (tmp_path / "x.h5").exists()
+
+
 def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
     """The dense cluster with time.tol: a checkpoint mid-way holds the step control too."""
     full, half = tmp_path / "full", tmp_path / "half"
