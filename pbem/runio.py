@@ -421,8 +421,9 @@ def copy_run(src: str | Path, dst: str | Path, keep, t_checkpoint: float,
     """Copy a run file's attrs, series, latest checkpoint and the snapshots keep(t) accepts.
 
     The last snapshot at or before t_checkpoint is kept too, so that a restart from the copy
-    numbers its snapshots as the original run does. The copy is gzip-compressed and restartable (`pbem run --restart dst`); it is written
-    beside dst and renamed over it only when complete, so a failure leaves dst as it was.
+    numbers its snapshots as the original run does. The copy is gzip-compressed and
+    restartable (`pbem run --restart dst`); it is written beside dst and renamed over it only
+    when complete, so a failure leaves dst as it was.
     Returns {"snapshots": kept, "of": stored, "bytes": size of dst}.
     """
     import h5py
