@@ -1,10 +1,13 @@
 """run/series_table, which prints the docs' series rows and window statistics."""
+import os
+import shutil
 import subprocess
 import sys
 from pathlib import Path
 
 import h5py
 import numpy as np
+import pytest
 
 SCRIPT = Path(__file__).resolve().parents[1] / "run" / "series_table"
 
@@ -47,3 +50,36 @@ def test_rows_and_bad_input(tmp_path):
         r = table(str(tmp_path / "run.h5"), *args)
         assert r.returncode == 2 and key in r.stderr and len(r.stderr.splitlines()) == 1, r.stderr
         assert "Traceback" not in r.stderr
+
+
+def base_python_env():
+    """Return the system interpreter outside any venv, and an environment without one."""
+    python = str(Path(sys.base_prefix) / "bin" / "python3")
+    env = {k: v for k, v in os.environ.items() if k not in ("VIRTUAL_ENV", "PYTHONHOME")}
+    env["PATH"] = "/usr/bin:/bin"
+    return python, env
+
+
+def test_script_run_by_the_system_python_reruns_itself_under_the_venv(tmp_path):
+    write_series(tmp_path / "run.h5")
+    python, env = base_python_env()
+    r = subprocess.run([python, str(SCRIPT), str(tmp_path / "run.h5"), "--t", "3"],
+                       capture_output=True, text=True, timeout=60, env=env)
+    assert r.returncode == 0, r.stderr
+    assert "| 3 |" in r.stdout
+
+
+def test_without_a_venv_the_script_says_to_bootstrap_and_exits_2(tmp_path):
+    # a copy of run/ whose root has no .venv
+    (tmp_path / "run").mkdir()
+    for name in ("series_table", "_venv.py"):
+        shutil.copy(SCRIPT.parent / name, tmp_path / "run" / name)
+    python, env = base_python_env()
+    r = subprocess.run([python, str(tmp_path / "run" / "series_table"), "x.h5", "--t", "1"],
+                       capture_output=True, text=True, timeout=60, env=env)
+    if r.returncode == 0 or "Traceback" in r.stderr:
+        pytest.fail(f"status {r.returncode}: {r.stderr}")
+    if "is not installed" not in r.stderr:
+        pytest.skip("the system Python here has pbem installed outside a venv")
+    assert r.returncode == 2
+    assert len(r.stderr.strip().splitlines()) == 1
