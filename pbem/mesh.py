@@ -71,12 +71,6 @@ class SurfaceMesh:
         nb[self.tris.ravel()] = np.repeat(self.body, 3)
         return nb
 
-    def nodal_weights(self) -> np.ndarray:
-        """Return (N,) lumped P1 quadrature weights (area/3 from every touching triangle)."""
-        w = np.zeros(self.n_nodes)
-        np.add.at(w, self.tris.ravel(), np.repeat(self.areas / 3.0, 3))
-        return w
-
     def nodal_normals(self) -> np.ndarray:
         """Return (N, 3) area-weighted average unit normals at the nodes."""
         n = np.zeros((self.n_nodes, 3))

@@ -213,26 +213,6 @@ def any_rank(flag: bool, comm=None) -> bool:
         v.destroy()
 
 
-def normal_constraints(normals: np.ndarray, weights: np.ndarray, body: np.ndarray,
-                       scale: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Return [(u_c, w_c)] for each body c: u_c = scale * normals on c, w_c^T f = sum a_i n_i.f_i.
-
-    normals (N, 3) unit nodal normals, weights (N,) nodal areas (a^2), body (N,) int body
-    index per node, scale ~ mean |A_ii| (see `mean_diagonal`). Both vectors are (3N,)
-    and vanish off body c; w_c^T f approximates the integral of f.n over body c.
-    """
-    normals = np.asarray(normals, dtype=float)
-    weights = np.asarray(weights, dtype=float)
-    body = np.asarray(body)
-    out = []
-    for c in np.unique(body):
-        on = (body == c)[:, None]
-        u = np.where(on, normals * scale, 0.0).ravel()
-        w = np.where(on, normals * weights[:, None], 0.0).ravel()
-        out.append((u, w))
-    return out
-
-
 def mean_diagonal(n_nodes: int, fill_rows: FillRows, sample: int = 8) -> float:
     """Return mean |A_ii| over the rows of `sample` nodes spread over the mesh (cost sample/N of assembly)."""
     nodes = np.unique(np.linspace(0, n_nodes - 1, min(sample, n_nodes)).astype(int))

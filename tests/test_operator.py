@@ -18,8 +18,7 @@ from mpi_operator_check import (dense, synthetic_constraint, synthetic_fill_rows
                                 synthetic_nodes, synthetic_rhs)
 
 import pbem.operator as opmod  # noqa: E402
-from pbem.operator import (SolverError, WallOperator, init_petsc, normal_constraints,  # noqa: E402
-                           split_petsc_args)
+from pbem.operator import SolverError, WallOperator, init_petsc, split_petsc_args  # noqa: E402
 
 N = 150  # nodes: a 450 x 450 system
 
@@ -184,6 +183,28 @@ def test_mult_and_keep_operator(system):
 
 
 # ------------------------------------------------------------------ null space
+
+
+def normal_constraints(normals: np.ndarray, weights: np.ndarray, body: np.ndarray,
+                       scale: float) -> list[tuple[np.ndarray, np.ndarray]]:
+    """Return [(u_c, w_c)] per body c from raw nodal arrays (api.null_space_constraints: from a mesh).
+
+    u_c = scale * normals on c, w_c^T f = sum a_i n_i.f_i.
+
+    normals (N, 3) unit nodal normals, weights (N,) nodal areas (a^2), body (N,) int body
+    index per node, scale ~ mean |A_ii| (see `pbem.operator.mean_diagonal`). Both vectors are (3N,)
+    and vanish off body c; w_c^T f approximates the integral of f.n over body c.
+    """
+    normals = np.asarray(normals, dtype=float)
+    weights = np.asarray(weights, dtype=float)
+    body = np.asarray(body)
+    out = []
+    for c in np.unique(body):
+        on = (body == c)[:, None]
+        u = np.where(on, normals * scale, 0.0).ravel()
+        w = np.where(on, normals * weights[:, None], 0.0).ravel()
+        out.append((u, w))
+    return out
 
 def test_null_space_augmentation():
     """A with left and right null vectors n_1, n_2 (two bodies); compatible b; B x = b."""
