@@ -19,7 +19,7 @@ class Dissociation:
 
     t_peak: float       # t* of the peak
     l_peak: float       # l_st* there (a)
-    t_fall: float       # t* where the monotone descent into the low starts (the break-off)
+    t_fall: float       # t* where the descent that crosses the threshold starts (the break-off)
     t_low: float        # t* of the lowest l_st* before it regrows
     l_low: float
     n_peak: int         # wall-connected cells N at the peak ...
@@ -52,27 +52,33 @@ def dissociations(t, l_st, n_adherent=None, n_shed=None, drop: float = DROP_A,
         return events
     ip = 0          # the current peak's row (rising) ...
     il = None       # ... or the current low's row (falling)
+    ic = 0          # the row where the fall crossed the threshold
     for i in range(1, len(y)):
         if il is None:
             if y[i] > y[ip]:
                 ip = i
             elif y[i] <= y[ip] - _threshold(y[ip], drop, fraction):
-                il = i
+                il = ic = i
         else:
             if y[i] < y[il]:
                 il = i
             elif y[i] >= y[il] + _threshold(y[il], drop, fraction):
-                events.append(_event(t, y, nad, shed, ip, il))
+                events.append(_event(t, y, nad, shed, ip, ic, il))
                 ip, il = i, None
     if il is not None:
-        events.append(_event(t, y, nad, shed, ip, il))
+        events.append(_event(t, y, nad, shed, ip, ic, il))
     return events
 
 
-def _event(t, y, nad, shed, ip: int, il: int) -> Dissociation:
-    i = il
+def _event(t, y, nad, shed, ip: int, ic: int, il: int) -> Dissociation:
+    # The break-off is the start of the monotone descent through the threshold crossing ic,
+    # not of the last descent into the low: a fall in two steps (28a -> 11a, a pause, -> 3a)
+    # starts at the first step.
+    i = ic
     while i > ip and y[i - 1] >= y[i]:
         i -= 1
+    while i < ic and y[i + 1] == y[i]:  # a flat top is not yet the descent
+        i += 1
     return Dissociation(float(t[ip]), float(y[ip]), float(t[i]), float(t[il]), float(y[il]),
                         int(nad[ip]), int(nad[il]), int(shed[il] - shed[ip]))
 

@@ -512,6 +512,9 @@ def plot_run(out: str | Path) -> Path:
     return png
 
 
+SHADE_MIN_FRACTION = 0.006  # of the time axis: the narrowest dissociation band drawn (~4 px)
+
+
 def series_figure(series: dict[str, np.ndarray]):
     """Return the streamer figure (two panels sharing t*) for a series dict."""
     from matplotlib.figure import Figure
@@ -543,9 +546,16 @@ def series_figure(series: dict[str, np.ndarray]):
     from .metrics import dissociations
 
     events = dissociations(t, lst) if len(t) > 1 else []
+    # A fall within one output row of a long run would be a sub-pixel hairline: widen each
+    # band, about its middle, to a fraction of the axis that stays visible.
+    min_w = SHADE_MIN_FRACTION * (float(t[-1] - t[0]) if len(t) > 1 else 0.0)
     for k, e in enumerate(events):  # each descent into a low, shaded on both panels
+        a, b = e.t_fall, e.t_low
+        if b - a < min_w:
+            mid = 0.5 * (a + b)
+            a, b = mid - 0.5 * min_w, mid + 0.5 * min_w
         for ax in (ax1, ax2):
-            ax.axvspan(e.t_fall, e.t_low, color="C3", alpha=0.25, lw=0,
+            ax.axvspan(a, b, color="C3", alpha=0.25, lw=0,
                        label="dissociation (pbem.metrics)" if k == 0 and ax is ax1 else None)
     if events:
         ax1.legend(loc="upper left", fontsize=8, frameon=False)

@@ -29,6 +29,24 @@ def test_events_of_a_known_zigzag():
     assert s["count"] == 3 and s["mean_interval"] == pytest.approx((156.0 - 60.0) / 2)
 
 
+def test_a_flat_top_is_not_part_of_the_fall():
+    """l_st held at the outlet (a plateau) then one-row break-off: the fall starts at the
+    plateau's last row, not its first (the peak), so Fig. 3b's band is the fall itself."""
+    t = np.arange(50.0)
+    y = np.r_[np.linspace(0, 90, 11), np.full(29, 90.0), [50.0, 8.0], np.linspace(8, 40, 8)]
+    (e,) = dissociations(t, y)
+    assert (e.t_peak, e.t_fall, e.t_low, e.l_low) == (10.0, 39.0, 41.0, 8.0)
+
+
+def test_a_fall_in_two_steps_is_dated_by_its_first():
+    """28a -> 11.5a (crosses the 18.2a threshold), a slight rise for 8 rows, -> 2.9a: the
+    break-off is the first step (as in the paper run at t* = 332-342)."""
+    t = np.arange(30.0)
+    y = np.r_[np.linspace(0, 28, 11), np.linspace(11.5, 11.6, 9), [2.9], np.linspace(3, 30, 9)]
+    (e,) = dissociations(t, y)
+    assert (e.t_peak, e.t_fall, e.t_low, e.l_low) == (10.0, 10.0, 20.0, 2.9)
+
+
 def test_noise_below_the_thresholds_is_not_an_event():
     """A noisy ramp (noise < the 10a drop; falls < 30 % of the level) has no event."""
     rng = np.random.default_rng(2)

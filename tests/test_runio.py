@@ -547,6 +547,33 @@ def test_plot_says_when_the_series_is_empty_or_has_one_row():
     assert texts(many) == []
 
 
+def test_plot_shades_a_one_row_dissociation_visibly_and_a_long_one_as_it_is():
+    from matplotlib.patches import Polygon, Rectangle
+
+    from pbem.runio import SHADE_MIN_FRACTION
+
+    t = np.arange(1601.0)
+    lst = np.full_like(t, 80.0)
+    lst[400] = 5.0                  # a fall and regrowth within one output row
+    lst[1000:1100] = np.linspace(80.0, 0.0, 100)  # a long descent, 99 rows
+    lst[1100:] = 80.0
+    fig = series_figure({"t": t, "streamer_length": lst, "n_adherent": np.zeros_like(t)})
+
+    def spans(ax):
+        out = []
+        for p in ax.patches:
+            if isinstance(p, (Polygon, Rectangle)):
+                x = (p.get_xy()[:, 0] if isinstance(p, Polygon)
+                     else np.array([p.get_x(), p.get_x() + p.get_width()]))
+                out.append((x.min(), x.max()))
+        return sorted(out)
+
+    for ax in fig.get_axes():
+        (a1, b1), (a2, b2) = spans(ax)
+        assert b1 - a1 == pytest.approx(SHADE_MIN_FRACTION * 1600) and a1 < 399.5 < b1
+        assert (a2, b2) == pytest.approx((1000.0, 1099.0))
+
+
 # -- bad files ----------------------------------------------------------------------------------
 def _run_with_checkpoint(p):
     with RunFile.create(p, {}) as rf:
