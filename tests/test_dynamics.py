@@ -445,10 +445,13 @@ def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(
             os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(Dynamics, "events", events_then_signal)
+    # the handler in place before the run comes back after it: Python's default, or SIG_IGN
+    # when the tests run as a background job of a shell without job control
+    before = signal.getsignal(signal.SIGINT)
     with pytest.raises(Interrupted) as e:
         run_dynamic(box_scene(t_end=12.0, place=place), cut, progress=lambda m: None)
     assert e.value.signum == signal.SIGINT and e.value.t == pytest.approx(7.3)
-    assert e.value.status == 130 and signal.getsignal(signal.SIGINT) is signal.default_int_handler
+    assert e.value.status == 130 and signal.getsignal(signal.SIGINT) is before
     from pbem.runio import read_checkpoint, read_series
 
     assert int(read_checkpoint(cut / "run.h5")[1]["step"]) == 73
