@@ -32,6 +32,7 @@ from datetime import datetime, timezone
 import numba
 import numpy as np
 
+from _timing import best_time
 from pbem import greens
 from pbem import pointsums as ps
 from pbem.scene import PAPER_BOX, paper_bodies
@@ -39,14 +40,6 @@ from pbem.scene import PAPER_BOX, paper_bodies
 CUBE = (20.0, 20.0, 20.0)
 
 
-def best_time(fun, repeat: int = 3) -> float:
-    """Return the best wall time (s) of repeat calls of fun()."""
-    best = math.inf
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fun()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def reference(src, F, tgt, box, self_index=None, tol: float = 1e-12, chunk: int = 200_000):

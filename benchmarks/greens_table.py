@@ -16,6 +16,7 @@ import numba
 import numpy as np
 from numba import njit
 
+from _timing import best_time
 from pbem.greens import (RemainderTable, choose_ewald, ewald_direct, g_scale, remainder_direct,
                          remainder_eval)
 
@@ -38,14 +39,6 @@ def sample_points(upper: np.ndarray, n: int, rng) -> np.ndarray:
     return u * upper * rng.choice([-1.0, 1.0], size=(n, 3))
 
 
-def best_time(fun, repeat: int = 3) -> float:
-    """Return the best wall time (s) of repeat calls of fun()."""
-    best = float("inf")
-    for _ in range(repeat):
-        t0 = time.perf_counter()
-        fun()
-        best = min(best, time.perf_counter() - t0)
-    return best
 
 
 def calibrate(rng) -> None:
