@@ -24,9 +24,9 @@ sys.path.insert(0, str(ROOT / "tests"))  # geodesic_sphere lives with the tests
 COLD = """
 import time, numpy as np
 t0 = time.perf_counter()
-from pbem import kernels
-from pbem.greens import FreeSpace
-from pbem.parameters import QuadratureParams
+from pbem.bem import kernels
+from pbem.bem.greens import FreeSpace
+from pbem.bem.parameters import QuadratureParams
 from test_kernels import geodesic_sphere
 m = geodesic_sphere(3)
 t1 = time.perf_counter()
@@ -79,10 +79,10 @@ def main() -> None:
 
     import numba
 
-    from pbem import kernels
-    from pbem import quadrature as qd
-    from pbem.greens import FreeSpace, make_green
-    from pbem.parameters import QuadratureParams
+    from pbem.bem import kernels
+    from pbem.bem import quadrature as qd
+    from pbem.bem.greens import FreeSpace, make_green
+    from pbem.bem.parameters import QuadratureParams
     from test_kernels import geodesic_sphere
 
     print(f"numba {numba.__version__}, threads {numba.get_num_threads()}, numpy {np.__version__}")

@@ -1,4 +1,4 @@
-"""Time and check the periodic point-force sums of pbem.pointsums against direct Beenakker sums.
+"""Time and check the periodic point-force sums of pbem.bem.pointsums against direct Beenakker sums.
 
 Run: .venv/bin/python benchmarks/cell_sums.py [--quick] [--calibrate]
 
@@ -33,8 +33,8 @@ import numba
 import numpy as np
 
 from _timing import best_time
-from pbem import greens
-from pbem import pointsums as ps
+from pbem.bem import ewald, greens
+from pbem.bem import pointsums as ps
 from pbem.scene import PAPER_BOX, paper_bodies
 
 CUBE = (20.0, 20.0, 20.0)
@@ -45,7 +45,7 @@ CUBE = (20.0, 20.0, 20.0)
 def reference(src, F, tgt, box, self_index=None, tol: float = 1e-12, chunk: int = 200_000):
     """Return u_ref (P,3) by greens.ewald_direct over all pairs (R(0) for self pairs) and its time (s)."""
     t0 = time.perf_counter()
-    p = greens.choose_ewald(box, tol)
+    p = ewald.choose_ewald(box, tol)
     out = np.zeros((len(tgt), 3))
     rows = max(1, chunk // max(len(src), 1))
     for i0 in range(0, len(tgt), rows):
@@ -318,7 +318,7 @@ def calibrate(rng) -> None:
                         ts.append(e.last_timings)
                     T = {k: min(t[k] for t in ts) for k in ts[0]}
                     p = e.params
-                    model = ps.cost_parts(box, p.rc, p.grid, p.support, n, n)
+                    model = ewald.cost_parts(box, p.rc, p.grid, p.support, n, n)
                     meas = (T["real_s"], T["spread_s"] + T["gather_s"], T["fft_s"])
                     print(f"{str(box):>20} {n:5d} {tol:6.0e} {xf:5.1f} " +
                           " ".join(f"{m / c:6.2f}" for m, c in zip(meas, model)) +

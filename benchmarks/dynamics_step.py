@@ -33,8 +33,8 @@ sys.path.insert(0, str(ROOT))
 
 def place_cells(scene, n_cells: int, frac_bonded: float, rng) -> tuple[np.ndarray, np.ndarray]:
     """Return (positions (n, 3), state codes (n,)): 100 wall cells, streamers, free cells."""
-    from pbem import cells as C
-    from pbem.walls import nearest_wall
+    from pbem.cells import model as C
+    from pbem.cells.walls import nearest_wall
 
     box = np.array(scene.box)
     pillars = [b for b in scene.bodies if b.kind == "pillar"]
@@ -85,11 +85,12 @@ def main() -> None:
     ap.add_argument("--json", default=None)
     args = ap.parse_args()
 
-    from pbem import cells as C
-    from pbem.dynamics import Dynamics, RunState
-    from pbem.operator import init_petsc
+    from pbem.cells import model as C
+    from pbem.cells.dynamics import Dynamics
+    from pbem.cells.state import RunState
+    from pbem.bem.petsc import init_petsc
     from pbem.scene import load_scene, paper_scene_toml
-    from pbem.simulation import build_flow
+    from pbem.cells.flow import build_flow
 
     init_petsc([])
     tmp = Path("/tmp/pbem_bench_dyn.toml")
@@ -128,12 +129,12 @@ def main() -> None:
         st.bonds.add(pairs, rest)
         C.update_states(cs, st.bonds)
         dyn = Dynamics(scene, flow)
-        dyn.advance(st)  # warm-up (numba compile on the first row)
+        dyn.integrator.advance(st)  # warm-up (numba compile on the first row)
         flow.timers.clear()
         dyn.timers.clear()
         ta = time.perf_counter()
         for _ in range(args.steps):
-            dyn.advance(st)
+            dyn.integrator.advance(st)
             st.step += 1
             dyn.events(st)
         per = (time.perf_counter() - ta) / args.steps

@@ -76,9 +76,9 @@ def worker(kind: str, n: int) -> dict:
     x_true = np.sin(np.arange(n) * 0.01)
     out: dict = {"kind": kind, "n": n}
     if kind in ("assemble", "petsc"):
-        from pbem.operator import WallOperator, _petsc
+        from pbem.bem.petsc import WallOperator, petsc_module
 
-        _petsc()  # load and initialise PETSc (and MPI) before taking the baseline
+        petsc_module()  # load and initialise PETSc (and MPI) before taking the baseline
         out["openblas_coretype"] = os.environ.get("OPENBLAS_CORETYPE", "auto")
         b = rhs_for(n, fill, x_true) if kind == "petsc" else None
         base = vm("VmRSS")

@@ -17,8 +17,8 @@ import numpy as np
 from numba import njit
 
 from _timing import best_time
-from pbem.greens import (RemainderTable, choose_ewald, ewald_direct, g_scale, remainder_direct,
-                         remainder_eval)
+from pbem.bem.ewald import choose_ewald, g_scale
+from pbem.bem.greens import RemainderTable, ewald_direct, remainder_direct, remainder_eval
 
 
 @njit(cache=True)

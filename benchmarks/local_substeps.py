@@ -31,9 +31,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 from pbem import cells as C  # noqa: E402
-from pbem.dynamics import Dynamics, RunState  # noqa: E402
-from pbem.figures import _scene_of, nearest_snapshot  # noqa: E402
-from pbem.runio import read_snapshot  # noqa: E402
+from pbem.cells.dynamics import Dynamics
+from pbem.cells.state import RunState  # noqa: E402
+from pbem.output.runfile import nearest_snapshot, scene_of  # noqa: E402
+from pbem.output.runfile import read_snapshot  # noqa: E402
 
 
 def median_ms(fn, reps: int) -> float:
@@ -55,7 +56,7 @@ def main() -> None:
     args = ap.parse_args()
     if not args.run.is_file():
         sys.exit(f"{args.run}: no such file (run ./run/streamers first, or pass a run file)")
-    scene = _scene_of(args.run)
+    scene = scene_of(args.run)
     snap = read_snapshot(args.run, nearest_snapshot(args.run, args.t))
     k = scene.adhesion.k
     rest = snap.extra_bonds["length"] - snap.extra_bonds["tension"] / k
@@ -64,12 +65,12 @@ def main() -> None:
     bonds = C.BondSet(snap.bonds.astype(np.int64).reshape(-1, 2), rest, np.zeros(len(rest)))
     st = RunState(0, cells, bonds, np.random.default_rng(1))
     dyn = Dynamics(scene, None)
-    gain = dyn.cluster_gain(st)
-    n_sub = dyn.substeps(st, dyn.dt, gain)
+    gain = dyn.integrator.cluster_gain(st)
+    n_sub = dyn.integrator.substeps(st, dyn.integrator.dt, gain)
     mob = np.flatnonzero(cells.state != C.WALL)
     rows = cells.rows(bonds.pairs)
     gm = np.zeros(cells.n)
-    gm[mob] = dyn.mobility * gain[mob]
+    gm[mob] = dyn.integrator.mobility * gain[mob]
     rng = np.random.default_rng(3)
     u0 = np.zeros_like(cells.pos)
     u0[mob] = rng.normal(0.0, 3.0, (len(mob), 3))
@@ -77,8 +78,8 @@ def main() -> None:
 
     # the sub-steps each mobile cell alone would need: ceil(lambda_i dt), lambda_i = g q k/(6 pi a) + k/c
     q = np.bincount(rows.ravel(), minlength=cells.n)
-    lam = gain * q * k * dyn.mobility + k / scene.adhesion.c
-    need = np.ceil(lam[mob] * dyn.dt)
+    lam = gain * q * k * dyn.integrator.mobility + k / scene.adhesion.c
+    need = np.ceil(lam[mob] * dyn.integrator.dt)
     pct = {p: float(np.percentile(need, p)) for p in (50, 90, 99)}
     # the bond work if each bond took its cells' count, rounded up to a power of two (levels)
     per_cell = np.zeros(cells.n)
@@ -86,24 +87,24 @@ def main() -> None:
     level_work = float(per_cell[rows].max(axis=1).sum()) / (len(rows) * n_sub) if len(rows) else 1.0
 
     def local():
-        dyn._local(rows, bonds, cells.pos, bonds.damper, gm, u0, u1, n_sub, dyn.dt, mob)
+        dyn.integrator._local(rows, bonds, cells.pos, bonds.damper, gm, u0, u1, n_sub, dyn.integrator.dt, mob)
 
     threads = numba.get_num_threads()
     res = {"local": median_ms(local, args.reps)}
-    walls, dyn.analytic = dyn.analytic, []
+    walls, dyn.bodies.analytic = dyn.bodies.analytic, []
     res["local_no_walls"] = median_ms(local, args.reps)
-    dyn.analytic = walls
+    dyn.bodies.analytic = walls
     numba.set_num_threads(1)
     res["local_1"] = median_ms(local, args.reps)
     numba.set_num_threads(threads)
-    res["gain"] = median_ms(lambda: dyn.cluster_gain(st), args.reps)
+    res["gain"] = median_ms(lambda: dyn.integrator.cluster_gain(st), args.reps)
 
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
                 if ln.startswith("model name")), platform.processor())
     lines = [f"# local_substeps.py  {time.strftime('%Y-%m-%d %H:%M')}  {platform.node()}  "
              f"{os.cpu_count()} cores  {cpu}",
              f"# {args.run} at t* = {snap.t:g}: {cells.n} cells, {bonds.m} bonds, "
-             f"{n_sub} sub-steps per dt = {dyn.dt:g}; median of {args.reps}, ms",
+             f"{n_sub} sub-steps per dt = {dyn.integrator.dt:g}; median of {args.reps}, ms",
              f"# sub-steps a cell alone would need: median {pct[50]:g}, 90 % {pct[90]:g}, "
              f"99 % {pct[99]:g}, most {need.max():g}; cells needing > 32: {int((need > 32).sum())}; "
              f"bond work by levels (powers of 2): {level_work:.2f} of one count for all",

@@ -28,9 +28,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 def wall_part(size: float, blob: float, ds, cache: Path) -> np.ndarray:
     """Return (len(ds), 2): normal and parallel wall mobility for each distance."""
-    from pbem.dynamics import Dynamics
+    from pbem.cells.dynamics import Dynamics
     from pbem.scene import parse_scene
-    from pbem.simulation import build_flow
+    from pbem.cells.flow import build_flow
 
     raw = {"domain": {"box": [40.0, 40.0, 20.0], "flow": [0.0, 0.0, 0.0]},
            "mesh": {"size": size}, "ewald": {"tol": 1e-5},

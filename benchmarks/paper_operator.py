@@ -49,11 +49,11 @@ def main() -> None:
     ap.add_argument("--json", type=Path, default=None, help="also write the results here")
     args, petsc = ap.parse_known_args()
 
-    from pbem.operator import init_petsc
+    from pbem.bem.petsc import init_petsc
 
     init_petsc(petsc)
-    from pbem.api import solve_scene
-    from pbem.geometry import PAPER_MESH_SIZE
+    from pbem.bem.solver import solve_scene
+    from pbem.bem.geometry import PAPER_MESH_SIZE
     from pbem.scene import paper_bodies, parse_scene
 
     size = args.size or PAPER_MESH_SIZE

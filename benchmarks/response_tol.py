@@ -42,11 +42,12 @@ def main() -> None:
 
     from dynamics_step import place_cells
 
-    from pbem import cells as C
-    from pbem.operator import init_petsc
-    from pbem.pointsums import EwaldMeshSum
+    from pbem.cells import model as C
+    from pbem.bem.petsc import init_petsc
+    from pbem.bem.spectral import EwaldMeshSum
     from pbem.scene import load_scene, paper_scene_toml
-    from pbem.simulation import PointSums, build_flow
+    from pbem.bem.pointsums import PointSums
+    from pbem.cells.flow import build_flow
 
     init_petsc([])
     tmp = Path("/tmp/pbem_bench_resp.toml")

@@ -30,9 +30,10 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 def main() -> None:
     from pbem.scene import paper_scene_toml, parse_scene
-    from pbem.simulation import PointSums, build_flow
-    from pbem.wallflow import WallFlow
-    from pbem.walls import nearest_wall
+    from pbem.bem.pointsums import PointSums
+    from pbem.cells.flow import build_flow
+    from pbem.bem.wallflow import WallFlow
+    from pbem.cells.walls import nearest_wall
 
     ap = argparse.ArgumentParser()
     ap.add_argument("--variant", default="full", choices=["full", "coarse"])

@@ -32,10 +32,12 @@ sys.path.insert(0, str(ROOT))
 
 def run(raw: dict):
     """Return (final positions (n, 3), flow evaluations, sub-steps, rejected, seconds)."""
-    from pbem.api import build_green
-    from pbem.dynamics import CoupledFlow, Dynamics, initial_state
+    from pbem.bem.solver import build_green
+    from pbem.cells.dynamics import Dynamics
+    from pbem.cells.flow import CoupledFlow
+    from pbem.cells.state import initial_state
     from pbem.scene import parse_scene
-    from pbem.simulation import PointSums
+    from pbem.bem.pointsums import PointSums
 
     scene = parse_scene(raw)
     flow = CoupledFlow(scene, sums=PointSums(build_green(scene), 1e-8))
@@ -43,12 +45,12 @@ def run(raw: dict):
     st = initial_state(scene, None, dyn)
     t0 = time.perf_counter()
     for _ in range(scene.time.n_steps):
-        dyn.advance(st)
+        dyn.integrator.advance(st)
         st.step += 1
         dyn.events(st)
     sec = time.perf_counter() - t0
-    return (st.cells.pos.copy(), int(flow.counts["stages"]), int(dyn.counts["steps"]),
-            int(dyn.counts.get("rejected", 0)), sec)
+    return (st.cells.pos.copy(), int(flow.counts["stages"]), int(dyn.integrator.counts["steps"]),
+            int(dyn.integrator.counts.get("rejected", 0)), sec)
 
 
 def main() -> None:

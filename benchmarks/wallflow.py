@@ -67,12 +67,12 @@ def main() -> None:
                     help="tolerances of the time-loop section (normal and base path)")
     args = ap.parse_args()
 
-    from pbem import kernels
-    from pbem.api import build_green, build_mesh
+    from pbem.bem import kernels
+    from pbem.bem.solver import build_green, build_mesh
     import tomllib
 
     from pbem.scene import paper_scene_toml, parse_scene
-    from pbem.wallflow import WallFlow
+    from pbem.bem.wallflow import WallFlow
     from test_wallflow import RefSum
 
     print(f"# {datetime.now(timezone.utc):%Y-%m-%dT%H:%MZ} {machine()}")
@@ -124,10 +124,10 @@ def main() -> None:
         return np.vstack([near, fl[:P - nw]])
 
     try:
-        from pbem import pointsums
+        from pbem.bem import pointsums
     except Exception as exc:  # noqa: BLE001 - report and fall back to the test reference
         pointsums = None
-        print(f"pbem.pointsums not importable ({exc!r}): using the test reference RefSum")
+        print(f"pbem.bem.pointsums not importable ({exc!r}): using the test reference RefSum")
 
     t = time.perf_counter()
     wf0 = WallFlow(mesh, green, quad, None)

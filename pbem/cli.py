@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
-from .errors import InputError
+from pbem.errors import InputError
 
 EPILOG_PETSC = ("PETSc options (-ksp_type, -pc_type, -mat_type, -pc_factor_mat_solver_type, "
                 "-log_view, ...) may follow the arguments and reach the wall solver.")
@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "scene":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
-            from .scene import paper_scene_toml
+            from pbem.scene import paper_scene_toml
 
             try:
                 sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant,
@@ -123,7 +123,7 @@ def main(argv: list[str] | None = None) -> int:
             except BrokenPipeError:  # e.g. `pbem scene paper | head`
                 sys.stderr.close()
             return 0
-        from . import commands
+        from pbem import commands
 
         if args.cmd == "run":
             return commands.run(args.scene, args.out, petsc_args, prefix=args.prefix,

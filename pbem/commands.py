@@ -5,18 +5,18 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from .errors import InputError, Interrupted, SolverError
+from pbem.errors import InputError, Interrupted, SolverError
 
 
 def _init_petsc(petsc_args: list[str]) -> None:
-    from .operator import init_petsc
+    from pbem.bem.petsc import init_petsc
 
     init_petsc(petsc_args)
 
 
 def _init_petsc_for(scene, petsc_args: list[str]) -> None:
     """Start PETSc with the options when the scene has walls to solve; else say they are unused."""
-    from .api import log
+    from pbem.bem.solver import log
 
     if scene.bodies:
         _init_petsc(petsc_args)
@@ -30,9 +30,9 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
     """Solve a scene and write summary.json and fields.h5/.xdmf into out (cells: run.h5)."""
     import math
 
-    from .api import log, solve_scene, write_outputs
-    from .io import prepare_out
-    from .scene import load_scene
+    from pbem.bem.solver import log, solve_scene, write_outputs
+    from pbem.output.files import prepare_out
+    from pbem.scene import load_scene
 
     scene = load_scene(scene_path)
     if scene.dynamic:
@@ -61,9 +61,9 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
 
 def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> int:
     """Run the cells of a scene in time (run.h5, run.xdmf, summary.json, streamer.png)."""
-    from .api import log
-    from .io import prepare_out
-    from .simulation import check_restart, run_dynamic, RUN_FILE
+    from pbem.bem.solver import log
+    from pbem.output.files import prepare_out
+    from pbem.sim.run import check_restart, run_dynamic, RUN_FILE
 
     if slice_z is not None:
         raise InputError("--slice", "not available for cell runs yet (scenes with [time])")
@@ -100,12 +100,12 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
 
 def streamer_line(h5: Path) -> str:
     """Return one line of the streamer's time averages and dissociations so far (partial runs too)."""
-    from .figures import _scene_of
-    from .metrics import streamer_summary
-    from .runio import read_series
-    from .walls import downstream_face
+    from pbem.output.runfile import scene_of
+    from pbem.output.metrics import streamer_summary
+    from pbem.output.runfile import read_series
+    from pbem.cells.walls import downstream_face
 
-    scene = _scene_of(h5)
+    scene = scene_of(h5)
     ser = read_series(h5)
     t = ser.get("t", [])
     reached = float(t[-1]) if len(t) else 0.0
@@ -123,8 +123,8 @@ def streamer_line(h5: Path) -> str:
 
 def plot(run_dir: str, snapshots: str | None = None) -> int:
     """Draw DIR/streamer.png from DIR/run.h5 (and snapshot pictures at the given times)."""
-    from .api import log
-    from .runio import plot_run
+    from pbem.bem.solver import log
+    from pbem.output.matplotlib import plot_run
 
     d = Path(run_dir)
     if not (d / "run.h5").is_file():
@@ -139,7 +139,7 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
     log(f"wrote {p}")
     log(streamer_line(d / "run.h5"))
     if times:
-        from .figures import plot_snapshot
+        from pbem.output.matplotlib import plot_snapshot
 
         for t in times:
             log(f"wrote {plot_snapshot(d, t)}")
@@ -148,15 +148,15 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
 
 def compact(src: str, dst: str, every: float) -> int:
     """Write a compressed, restartable copy of a run file keeping the snapshots every `every` in t."""
-    from .api import log
-    from .figures import _scene_of
-    from .runio import copy_run, read_checkpoint
+    from pbem.bem.solver import log
+    from pbem.output.runfile import scene_of
+    from pbem.output.runfile import copy_run, read_checkpoint
 
     if not every > 0:
         raise InputError("--every", f"must be > 0, got {every:g}")
     s = Path(src)
     _, attrs = read_checkpoint(s, key="RUN.h5")
-    scene = _scene_of(s)
+    scene = scene_of(s)
     t_ck = int(attrs["step"]) * scene.time.dt
     tol = 1e-6 * every
 
@@ -174,8 +174,9 @@ def _slice(sol, outp: Path, z0: float, spacing: float | None) -> None:
     """Evaluate the velocity on the plane z = z0 and write slice.h5/.xdmf/.png (rank 0)."""
     import time
 
-    from .api import log, plane_grid
-    from .io import plot_slice, write_slice
+    from pbem.bem.solver import log, plane_grid
+    from pbem.output.files import write_slice
+    from pbem.output.matplotlib import plot_slice
 
     if sol.info.get("rank", 0) != 0:
         return
@@ -210,9 +211,9 @@ def mesh(scene_path: str, out: str) -> int:
     import meshio
     import numpy as np
 
-    from .api import build_mesh, log
-    from .io import display_mesh, prepare_out, write_json
-    from .scene import load_scene
+    from pbem.bem.solver import build_mesh, log
+    from pbem.output.files import display_mesh, prepare_out, write_json
+    from pbem.scene import load_scene
 
     scene = load_scene(scene_path)
     if not scene.bodies:
@@ -255,22 +256,22 @@ def _quality(m):
 def converge(scene_path: str, vary: str, out: str, petsc_args: list[str],
              reference: str = "auto") -> int:
     """Solve a scene for several values of one key; write convergence.csv and .png."""
-    from .converge import run_convergence
-    from .io import prepare_out
-    from .scene import load_scene
+    from pbem.sim.converge import run_convergence
+    from pbem.output.files import prepare_out
+    from pbem.scene import load_scene
 
     scene = load_scene(scene_path)
     if "=" not in vary:
         raise InputError("--vary", "must be KEY=V1,V2,... (e.g. mesh.size=2,1.4,1)")
     key, vals = vary.split("=", 1)
-    from .scene import override, parse_value
+    from pbem.scene import override, parse_value
 
     values = [parse_value(v.strip()) for v in vals.split(",") if v.strip()]
     if len(values) < 2:
         raise InputError("--vary", "needs at least two values")
     scenes = [override(scene, key, v) for v in values]  # validates every value before any run
     if scene.dynamic:
-        from .converge import run_cell_convergence
+        from pbem.sim.converge import run_cell_convergence
 
         outp = Path(out)
         if (outp / "runs").exists():

@@ -15,8 +15,8 @@ from typing import Any
 
 import numpy as np
 
-from .errors import InputError
-from .parameters import QuadratureParams
+from pbem.errors import InputError
+from pbem.bem.parameters import EWALD_TOL, QuadratureParams
 
 # Allowed keys per section; anything else is an error (typos must not pass silently).
 _DOMAIN_KEYS = {"box", "flow"}
@@ -39,7 +39,7 @@ _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "euler")
 
-DEFAULT_TOL = 1e-6
+DEFAULT_TOL = EWALD_TOL
 DEFAULT_SIZE = 1.5
 
 
@@ -115,11 +115,15 @@ class TimeSpec:
     scheme: str = "rk2"
     tol: float = 0.2  # rk2: largest error indicator per sub-step, a; 0 = fixed steps dt
     cluster_radius: float = 0.0  # rk2: cells within it set the local mobility gain, a; 0 = off
-    locate_events: bool = False  # split a step at each bond's break or formation (Dynamics._take)
+    locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
 
     @property
     def n_steps(self) -> int:
         return steps_of(self.t_end, self.dt)
+
+    def at(self, step: int) -> float:
+        """Return the time of step `step`, a/U: the one place that knows it is step * dt."""
+        return step * self.dt
 
 
 @dataclass(frozen=True)
@@ -652,7 +656,7 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: 
 
     variant 'full' is the paper's resolution.
     """
-    from .geometry import PAPER_MESH_SIZE
+    from pbem.bem.geometry import PAPER_MESH_SIZE
 
     if variant not in ("coarse", "full"):
         raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")

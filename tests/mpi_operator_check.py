@@ -61,7 +61,7 @@ def synthetic_rhs(n_nodes: int, k: int) -> np.ndarray:
 
 
 def main(argv: list[str]) -> int:
-    from pbem.operator import WallOperator, init_petsc
+    from pbem.bem.petsc import WallOperator, init_petsc
 
     rest = init_petsc(argv)
     out_path = rest[0]

@@ -1,4 +1,4 @@
-"""The blob coupling of cells with the walls (pbem.blobs) against exact properties and the force sheet."""
+"""The blob coupling of cells with the walls (pbem.cells.blobs) against exact properties and the force sheet."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from pbem.blobs import BlobCoupling, blob_minus_stokeslet, shell_kernel
+from pbem.cells.blobs import BlobCoupling, blob_minus_stokeslet, shell_kernel
 
 
 def _dirs(n, rng):
@@ -37,7 +37,7 @@ def test_blob_equals_stokeslet_beyond_two_eps():
 
 
 def _pillar_mesh(tmp_path, size=1.0):
-    from pbem.api import build_mesh
+    from pbem.bem.solver import build_mesh
     from pbem.scene import parse_scene
 
     sc = parse_scene({"domain": {"box": [40.0, 40.0, 20.0], "flow": [1.0, 0.0, 0.0]},

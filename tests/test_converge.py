@@ -8,7 +8,7 @@ import sys
 
 import numpy as np
 
-from pbem.converge import hasimoto_K, observed_order
+from pbem.sim.converge import hasimoto_K, observed_order
 
 SPHERE = '[mesh]\nsize = 0.5\n[[bodies]]\nkind = "sphere"\ncenter = [0.0, 0.0, 0.0]\nradius = 1.0\n'
 
@@ -101,9 +101,9 @@ def test_converge_time_step_of_a_cell_run_is_second_order(tmp_path):
 def test_cell_convergence_with_walls_built_once_is_the_separate_runs(tmp_path, monkeypatch):
     """time.dt leaves the walls as they are: the runs that share one factored operator end
     where runs that build their own do, bit for bit."""
-    from pbem.converge import final_cells, run_cell_convergence
+    from pbem.sim.converge import final_cells, run_cell_convergence
     from pbem.scene import override, parse_scene
-    from pbem.simulation import run_dynamic
+    from pbem.sim.run import run_dynamic
 
     monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     raw = {"domain": {"box": [20.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]}, "ewald": {"tol": 1e-4},

@@ -7,11 +7,14 @@ import math
 import numpy as np
 import pytest
 
-from pbem import cells as C
-from pbem.converge import observed_order
-from pbem.dynamics import CoupledFlow, Dynamics, initial_state
+from pbem.cells import model as C
+from pbem.sim.converge import observed_order
+from pbem.cells.dynamics import Dynamics
+from pbem.cells.flow import CoupledFlow
+from pbem.cells.state import initial_state
 from pbem.scene import cluster_scene_raw, parse_scene
-from pbem.simulation import PointSums, run_dynamic
+from pbem.bem.pointsums import PointSums
+from pbem.sim.run import run_dynamic
 
 
 def bond_scene(k=10.0, c=20.0, r0=2.5, r_ad=3.0, r_det=12.0, dt=0.01, t_end=1.0,
@@ -43,7 +46,7 @@ def single_bond_exact(t, k, c, r0, a=1.0, U=1.0):
 
 
 def make(scene):
-    from pbem.api import build_green
+    from pbem.bem.solver import build_green
 
     flow = CoupledFlow(scene, sums=PointSums(build_green(scene), 1e-8))
     dyn = Dynamics(scene, flow)
@@ -52,7 +55,7 @@ def make(scene):
 
 def run_steps(dyn, st, n):
     for _ in range(n):
-        dyn.advance(st)
+        dyn.integrator.advance(st)
         st.step += 1
         dyn.events(st)
 
@@ -158,8 +161,8 @@ class TestLocatedEvents:
         errs = []
         for dt in (0.04, 0.02, 0.01):
             _, dyn = self._break_error(dt, True)
-            assert dyn.counts["located"] == 1
-            errs.append(abs(dyn.last_event_time - t_b))
+            assert dyn.integrator.counts["located"] == 1
+            errs.append(abs(dyn.integrator.last_event_time - t_b))
         rate = observed_order(np.array([0.04, 0.02, 0.01]), np.array(errs))
         print(f"break time errors {errs}, observed order {rate:.2f}")
         assert rate > 1.8, f"observed order of the break time {rate:.2f}, expected 2"
@@ -185,16 +188,16 @@ class TestLocatedEvents:
         assert st.bonds.m == 2
         counted = 0
         for _ in range(50):
-            dyn.advance(st)
+            dyn.integrator.advance(st)
             st.step += 1
             counted += dyn.events(st)["broken"]
-        assert dyn.counts["located"] == 2 and st.bonds.m == 0
+        assert dyn.integrator.counts["located"] == 2 and st.bonds.m == 0
         assert st.n_detachments == 2 and counted == 2
 
     def test_formation_rest_length_is_r_ad(self):
         _, dyn, st = self._formation_error(0.1, True)
         assert st.bonds.rest[0] == pytest.approx(3.0, abs=1e-3)
-        assert dyn.last_event_time == pytest.approx(self.t_f, abs=1e-9)  # linear motion: exact
+        assert dyn.integrator.last_event_time == pytest.approx(self.t_f, abs=1e-9)  # linear motion: exact
         _, _, st = self._formation_error(0.1, False)
         assert st.bonds.rest[0] < 3.0 - 1e-3  # found at the end of the step past r_ad
 
@@ -301,14 +304,14 @@ def test_influx_outflow_balance():
 
 def test_no_cell_inside_a_pillar(tmp_path, monkeypatch):
     """Cells pulled toward a pillar by bonds stay outside it (centre at least a from the wall)."""
-    from pbem.walls import nearest_wall
+    from pbem.cells.walls import nearest_wall
 
     p = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
     monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path))
     sc = box_scene(t_end=2.0, rate=0.0, bodies=[p], box=(20.0, 10.0, 10.0),
                    place=[{"position": [7.0, 5.0, 5.0], "state": "wall"},
                           {"position": [5.0, 5.3, 5.0], "state": "free"}])
-    from pbem.simulation import build_flow
+    from pbem.cells.flow import build_flow
 
     solver, flow = build_flow(sc, progress=lambda m: None)
     try:
@@ -316,7 +319,7 @@ def test_no_cell_inside_a_pillar(tmp_path, monkeypatch):
         st = initial_state(sc, None, dyn)
         for _ in range(20):
             run_steps(dyn, st, 1)
-            d, _ = nearest_wall(dyn.analytic, st.cells.pos[st.cells.state != C.WALL], sc.box)
+            d, _ = nearest_wall(dyn.bodies.analytic, st.cells.pos[st.cells.state != C.WALL], sc.box)
             assert (d >= 1.0 - 1e-9).all()
     finally:
         solver.destroy()
@@ -452,7 +455,7 @@ def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(
         run_dynamic(box_scene(t_end=12.0, place=place), cut, progress=lambda m: None)
     assert e.value.signum == signal.SIGINT and e.value.t == pytest.approx(7.3)
     assert e.value.status == 130 and signal.getsignal(signal.SIGINT) is before
-    from pbem.runio import read_checkpoint, read_series
+    from pbem.output.runfile import read_checkpoint, read_series
 
     assert int(read_checkpoint(cut / "run.h5")[1]["step"]) == 73
     assert read_series(cut / "run.h5")["t"][-1] == 7.0 and (cut / "run.xdmf").is_file()
@@ -468,7 +471,7 @@ def test_restart_may_change_the_step_control_and_records_it(tmp_path):
     """time.cluster_radius 0 -> 4 on a restart at t = 0.5: accepted, recorded, takes effect."""
     import json
 
-    from pbem.runio import read_root_attrs
+    from pbem.output.runfile import read_root_attrs
 
     full, cut = tmp_path / "full", tmp_path / "cut"
     run_dynamic(parse_scene(cluster_raw(0.05, 0.2, 1.0, 0.1, 0.5)), full, progress=lambda m: None)
@@ -506,8 +509,9 @@ def test_restart_with_walls_is_bit_for_bit(tmp_path, monkeypatch):
 
 def test_wall_adherent_cells_appendix_a1(tmp_path, monkeypatch):
     """A.1 pre-run: n cells stick within r_ad_wall of the pillar, outside it; cached bit for bit."""
-    from pbem.simulation import build_flow, wall_cells
-    from pbem.walls import nearest_wall
+    from pbem.cells.flow import build_flow
+    from pbem.sim.wallcells import wall_cells
+    from pbem.cells.walls import nearest_wall
 
     monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     raw_sc = box_scene(t_end=1.0, rate=8.0, bodies=[PILLAR], dt=0.1)
@@ -535,8 +539,8 @@ class TestStiffBonds:
 
     def _final(self, multirate):
         dyn, st = make(bond_scene(self.k, self.c, self.r0, dt=self.dt, t_end=self.T, r_det=1e3))
-        dyn.multirate = multirate
-        assert dyn.substeps(st) == (3 if multirate else 1)
+        dyn.integrator.multirate = multirate
+        assert dyn.integrator.substeps(st) == (3 if multirate else 1)
         run_steps(dyn, st, int(round(self.T / self.dt)))
         return cell_x(st, 1)
 
@@ -591,10 +595,10 @@ class TestDenseCluster:
     def test_adaptive_steps_hold(self):
         st, dyn = self._run(0.05, 0.2, cluster_radius=0.0)
         err = np.abs(st.cells.pos - self.reference()).max()
-        print(f"adaptive: {dyn.counts['steps']} sub-steps for 40 steps, "
-              f"{dyn.counts['rejected']} rejected, error {err:.3g} a")
+        print(f"adaptive: {dyn.integrator.counts['steps']} sub-steps for 40 steps, "
+              f"{dyn.integrator.counts['rejected']} rejected, error {err:.3g} a")
         assert err < 0.2, err
-        assert dyn.counts["rejected"] > 0 and dyn.counts["steps"] > 40
+        assert dyn.integrator.counts["rejected"] > 0 and dyn.integrator.counts["steps"] > 40
 
     def test_cluster_gain_holds_fixed_steps(self):
         st, dyn = self._run(0.05, 0.0, cluster_radius=4.0)
@@ -614,7 +618,7 @@ class TestDenseCluster:
 
 def test_pair_mobility_is_rpy():
     """Stokeslet + rpy_pair_correction: RPY inside 2a, RPY with its a^2 term to 8a, Stokeslet from 12a."""
-    from pbem.dynamics import rpy_pair_correction
+    from pbem.cells.rpy import rpy_pair_correction
 
     a, F = 1.0, np.array([[0.3, -1.0, 0.7]])
     e = np.array([1.0, 2.0, -2.0]) / 3.0
@@ -642,7 +646,7 @@ def test_pair_mobility_is_rpy():
 def test_pair_correction_sums_every_pair_once(box):
     """The cell-list sum equals a brute-force sum over all (target, source) pairs, min image,
     with self pairs left out (boxes with >= 3 and with fewer cells per axis, and free space)."""
-    from pbem.dynamics import rpy_pair_correction
+    from pbem.cells.rpy import rpy_pair_correction
 
     rng = np.random.default_rng(4)
     L = np.array(box) if box is not None else np.array([40.0, 30.0, 30.0])
@@ -695,7 +699,7 @@ def test_dense_cluster_mobility_is_positive_definite():
 
 
 def _mobility(scene, pos):
-    from pbem.simulation import build_flow
+    from pbem.cells.flow import build_flow
 
     solver, flow = build_flow(scene, progress=lambda m: None)
     try:
@@ -749,7 +753,7 @@ def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
 
 def test_compiled_push_out_matches_numpy():
     """walls.push_out_rows (the sub-steps' projection) = walls.push_out, with periodic images."""
-    from pbem.walls import body_table, nearest_wall, push_out, push_out_rows
+    from pbem.cells.walls import body_table, nearest_wall, push_out, push_out_rows
 
     raw = {"domain": {"box": [20.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]},
            "bodies": [PILLAR, {"kind": "pillar", "name": "c", "section": "circle",
@@ -777,8 +781,8 @@ def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
     flow term of the local part, frozen): without walls.push_out after every sub-step it
     would end 0.9a inside; it must end touching the face.
     """
-    from pbem.simulation import build_flow
-    from pbem.walls import nearest_wall
+    from pbem.cells.flow import build_flow
+    from pbem.cells.walls import nearest_wall
 
     monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     place = [{"position": [7.0, 5.0, 5.0], "state": "wall"},   # on the face x = 8
@@ -792,10 +796,10 @@ def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
         assert st.bonds.m == 1
         rows = st.cells.rows(st.bonds.pairs)
         mob = np.flatnonzero(st.cells.state != C.WALL)
-        gm = np.where(st.cells.state != C.WALL, dyn.mobility, 0.0)
+        gm = np.where(st.cells.state != C.WALL, dyn.integrator.mobility, 0.0)
         u = np.zeros((st.cells.n, 3))
         u[mob, 0] = 20.0
-        x, s = dyn._local(rows, st.bonds, st.cells.pos, st.bonds.damper, gm, u, u, 10, 0.05, mob)
+        x, s = dyn.integrator._local(rows, st.bonds, st.cells.pos, st.bonds.damper, gm, u, u, 10, 0.05, mob)
     finally:
         solver.destroy()
     d, _ = nearest_wall([sc.bodies[0]], x[mob], sc.box)
@@ -804,7 +808,7 @@ def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
 
 def _sub_step_inputs(n_cells, n_bonds, seed, box):
     """Random cells (outside a 4a pillar at (10, 5)), bonds between near pairs, and flow terms."""
-    from pbem.walls import nearest_wall
+    from pbem.cells.walls import nearest_wall
 
     rng = np.random.default_rng(seed)
     L = np.array(box)
@@ -829,11 +833,11 @@ def test_sub_steps_net_forces_are_the_bond_sum():
                       "time": {"t_end": 1.0, "dt": 0.05}})
     pos, rows, bonds, u0, u1 = _sub_step_inputs(300, 900, 5, box)
     dyn = Dynamics(sc, None)
-    gm = np.full(len(pos), dyn.mobility)
+    gm = np.full(len(pos), dyn.integrator.mobility)
     gm[:10] = 0.0  # wall cells
     u0[:10] = u1[:10] = 0.0
     h = 0.01
-    x, s = dyn._local(rows, bonds, pos, bonds.damper, gm, u0, u1, 1, h, None)
+    x, s = dyn.integrator._local(rows, bonds, pos, bonds.damper, gm, u0, u1, 1, h, None)
 
     def rate(p, sd, u):
         d, r = C.bond_geometry(p, rows, box)
@@ -852,7 +856,7 @@ def test_sub_steps_test_far_cells_only_once_they_have_moved():
     Cells driven at up to ~60 U over dt = 0.05 cross the margin and reach the pillar within
     the step; the result must equal testing every cell after every sub-step, bit for bit.
     """
-    from pbem.walls import nearest_wall
+    from pbem.cells.walls import nearest_wall
 
     box = (20.0, 10.0, 10.0)
     sc = parse_scene({"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]}, "bodies": [PILLAR],
@@ -863,11 +867,11 @@ def test_sub_steps_test_far_cells_only_once_they_have_moved():
     u1 *= 3.0
     dyn = Dynamics(sc, None)
     mob = np.arange(len(pos))
-    gm = np.full(len(pos), dyn.mobility)
+    gm = np.full(len(pos), dyn.integrator.mobility)
     out = {}
     for margin in (np.inf, 1.0, 0.25):
-        dyn.push_margin = margin
-        out[margin] = dyn._local(rows, bonds, pos, bonds.damper, gm, u0, u1, 8, 0.05, mob)
+        dyn.integrator.push_margin = margin
+        out[margin] = dyn.integrator._local(rows, bonds, pos, bonds.damper, gm, u0, u1, 8, 0.05, mob)
     for margin in (1.0, 0.25):
         assert np.array_equal(out[margin][0], out[np.inf][0]), margin
         assert np.array_equal(out[margin][1], out[np.inf][1]), margin
@@ -879,7 +883,7 @@ def test_sub_steps_test_far_cells_only_once_they_have_moved():
 
 def test_cluster_gain_bound_is_the_pair_sum():
     """_rpy_row_bound (an x window) = the sum over all pairs within rc, min image in y and z."""
-    from pbem.dynamics import _rpy_row_bound
+    from pbem.cells.rpy import cluster_row_bound as _rpy_row_bound
 
     rng = np.random.default_rng(7)
     L = np.array([30.0, 10.0, 12.0])

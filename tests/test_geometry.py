@@ -1,4 +1,4 @@
-"""Exact and convergent properties of the generated wall meshes (pbem.geometry).
+"""Exact and convergent properties of the generated wall meshes (pbem.bem.geometry).
 
 References used below:
 - Euler characteristic V - E + F: 0 for a torus (a z-periodic tube with merged rims),
@@ -19,9 +19,9 @@ import meshio
 import numpy as np
 import pytest
 
-import pbem.geometry as geometry
+import pbem.bem.geometry as geometry
 from pbem.errors import InputError
-from pbem.geometry import (PAPER_MESH_SIZE, build_mesh, import_mesh, pillar_mesh,
+from pbem.bem.geometry import (PAPER_MESH_SIZE, build_mesh, import_mesh, pillar_mesh,
                            sphere_mesh)
 
 BOX = (60.0, 50.0, 20.0)
@@ -365,7 +365,7 @@ def test_cache_key_of_graded_square():
 
 
 def test_scene_corner_keys_reach_the_mesh(tmp_path):
-    from pbem.api import build_mesh as scene_mesh
+    from pbem.bem.solver import build_mesh as scene_mesh
     from pbem.scene import parse_scene
 
     raw = {"domain": {"box": list(BOX)}, "mesh": {"size": 2.0},

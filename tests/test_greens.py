@@ -1,4 +1,4 @@
-"""Physics and exactness checks of pbem.greens: Stokeslet, Beenakker Ewald sum, remainder table.
+"""Physics and exactness checks of pbem.bem.greens: Stokeslet, Beenakker Ewald sum, remainder table.
 
 Errors are absolute, in units of g_scale(box) = 2/min(L) unless stated otherwise.
 """
@@ -9,10 +9,10 @@ import math
 import numpy as np
 import pytest
 
-from pbem.greens import (EwaldParams, FreeSpace, Periodic, RemainderTable, choose_ewald,
-                         default_xi, ewald_direct, g_scale, make_green, minimum_image,
-                         paper_ewald, remainder_direct, remainder_eval, stokeslet,
-                         stokeslet_eval)
+from pbem.bem.ewald import EwaldParams, choose_ewald, default_xi, g_scale, paper_ewald
+from pbem.bem.greens import (FreeSpace, Periodic, RemainderTable, ewald_direct, make_green,
+                             minimum_image, remainder_direct, remainder_eval, stokeslet,
+                             stokeslet_eval)
 
 PAPER_BOX = (175.0, 50.0, 50.0)
 CUBE = (50.0, 50.0, 50.0)

@@ -3,11 +3,11 @@
 import numpy as np
 import pytest
 
-from pbem import kernels
-from pbem import quadrature as qd
-from pbem.greens import FreeSpace, make_green
-from pbem.mesh import SurfaceMesh
-from pbem.parameters import QuadratureParams
+from pbem.bem import kernels
+from pbem.bem import quadrature as qd
+from pbem.bem.greens import FreeSpace, make_green
+from pbem.bem.mesh import SurfaceMesh
+from pbem.bem.parameters import QuadratureParams
 
 EX = np.array([1.0, 0.0, 0.0])
 # quadrature far beyond the defaults: the 'converged' reference of the quadrature itself

@@ -1,9 +1,9 @@
-"""pbem.metrics: dissociation events read off l_st(t) (Fig. 3b), on series with known answers."""
+"""pbem.output.metrics: dissociation events read off l_st(t) (Fig. 3b), on series with known answers."""
 
 import numpy as np
 import pytest
 
-from pbem.metrics import dissociation_summary, dissociations
+from pbem.output.metrics import dissociation_summary, dissociations
 
 
 def zigzag():

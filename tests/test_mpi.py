@@ -110,7 +110,7 @@ def test_sigterm_stops_both_ranks_at_one_step(tmp_path):
     import signal
     import time
 
-    from pbem.runio import read_checkpoint
+    from pbem.output.runfile import read_checkpoint
 
     (tmp_path / "s.toml").write_text(CELL_SCENE.replace("t_end = 1.0", "t_end = 1000.0"))
     env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",

@@ -17,8 +17,8 @@ sys.path.insert(0, str(HERE))
 from mpi_operator_check import (dense, synthetic_constraint, synthetic_fill_rows,  # noqa: E402
                                 synthetic_nodes, synthetic_rhs)
 
-import pbem.operator as opmod  # noqa: E402
-from pbem.operator import SolverError, WallOperator, init_petsc, split_petsc_args  # noqa: E402
+import pbem.bem.petsc as opmod  # noqa: E402
+from pbem.bem.petsc import SolverError, WallOperator, init_petsc, split_petsc_args  # noqa: E402
 
 N = 150  # nodes: a 450 x 450 system
 
@@ -35,7 +35,7 @@ def system():
 @pytest.fixture
 def options():
     """Yield PETSc's global options database; delete what the test set afterwards."""
-    PETSc = opmod._petsc()  # pbem's import path: sets the OpenBLAS kernel first
+    PETSc = opmod.petsc_module()  # pbem's import path: sets the OpenBLAS kernel first
     db = PETSc.Options()
     before = set(db.getAll())
     yield db
@@ -120,7 +120,7 @@ def test_log_view_counts_one_factorisation(tmp_path):
     log = tmp_path / "log.txt"
     script = (
         "import sys; sys.path.insert(0, %r)\n"
-        "from pbem.operator import init_petsc, WallOperator\n"
+        "from pbem.bem.petsc import init_petsc, WallOperator\n"
         "rest = init_petsc(['-log_view', ':%s', 'keep'])\n"
         "assert rest == ['keep'], rest\n"
         "from mpi_operator_check import *\n"
@@ -192,7 +192,7 @@ def normal_constraints(normals: np.ndarray, weights: np.ndarray, body: np.ndarra
     u_c = scale * normals on c, w_c^T f = sum a_i n_i.f_i.
 
     normals (N, 3) unit nodal normals, weights (N,) nodal areas (a^2), body (N,) int body
-    index per node, scale ~ mean |A_ii| (see `pbem.operator.mean_diagonal`). Both vectors are (3N,)
+    index per node, scale ~ mean |A_ii| (see `pbem.bem.petsc.mean_diagonal`). Both vectors are (3N,)
     and vanish off body c; w_c^T f approximates the integral of f.n over body c.
     """
     normals = np.asarray(normals, dtype=float)

@@ -1,4 +1,4 @@
-"""Checks of pbem.pointsums (DirectSum, EwaldMeshSum) against direct Beenakker sums.
+"""Checks of pbem.bem.pointsums (DirectSum, EwaldMeshSum) against direct Beenakker sums.
 
 u_p = sum_m J^E(t_p - s_m) F_m without 1/(8 pi). The accuracy contract is
 max_p |u_p - u_ref_p| <= tol * max_p |u_ref_p|, u_ref from greens.ewald_direct with
@@ -11,8 +11,9 @@ import numba
 import numpy as np
 import pytest
 
-from pbem import greens
-from pbem import pointsums as ps
+from pbem.bem import ewald, greens
+from pbem.bem import pointsums as ps
+from pbem.bem import spectral as sp
 
 CUBE = (20.0, 20.0, 20.0)
 PAPER_BOX = (175.0, 50.0, 50.0)
@@ -20,7 +21,7 @@ PAPER_BOX = (175.0, 50.0, 50.0)
 
 def _ref(src, F, tgt, box, self_index=None, skip=None):
     """Return u_ref (P,3): ewald_direct(1e-12) summed over all pairs; R(0) for self pairs, 0 for `skip` pairs."""
-    p = greens.choose_ewald(box, 1e-12)
+    p = ewald.choose_ewald(box, 1e-12)
     r = (tgt[:, None, :] - src[None, :, :]).reshape(-1, 3)
     with np.errstate(divide="ignore", invalid="ignore"):
         J = greens.ewald_direct(r, p).reshape(len(tgt), len(src), 3, 3)
@@ -104,7 +105,7 @@ def test_single_self_pair_is_exact_R0(box):
     """One point alone: u = R(0) F, R(0) = remainder_direct(0) at 1e-13 (mesh: to 1e-12; table: to tol)."""
     x = np.array([[3.3, -7.1, 12.9]])
     F = np.array([[0.4, -1.0, 2.0]])
-    R0 = greens.remainder_direct(np.zeros(3), greens.choose_ewald(box, 1e-13))
+    R0 = greens.remainder_direct(np.zeros(3), ewald.choose_ewald(box, 1e-13))
     exact = R0 @ F[0]
     u = ps.EwaldMeshSum(box, 1e-4).evaluate(x, F, x, np.array([0]))[0]
     assert np.max(np.abs(u - exact)) <= 1e-12 * np.max(np.abs(exact)), \
@@ -177,15 +178,15 @@ def test_deterministic_bit_identical_and_thread_independent():
         b = method.evaluate(src, F, tgt, si)
         assert np.array_equal(a, b), f"{type(method).__name__}: two calls differ"
         numba.set_num_threads(1)
-        workers = ps.FFT_WORKERS
+        workers = sp.FFT_WORKERS
         try:
-            for ps.FFT_WORKERS in (1, 3):
+            for sp.FFT_WORKERS in (1, 3):
                 c = method.evaluate(src, F, tgt, si)
                 assert np.array_equal(a, c), (f"{type(method).__name__}: result depends on the thread "
-                                              f"count (FFT workers {ps.FFT_WORKERS})")
+                                              f"count (FFT workers {sp.FFT_WORKERS})")
         finally:
             numba.set_num_threads(threads)
-            ps.FFT_WORKERS = workers
+            sp.FFT_WORKERS = workers
 
 
 @pytest.mark.parametrize("shape", [(37, 11, 13), (160, 45, 45)])

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from pbem import simulation as S
+from pbem.sim import progress as S
 
 
 def test_eta_uses_the_rate_of_the_last_window(monkeypatch):

@@ -5,7 +5,7 @@ from math import factorial
 import numpy as np
 import pytest
 
-from pbem import quadrature as qd
+from pbem.bem import quadrature as qd
 
 TRI = np.array([[0.3, -0.2, 0.1], [1.4, 0.1, -0.3], [0.2, 0.9, 0.5]])  # a generic 3D triangle
 

@@ -10,10 +10,11 @@ import h5py
 import numpy as np
 import pytest
 
-from pbem import runio
+from pbem.output import runfile as runio
 from pbem.errors import InputError
-from pbem.runio import (RunFile, plot_run, read_checkpoint, read_series, read_snapshot,
-                        series_figure, write_xdmf)
+from pbem.output.matplotlib import plot_run, series_figure
+from pbem.output.runfile import (RunFile, read_checkpoint, read_series, read_snapshot,
+                                 write_xdmf)
 
 
 def row(t, **extra):
@@ -291,7 +292,7 @@ def test_unmarked_checkpoint_new_is_ignored_and_marked_one_wins(tmp_path):
 CRASH = """
 import os, sys
 import h5py, numpy as np
-from pbem.runio import RunFile
+from pbem.output.runfile import RunFile
 rf = RunFile.create(sys.argv[1], {})
 rf.append_series(dict(t=0.0, streamer_length=0.0, n_adherent=1, n_cells=1, n_bonds=0,
                       n_detachments=0))
@@ -550,7 +551,7 @@ def test_plot_says_when_the_series_is_empty_or_has_one_row():
 def test_plot_shades_a_one_row_dissociation_visibly_and_a_long_one_as_it_is():
     from matplotlib.patches import Polygon, Rectangle
 
-    from pbem.runio import SHADE_MIN_FRACTION
+    from pbem.output.matplotlib import SHADE_MIN_FRACTION
 
     t = np.arange(1601.0)
     lst = np.full_like(t, 80.0)

@@ -1,4 +1,4 @@
-"""run/series_table, which prints the docs' series rows and window statistics."""
+"""tools/series_table, which prints the docs' series rows and window statistics."""
 import os
 import shutil
 import subprocess
@@ -9,7 +9,7 @@ import h5py
 import numpy as np
 import pytest
 
-SCRIPT = Path(__file__).resolve().parents[1] / "run" / "series_table"
+SCRIPT = Path(__file__).resolve().parents[1] / "tools" / "series_table"
 
 
 def table(*args):
@@ -70,12 +70,12 @@ def test_script_run_by_the_system_python_reruns_itself_under_the_venv(tmp_path):
 
 
 def test_without_a_venv_the_script_says_to_bootstrap_and_exits_2(tmp_path):
-    # a copy of run/ whose root has no .venv
-    (tmp_path / "run").mkdir()
+    # a copy of tools/ whose root has no .venv
+    (tmp_path / "tools").mkdir()
     for name in ("series_table", "_venv.py"):
-        shutil.copy(SCRIPT.parent / name, tmp_path / "run" / name)
+        shutil.copy(SCRIPT.parent / name, tmp_path / "tools" / name)
     python, env = base_python_env()
-    r = subprocess.run([python, str(tmp_path / "run" / "series_table"), "x.h5", "--t", "1"],
+    r = subprocess.run([python, str(tmp_path / "tools" / "series_table"), "x.h5", "--t", "1"],
                        capture_output=True, text=True, timeout=60, env=env)
     if r.returncode == 0 or "Traceback" in r.stderr:
         pytest.fail(f"status {r.returncode}: {r.stderr}")

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-from pbem.api import solve_scene
-from pbem.converge import hasimoto_K, observed_order
+from pbem.bem.solver import solve_scene
+from pbem.sim.converge import hasimoto_K, observed_order
 from pbem.scene import parse_scene
 
 
@@ -140,7 +140,7 @@ def test_pillar_traction_is_z_invariant():
 
 def _plane_flux_error(size, remainder):
     """Return |mean u_x - U| over a y-z plane between the images of a z-spanning pillar."""
-    from pbem.parameters import QuadratureParams
+    from pbem.bem.parameters import QuadratureParams
 
     Ly = Lz = 12.0
     raw = {"domain": {"box": [20.0, Ly, Lz]}, "mesh": {"size": size}, "ewald": {"tol": 1e-7},

@@ -6,10 +6,10 @@ import numba
 import numpy as np
 import pytest
 
-from pbem import kernels
-from pbem.greens import FreeSpace, make_green
-from pbem.parameters import QuadratureParams
-from pbem.wallflow import PREFACTOR, WallFlow
+from pbem.bem import kernels
+from pbem.bem.greens import FreeSpace, make_green
+from pbem.bem.parameters import QuadratureParams
+from pbem.bem.wallflow import PREFACTOR, WallFlow
 from test_kernels import geodesic_sphere, periodic_sphere
 
 BOX = np.array([4.0, 4.0, 4.0])
@@ -21,7 +21,7 @@ QUAD = QuadratureParams()
 class RefSum:
     """Direct O(MP) point sum by green.evaluate (numpy): sum_m G(t_p - s_m) . F_m, no 1/(8pi).
 
-    pbem.pointsums' conventions: self_index[p] = m (or -1) declares target p to be source m,
+    pbem.bem.pointsums' conventions: self_index[p] = m (or -1) declares target p to be source m,
     whose nearest-image Stokeslet is dropped (its periodic images R kept); any other pair at
     exactly zero distance contributes nothing.
     """
@@ -192,9 +192,9 @@ def test_targets_on_far_rule_points(free_case, periodic_case, periodic):
 
 
 def test_with_pbem_pointsums(periodic_case):
-    # the real point sums (pbem.pointsums) plugged in: DirectSum as the reference here,
+    # the real point sums (pbem.bem.pointsums) plugged in: DirectSum as the reference here,
     # EwaldMeshSum within its tolerance
-    pointsums = pytest.importorskip("pbem.pointsums")
+    pointsums = pytest.importorskip("pbem.bem.pointsums")
     m, g, f = periodic_case
     x = np.vstack([shell_points(m, CENTER, RADIUS, 12, dists=(0.05, 1.0, 5.0)), m.nodes[:5]])
     u = WallFlow(m, g, QUAD, RefSum(g)).velocity(x, f)
@@ -278,7 +278,7 @@ def test_empty_and_bad_inputs(free_case):
 def pillar_solution(tmp_path_factory):
     import os
 
-    from pbem.api import solve_scene
+    from pbem.bem.solver import solve_scene
     from pbem.scene import parse_scene
 
     raw = {"domain": {"box": [12.0, 12.0, 6.0], "flow": [1.0, 0.0, 0.0]}, "mesh": {"size": 1.0},
@@ -329,7 +329,7 @@ def test_velocity_base_matches_velocity(periodic_case, free_case):
     """set_base(f0) + velocity_base(x) == velocity(x, f0): bit for bit with the WallFlow's own
     EwaldMeshSum (prepared grid), to tol with a separate fixed-sources sum, and by fallback with a
     point sum without prepare(); velocity(x, f) is unaffected."""
-    pointsums = pytest.importorskip("pbem.pointsums")
+    pointsums = pytest.importorskip("pbem.bem.pointsums")
     m, g, f = periodic_case
     x = np.vstack([shell_points(m, CENTER, RADIUS, 14, dists=(0.05, 1.0, 5.0)), m.nodes[:3]])
     es = pointsums.EwaldMeshSum(BOX, 1e-6, n_src_hint=3 * m.n_elements, n_tgt_hint=len(x))
@@ -359,7 +359,7 @@ def test_velocity_base_matches_velocity(periodic_case, free_case):
 def test_velocity_with_base_is_velocity_of_the_sum(periodic_case, free_case):
     """velocity_with_base(x, fc) == velocity(x, f0 + fc): to rounding with the WallFlow's own sum for
     both parts, and within the response sum's tolerance (relative to fc's far field) when looser."""
-    pointsums = pytest.importorskip("pbem.pointsums")
+    pointsums = pytest.importorskip("pbem.bem.pointsums")
     m, g, f0 = periodic_case
     x = np.vstack([shell_points(m, CENTER, RADIUS, 15, dists=(0.05, 1.0, 5.0)), m.nodes[:3]])
     fc = 0.2 * smooth_traction(m, CENTER + 0.4)[:, ::-1].copy()

@@ -15,10 +15,10 @@ import meshio
 import numpy as np
 import pytest
 
-from pbem import cells as C
+from pbem.cells import model as C
 from pbem.errors import InputError
-from pbem.geometry import import_mesh, sphere_mesh
-from pbem.walls import MeshBodies, mesh_bodies, mesh_distance, push_out_mesh
+from pbem.bem.geometry import import_mesh, sphere_mesh
+from pbem.cells.walls import MeshBodies, mesh_bodies, mesh_distance, push_out_mesh
 
 R, CENTRE = 2.0, np.array([1.0, -2.0, 3.0])
 
@@ -104,8 +104,9 @@ def mesh_scene(path, place):
 
 def test_run_keeps_cells_off_an_imported_body(tmp_path, monkeypatch):
     """A cell put inside the body is moved out by the step's events; a placed one is refused."""
-    from pbem.dynamics import Dynamics, initial_state
-    from pbem.simulation import build_flow
+    from pbem.cells.dynamics import Dynamics
+    from pbem.cells.state import initial_state
+    from pbem.cells.flow import build_flow
 
     monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     path, _ = sphere_file(tmp_path / "ball.vtu", size=0.8)
@@ -116,12 +117,12 @@ def test_run_keeps_cells_off_an_imported_body(tmp_path, monkeypatch):
     solver, flow = build_flow(sc, progress=lambda m: None)
     try:
         dyn = Dynamics(sc, flow)
-        assert dyn.meshed is not None and dyn.meshed.names == ["ball"]
+        assert dyn.bodies.meshed is not None and dyn.bodies.meshed.names == ["ball"]
         st = initial_state(sc, None, dyn)
         st.cells.pos[0] = CENTRE + np.array([0.3, 0.2, -0.1])  # as if a step had put it there
         ev = dyn.events(st)
         assert ev["pushed"] == 1 and st.n_pushed == 1
-        assert mesh_distance(dyn.meshed, st.cells.pos, None)[0][0] >= 1.0 - 1e-9
+        assert mesh_distance(dyn.bodies.meshed, st.cells.pos, None)[0][0] >= 1.0 - 1e-9
         assert st.cells.state[0] == C.FREE
         with pytest.raises(InputError) as e:
             initial_state(mesh_scene(path, inside), None, Dynamics(mesh_scene(path, inside), flow))

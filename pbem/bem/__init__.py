@@ -1,0 +1,1 @@
+"""The boundary element method: wall mesh, quadrature, Green's functions, Ewald sums, the PETSc operator, the wall flow."""

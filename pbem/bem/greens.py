@@ -1,0 +1,551 @@
+"""Free-space and triply periodic Stokeslets (Beenakker's Ewald sum) and the tabulated periodic remainder.
+
+Conventions (docs/design.md): every Green's function here is the Stokeslet WITHOUT the
+1/(8 pi mu) prefactor, G(r) = I/|r| + r r^T/|r|^3. The periodic one is Beenakker's J^E
+(seed paper eqs 2.2-2.7) with the k = 0 term omitted, i.e. the zero-mean periodic Stokeslet.
+
+Accuracy is always stated as an absolute error in G in units of `g_scale(box) = 2/min(L)`,
+the spectral norm of the free-space Stokeslet at distance min(L) ("|G| at distance ~L").
+
+Symmetric 3x3 tensors are packed as 6 components in the order (xx, yy, zz, xy, xz, yz).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from numba import njit, prange
+
+from pbem.bem.ewald import (EwaldParams, _real_err_density, _real_error, _recip_error, _solve_decay,
+                            choose_ewald, g_scale, paper_ewald)
+from pbem.bem.parameters import EWALD_TOL
+
+_TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
+# Below xi*r = 1 the closed form of J^I - S loses digits to cancellation (E2 - 1 = O(x^3)),
+# so a power series is used there; 24 terms reach 1e-23 at x = 1.
+_SERIES_X = 1.0
+_SERIES_TERMS = 24
+_PAIRS = ((0, 0), (1, 1), (2, 2), (0, 1), (0, 2), (1, 2))
+
+
+# --------------------------------------------------------------------------------------
+# free-space Stokeslet
+# --------------------------------------------------------------------------------------
+def stokeslet(r: np.ndarray) -> np.ndarray:
+    """Return the free-space Stokeslet I/|r| + r r^T/|r|^3 (1/length), shape (...,3) -> (...,3,3)."""
+    r = np.asarray(r, dtype=float)
+    d = np.sqrt(np.einsum("...i,...i->...", r, r))
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / d
+        out = (inv ** 3)[..., None, None] * r[..., :, None] * r[..., None, :]
+    out += inv[..., None, None] * np.eye(3)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def stokeslet_eval(rx, ry, rz, out):
+    """Fill out[0:6] with the free-space Stokeslet (xx,yy,zz,xy,xz,yz) at r = (rx,ry,rz) != 0 (1/length)."""
+    r2 = rx * rx + ry * ry + rz * rz
+    inv = 1.0 / math.sqrt(r2)
+    inv3 = inv / r2
+    out[0] = inv + rx * rx * inv3
+    out[1] = inv + ry * ry * inv3
+    out[2] = inv + rz * rz * inv3
+    out[3] = rx * ry * inv3
+    out[4] = rx * rz * inv3
+    out[5] = ry * rz * inv3
+
+
+def minimum_image(r: np.ndarray, box) -> np.ndarray:
+    """Return r shifted by lattice vectors into [-L_k/2, L_k/2] per axis, shape (...,3)."""
+    L = np.asarray(box, dtype=float)
+    r = np.asarray(r, dtype=float)
+    return r - L * np.round(r / L)
+
+
+def _unpack6(v6: np.ndarray) -> np.ndarray:
+    """Return the symmetric (...,3,3) tensor from packed (...,6) components."""
+    out = np.empty(v6.shape[:-1] + (3, 3))
+    for c, (a, b) in enumerate(_PAIRS):
+        out[..., a, b] = v6[..., c]
+        out[..., b, a] = v6[..., c]
+    return out
+
+
+# direct Beenakker sum
+# --------------------------------------------------------------------------------------
+@njit(cache=True, error_model="numpy")
+def _self_coeffs(r, xi):
+    """Return (A, B) with J^I(r) - S(r) = A I + B r r^T at distance r (1/length, 1/length^3)."""
+    x = xi * r
+    if x < _SERIES_X:
+        # (E1 - 1)/x = c sum_n (-1)^(n+1)/n! (1/(2n+1) + 2n + 3) x^(2n)
+        # (E2 - 1)/x^3 = c sum_(m>=1) (-1)^m/m! (2m + 1 - 1/(2m+1)) x^(2m-2),  c = 2/sqrt(pi)
+        x2 = x * x
+        t = 1.0                   # (-1)^n x^(2n) / n!
+        f1 = 0.0
+        f2 = 0.0
+        for n in range(_SERIES_TERMS):
+            m = n + 1
+            f1 -= t * (1.0 / (2 * n + 1) + 2 * n + 3)
+            f2 -= t / m * (2 * m + 1 - 1.0 / (2 * m + 1))
+            t *= -x2 / m
+        return xi * _TWO_OVER_SQRTPI * f1, xi ** 3 * _TWO_OVER_SQRTPI * f2
+    e = _TWO_OVER_SQRTPI * x * math.exp(-x * x)
+    erf = math.erf(x)
+    return (-erf + e * (2 * x * x - 3)) / r, (-erf + e * (1 - 2 * x * x)) / (r * r * r)
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _ewald_kernel(pts, images, rc2, xi, kvec, kcoef, subtract_self, out):
+    """Fill out (N,6) with the Ewald sum at pts (N,3): images (M,3) within rc2, wave vectors kvec (P,3).
+
+    kcoef (P,6) already holds (8 pi/V) g(k)/k^2 (I - k k/k^2) times 2 for the omitted -k.
+    With subtract_self the image b = 0 contributes J^I - S (finite at r = 0) instead of J^I.
+    """
+    for p in prange(pts.shape[0]):
+        x = pts[p, 0]
+        y = pts[p, 1]
+        z = pts[p, 2]
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        a3 = 0.0
+        a4 = 0.0
+        a5 = 0.0
+        for m in range(images.shape[0]):
+            bx = images[m, 0]
+            by = images[m, 1]
+            bz = images[m, 2]
+            dx = x - bx
+            dy = y - by
+            dz = z - bz
+            d2 = dx * dx + dy * dy + dz * dz
+            is_self = subtract_self and bx == 0.0 and by == 0.0 and bz == 0.0
+            if d2 >= rc2 and not is_self:      # -S of the own image is never truncated
+                continue
+            d = math.sqrt(d2)
+            if is_self:
+                A, B = _self_coeffs(d, xi)
+            else:
+                u = xi * d
+                e = _TWO_OVER_SQRTPI * u * math.exp(-u * u)
+                ec = math.erfc(u)
+                A = (ec + e * (2 * u * u - 3)) / d
+                B = (ec + e * (1 - 2 * u * u)) / (d2 * d)
+            a0 += A + B * dx * dx
+            a1 += A + B * dy * dy
+            a2 += A + B * dz * dz
+            a3 += B * dx * dy
+            a4 += B * dx * dz
+            a5 += B * dy * dz
+        for q in range(kvec.shape[0]):
+            c = math.cos(kvec[q, 0] * x + kvec[q, 1] * y + kvec[q, 2] * z)
+            a0 += kcoef[q, 0] * c
+            a1 += kcoef[q, 1] * c
+            a2 += kcoef[q, 2] * c
+            a3 += kcoef[q, 3] * c
+            a4 += kcoef[q, 4] * c
+            a5 += kcoef[q, 5] * c
+        out[p, 0] = a0
+        out[p, 1] = a1
+        out[p, 2] = a2
+        out[p, 3] = a3
+        out[p, 4] = a4
+        out[p, 5] = a5
+
+
+def _lattice(box: np.ndarray, radius: float | None, half_range: int | None = None) -> np.ndarray:
+    """Return lattice vectors (M,3): all with |b| < radius, or all with indices in [-half_range, half_range]."""
+    if half_range is not None:
+        n = np.full(3, int(half_range))
+    else:
+        n = np.ceil(radius / box).astype(int)
+    ax = [np.arange(-n[k], n[k] + 1) * box[k] for k in range(3)]
+    b = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1).reshape(-1, 3)
+    if half_range is None:
+        b = b[np.einsum("ij,ij->i", b, b) < radius * radius]
+    return np.ascontiguousarray(b)
+
+
+def _wave_weight(k2: np.ndarray, xi: float, volume: float) -> np.ndarray:
+    """Return (8 pi/V) g(k)/k^2 with g = (1 + k^2/4xi^2 + k^4/8xi^4) exp(-k^2/4xi^2) (length^2/length^3)."""
+    u = k2 / (4.0 * xi * xi)
+    return 8.0 * math.pi / volume * (1.0 + u + 2.0 * u * u) * np.exp(-u) / k2
+
+
+def _wave_half(p: EwaldParams) -> tuple[np.ndarray, np.ndarray]:
+    """Return wave vectors of one half-space (P,3) and their packed coefficients (P,6), -k folded in."""
+    L = np.asarray(p.box)
+    if p.mode == "paper":
+        n = np.full(3, p.images)
+    else:
+        n = np.floor(p.kc * L / (2 * math.pi)).astype(int)
+    m = np.stack(np.meshgrid(*[np.arange(-n[k], n[k] + 1) for k in range(3)], indexing="ij"),
+                 axis=-1).reshape(-1, 3)
+    half = (m[:, 0] > 0) | ((m[:, 0] == 0) & (m[:, 1] > 0)) | ((m[:, 0] == 0) & (m[:, 1] == 0) & (m[:, 2] > 0))
+    k = 2 * math.pi * m[half] / L
+    k2 = np.einsum("ij,ij->i", k, k)
+    if p.mode == "tol":
+        keep = k2 < p.kc ** 2
+        k, k2 = k[keep], k2[keep]
+    w = 2.0 * _wave_weight(k2, p.xi, p.volume)
+    coef = np.empty((len(k), 6))
+    for c, (a, b) in enumerate(_PAIRS):
+        coef[:, c] = w * ((a == b) - k[:, a] * k[:, b] / k2)
+    return np.ascontiguousarray(k), coef
+
+
+def _ewald_sum6(r: np.ndarray, p: EwaldParams, subtract_self: bool) -> np.ndarray:
+    """Return the packed (N,6) Ewald sum at points r (N,3) without wrapping r."""
+    L = np.asarray(p.box)
+    r = np.ascontiguousarray(r, dtype=float).reshape(-1, 3)
+    if p.mode == "paper":
+        images = _lattice(L, None, p.images)
+        rc2 = math.inf
+    else:
+        # every image within rc of some point of r lies within rc + max|r| of the origin
+        rmax = float(np.sqrt(np.max(np.einsum("ij,ij->i", r, r)))) if len(r) else 0.0
+        images = _lattice(L, p.rc + rmax)
+        rc2 = p.rc ** 2
+    kvec, kcoef = _wave_half(p)
+    out = np.empty((len(r), 6))
+    _ewald_kernel(r, images, rc2, p.xi, kvec, kcoef, subtract_self, out)
+    return out
+
+
+def ewald_direct(r: np.ndarray, p: EwaldParams, wrap: bool = True) -> np.ndarray:
+    """Return Beenakker's periodic Stokeslet J^E(r) by direct summation, shape (...,3) -> (...,3,3).
+
+    With wrap (default) r is first reduced to its minimum image (J^E is lattice periodic);
+    wrap=False sums the images around r as given (used to test periodicity itself).
+    """
+    r = np.asarray(r, dtype=float)
+    shape = r.shape[:-1]
+    rr = minimum_image(r, p.box) if wrap else r
+    return _unpack6(_ewald_sum6(rr.reshape(-1, 3), p, False)).reshape(shape + (3, 3))
+
+
+def remainder_direct(r: np.ndarray, p: EwaldParams) -> np.ndarray:
+    """Return R(r) = J^E(r) - S(r) with S the Stokeslet of r itself, finite at r = 0, (...,3) -> (...,3,3)."""
+    r = np.asarray(r, dtype=float)
+    shape = r.shape[:-1]
+    return _unpack6(_ewald_sum6(r.reshape(-1, 3), p, True)).reshape(shape + (3, 3))
+
+
+# --------------------------------------------------------------------------------------
+# remainder table
+# --------------------------------------------------------------------------------------
+# The interpolation is written out as straight-line code (tuples, no loops, no arrays) so
+# numba emits allocation-free fused multiply-adds; it is ~2x faster than nested loops.
+@njit(cache=True, inline="always")
+def _lagrange4(u, i):
+    """Return the 4 cubic Lagrange weights for nodes i-1..i+2 at fractional index u (t = u - i)."""
+    t = u - i
+    tp1 = t + 1.0
+    tm1 = t - 1.0
+    tm2 = t - 2.0
+    return -t * tm1 * tm2 / 6.0, tp1 * tm1 * tm2 * 0.5, -tp1 * t * tm2 * 0.5, tp1 * t * tm1 / 6.0
+
+
+@njit(cache=True, inline="always", fastmath={"contract"})
+def _line(v, i, j, k, w):
+    """Return the 6 packed components interpolated along z over nodes k..k+3 of row (i, j)."""
+    w0, w1, w2, w3 = w
+    return (w0 * v[i, j, k, 0] + w1 * v[i, j, k + 1, 0] + w2 * v[i, j, k + 2, 0] + w3 * v[i, j, k + 3, 0],
+            w0 * v[i, j, k, 1] + w1 * v[i, j, k + 1, 1] + w2 * v[i, j, k + 2, 1] + w3 * v[i, j, k + 3, 1],
+            w0 * v[i, j, k, 2] + w1 * v[i, j, k + 1, 2] + w2 * v[i, j, k + 2, 2] + w3 * v[i, j, k + 3, 2],
+            w0 * v[i, j, k, 3] + w1 * v[i, j, k + 1, 3] + w2 * v[i, j, k + 2, 3] + w3 * v[i, j, k + 3, 3],
+            w0 * v[i, j, k, 4] + w1 * v[i, j, k + 1, 4] + w2 * v[i, j, k + 2, 4] + w3 * v[i, j, k + 3, 4],
+            w0 * v[i, j, k, 5] + w1 * v[i, j, k + 1, 5] + w2 * v[i, j, k + 2, 5] + w3 * v[i, j, k + 3, 5])
+
+
+@njit(cache=True, inline="always", fastmath={"contract"})
+def _mix4(w, a, b, c, d):
+    """Return the weighted sum w0 a + w1 b + w2 c + w3 d of four packed 6-tuples."""
+    w0, w1, w2, w3 = w
+    return (w0 * a[0] + w1 * b[0] + w2 * c[0] + w3 * d[0], w0 * a[1] + w1 * b[1] + w2 * c[1] + w3 * d[1],
+            w0 * a[2] + w1 * b[2] + w2 * c[2] + w3 * d[2], w0 * a[3] + w1 * b[3] + w2 * c[3] + w3 * d[3],
+            w0 * a[4] + w1 * b[4] + w2 * c[4] + w3 * d[4], w0 * a[5] + w1 * b[5] + w2 * c[5] + w3 * d[5])
+
+
+@njit(cache=True, inline="always", fastmath={"contract"})
+def _plane(v, i, j, k, wy, wz):
+    """Return the 6 packed components interpolated over the 4x4 (y, z) stencil of plane i."""
+    return _mix4(wy, _line(v, i, j, k, wz), _line(v, i, j + 1, k, wz),
+                 _line(v, i, j + 2, k, wz), _line(v, i, j + 3, k, wz))
+
+
+@njit(cache=True, fastmath={"contract"}, error_model="numpy")
+def remainder_eval(vals, h, rx, ry, rz, out):
+    """Fill out[0:6] with R (xx,yy,zz,xy,xz,yz) at r by tricubic interpolation of the octant table.
+
+    vals (nx,ny,nz,6) holds R at nodes ((i-1) h0, (j-1) h1, (k-1) h2); valid for
+    |r_k| <= L_k/2 + margin_k. Off-diagonal components flip sign with the coordinates.
+    """
+    # node 0 sits at -h, so node i is at (i - 1) h; the stencil of u in [i, i+1) is i-1 .. i+2
+    ux = abs(rx) / h[0] + 1.0
+    uy = abs(ry) / h[1] + 1.0
+    uz = abs(rz) / h[2] + 1.0
+    ix = min(max(int(ux), 1), vals.shape[0] - 3)
+    iy = min(max(int(uy), 1), vals.shape[1] - 3)
+    iz = min(max(int(uz), 1), vals.shape[2] - 3)
+    wy = _lagrange4(uy, iy)
+    wz = _lagrange4(uz, iz)
+    i = ix - 1
+    j = iy - 1
+    k = iz - 1
+    s = _mix4(_lagrange4(ux, ix), _plane(vals, i, j, k, wy, wz), _plane(vals, i + 1, j, k, wy, wz),
+              _plane(vals, i + 2, j, k, wy, wz), _plane(vals, i + 3, j, k, wy, wz))
+    sx = 1.0 if rx >= 0.0 else -1.0
+    sy = 1.0 if ry >= 0.0 else -1.0
+    sz = 1.0 if rz >= 0.0 else -1.0
+    out[0] = s[0]
+    out[1] = s[1]
+    out[2] = s[2]
+    out[3] = sx * sy * s[3]
+    out[4] = sx * sz * s[4]
+    out[5] = sy * sz * s[5]
+
+
+@njit(parallel=True, cache=True)
+def _remainder_eval_many(vals, h, pts, out):
+    """Fill out (N,6) with remainder_eval at each row of pts (N,3)."""
+    for p in prange(pts.shape[0]):
+        remainder_eval(vals, h, pts[p, 0], pts[p, 1], pts[p, 2], out[p])
+
+
+def _wave_on_grid(axes, p: EwaldParams, kc: float | None, out: np.ndarray) -> None:
+    """Add the wave-space sum on the tensor grid axes (3 1D arrays) to out (nx,ny,nz,6).
+
+    Each packed coefficient has a definite parity in every k component, so summing over
+    sign flips turns cos(k.r) into a product of cos/sin of k_x x, k_y y, k_z z: the sum
+    becomes three small matrix products instead of one cosine per (node, k).
+    """
+    L = np.asarray(p.box)
+    n = np.full(3, p.images) if p.mode == "paper" else np.floor(kc * L / (2 * math.pi)).astype(int)
+    k1 = [2 * math.pi * np.arange(n[d] + 1) / L[d] for d in range(3)]
+    K = np.meshgrid(*k1, indexing="ij")
+    k2 = K[0] ** 2 + K[1] ** 2 + K[2] ** 2
+    keep = k2 > 0 if p.mode == "paper" else (k2 > 0) & (k2 < kc * kc)
+    mult = np.ones_like(k2)
+    for d in range(3):            # m_d and -m_d both occur unless m_d = 0
+        mult *= np.where(K[d] > 0, 2.0, 1.0)
+    w = np.zeros_like(k2)
+    w[keep] = mult[keep] * _wave_weight(k2[keep], p.xi, p.volume)
+    k2s = np.where(keep, k2, 1.0)
+    cos_ax = [np.cos(np.outer(axes[d], k1[d])) for d in range(3)]
+    sin_ax = [np.sin(np.outer(axes[d], k1[d])) for d in range(3)]
+    for c, (a, b) in enumerate(_PAIRS):
+        coef = w * ((a == b) - K[a] * K[b] / k2s)
+        F = [sin_ax[d] if (a == d) != (b == d) else cos_ax[d] for d in range(3)]
+        t = np.tensordot(coef, F[2], axes=(2, 1))              # (mx, my, nz)
+        t = np.matmul(F[1][None, :, :], t)                     # (mx, ny, nz)
+        t = F[0] @ t.reshape(t.shape[0], -1)                   # (nx, ny*nz)
+        sign = 1.0 if a == b else -1.0                         # sin*sin = -cos(sum) part
+        out[..., c] += sign * t.reshape(out.shape[:3])
+
+
+class RemainderTable:
+    """Tabulated periodic remainder R = J^E - S on one octant [0, L_k/2 + margin_k], tricubic interpolation.
+
+    Node (i, j, k) of `vals` (nx,ny,nz,6) sits at lo + (i, j, k) h with lo = -h; the ghost
+    layer at -h keeps the 4-point stencil centred at 0. The error target is tol * g_scale(box).
+    """
+
+    # Measured for the 4-point Lagrange stencil (benchmarks/greens_table.py, 3 box shapes):
+    # max abs error = K (h/d)^4 / d with K = 1.0-3.0, d = distance from the valid region to the
+    # nearest singular image (worst at face centres); the build-time check covers the rest.
+    _H_CONST = 3.5
+    _MAX_NODES = 5e7               # 2.4 GB of float64 values
+
+    def __init__(self, params: EwaldParams, tol: float, margin: float | None = None,
+                 h: float | None = None, n_check: int = 200, seed: int = 20240611):
+        """Build the table for params.box to error tol * g_scale (h chosen from tol unless given).
+
+        With automatic h the measured error is checked on n_check random points and the grid
+        is refined (at most twice) if it exceeds tol.
+        """
+        t0 = time.perf_counter()
+        self.params = params
+        self.tol = float(tol)
+        L = np.asarray(params.box, dtype=float)
+        self.box = L.copy()
+        m = 0.125 * float(L.min()) if margin is None else float(margin)
+        self.margin = np.full(3, m)
+        self.upper = L / 2 + self.margin       # valid region |r_k| <= upper_k
+        d = float(np.min(L - self.upper))     # nearest singular image to the valid region
+        if m < 0 or d <= 0:
+            raise ValueError(f"margin {m} must be in [0, min(L)/2 = {L.min() / 2})")
+        self.gscale = g_scale(L)
+        auto = h is None
+        if auto:
+            h = min(d * (self.tol * self.gscale * d / self._H_CONST) ** 0.25, d / 4)
+        self.refinements = 0
+        while True:
+            self._build(float(h))
+            self.build_time = time.perf_counter() - t0
+            self.max_error_estimate = self._check(n_check, seed)
+            # refine only for a modest miss of the error model; a gross miss is a bug, not h
+            miss = self.max_error_estimate / self.tol
+            if not (auto and 1.0 < miss < 16.0 and self.refinements < 2):
+                break
+            h *= 0.9 * miss ** -0.25
+            self.refinements += 1
+
+    def _build(self, h: float) -> None:
+        """Lay out the grid of spacing h (length) and fill it."""
+        self.h = np.full(3, h)
+        self.lo = -self.h.copy()
+        n = (np.floor(self.upper / self.h) + 4).astype(int)
+        if np.prod(n.astype(float)) > self._MAX_NODES:
+            raise ValueError(f"RemainderTable: {n.tolist()} nodes for h = {h:.3g} exceed "
+                             f"{self._MAX_NODES:.0e}; loosen tol or reduce the margin")
+        axes = [self.lo[k] + self.h[k] * np.arange(n[k]) for k in range(3)]
+        self.shape = tuple(int(v) for v in n)
+        self.build_params, self.build_rc = self._build_params(axes)
+        self.vals = None                       # free the previous grid before refilling
+        self.vals = self._tabulate(axes)
+
+    # The table's own Ewald split: R is xi-independent, so xi is raised until only the
+    # b = 0 image is within rc of any node and the wave sum (separable on the grid) is cheap.
+    def _build_params(self, axes) -> tuple[EwaldParams, float]:
+        """Return the Ewald parameters used to fill the nodes and their real-space cut-off (length)."""
+        p = self.params
+        target = 0.02 * self.tol * self.gscale
+        if p.mode == "paper":
+            # the paper's own sum; images whose J^I at every node is below target are skipped
+            return p, choose_ewald(self.box, 0.02 * self.tol, xi=p.xi).rc
+        top = np.array([a[-1] for a in axes])
+        rc = float(np.min(self.box - top))
+        V = p.volume
+
+        # up to 3 face images may sit right at rc, plus the continuum tail
+        def err(alpha):
+            return 3 * float(_real_err_density(np.array(alpha))) / rc + _real_error(alpha, alpha / rc, V)
+
+        alpha = _solve_decay(err, target)
+        xi = alpha / rc
+        beta = _solve_decay(lambda b: _recip_error(b, xi), target)
+        return EwaldParams(box=p.box, xi=xi, mode="tol", tol=0.04 * self.tol, rc=rc, kc=2 * xi * beta), rc
+
+    def _tabulate(self, axes) -> np.ndarray:
+        """Return R at all nodes, (nx,ny,nz,6) C-contiguous."""
+        bp, rc = self.build_params, self.build_rc
+        L = self.box
+        if bp.mode == "paper":
+            images = _lattice(L, None, bp.images)
+        else:
+            images = _lattice(L, rc + float(np.linalg.norm([a[-1] for a in axes])))
+        vals = np.empty(self.shape + (6,))
+        no_k = np.zeros((0, 3)), np.zeros((0, 6))
+        yz = np.stack([g.ravel() for g in np.meshgrid(axes[1], axes[2], indexing="ij")], axis=-1)
+        pts = np.empty((len(yz), 3))
+        pts[:, 1:] = yz
+        for i, x in enumerate(axes[0]):        # one x-slab at a time keeps temporaries small
+            pts[:, 0] = x
+            _ewald_kernel(pts, images, rc * rc, bp.xi, no_k[0], no_k[1], True,
+                          vals[i].reshape(-1, 6))
+        _wave_on_grid(axes, bp, bp.kc, vals)
+        return vals
+
+    def _check(self, n_check: int, seed: int) -> float:
+        """Return max |table - remainder_direct| / g_scale over n_check points (half near the far faces)."""
+        if n_check <= 0:
+            return float("nan")
+        rng = np.random.default_rng(seed)
+        u = rng.uniform(0, 1, (n_check, 3))
+        near = rng.uniform(0.9, 1.0, (n_check // 2, 3))
+        u[: n_check // 2] = np.where(rng.uniform(size=(n_check // 2, 3)) < 0.5, near, u[: n_check // 2])
+        r = u * self.upper * rng.choice([-1.0, 1.0], size=(n_check, 3))
+        if self.params.mode == "paper":
+            ref = remainder_direct(r, self.params)
+        else:
+            ref = remainder_direct(r, choose_ewald(self.box, max(1e-3 * self.tol, 1e-13)))
+        return float(np.max(np.abs(self.eval(r) - ref)) / self.gscale)
+
+    def eval6(self, r: np.ndarray) -> np.ndarray:
+        """Return packed R (...,6) at r (...,3) with |r_k| <= L_k/2 + margin_k."""
+        r = np.asarray(r, dtype=float)
+        pts = np.ascontiguousarray(r.reshape(-1, 3))
+        if np.any(np.abs(pts) > self.upper * (1 + 1e-12)):
+            raise ValueError("RemainderTable.eval: point outside |r_k| <= L_k/2 + margin_k")
+        out = np.empty((len(pts), 6))
+        _remainder_eval_many(self.vals, self.h, pts, out)
+        return out.reshape(r.shape[:-1] + (6,))
+
+    def eval(self, r: np.ndarray) -> np.ndarray:
+        """Return R(r) (...,3,3) at r (...,3) with |r_k| <= L_k/2 + margin_k."""
+        return _unpack6(self.eval6(r))
+
+    def summary(self) -> dict:
+        """Return a JSON-ready description (grid, spacing, build time, measured error)."""
+        return {"shape": list(self.shape), "h": self.h.tolist(), "margin": self.margin.tolist(),
+                "tol": self.tol, "build_time_s": self.build_time,
+                "max_error_estimate": self.max_error_estimate, "refinements": self.refinements,
+                "build_xi": self.build_params.xi, "build_kc": self.build_params.kc}
+
+
+# --------------------------------------------------------------------------------------
+# Green's function objects
+# --------------------------------------------------------------------------------------
+class Green:
+    """A Stokeslet without prefactor: evaluate(r) maps (...,3) to (...,3,3) (1/length)."""
+
+    periodic: bool = False
+
+    def evaluate(self, r: np.ndarray) -> np.ndarray:
+        """Return G(r), shape (...,3) -> (...,3,3)."""
+        raise NotImplementedError
+
+
+class FreeSpace(Green):
+    """The free-space Stokeslet; no Ewald set-up."""
+
+    periodic = False
+
+    def evaluate(self, r: np.ndarray) -> np.ndarray:
+        """Return S(r), shape (...,3) -> (...,3,3)."""
+        return stokeslet(r)
+
+
+class Periodic(Green):
+    """Beenakker's periodic Stokeslet: S(r_min) + tabulated R(r_min) for the minimum image r_min."""
+
+    periodic = True
+
+    def __init__(self, params: EwaldParams, table: RemainderTable):
+        """Wrap the Ewald parameters and the remainder table of the same box."""
+        if not np.allclose(table.box, params.box):
+            raise ValueError("Periodic: table and params are for different boxes")
+        self.params = params
+        self.table = table
+        self.box = np.asarray(params.box, dtype=float)
+
+    def evaluate(self, r: np.ndarray) -> np.ndarray:
+        """Return J^E(r) = S(r_min) + R(r_min), shape (...,3) -> (...,3,3)."""
+        rm = minimum_image(r, self.box)
+        return stokeslet(rm) + self.table.eval(rm)
+
+    def direct(self, r: np.ndarray) -> np.ndarray:
+        """Return J^E(r) by the direct Ewald sum (slow reference), shape (...,3) -> (...,3,3)."""
+        return ewald_direct(r, self.params)
+
+
+def make_green(box=None, tol: float | None = None, xi: float | None = None,
+               images: int | None = None, margin: float | None = None) -> Green:
+    """Return FreeSpace for box None, else Periodic: paper truncation if images is given, else tol-mode.
+
+    tol (default parameters.EWALD_TOL) is both the Ewald truncation target and the table's interpolation
+    target, in units of g_scale(box).
+    """
+    if box is None:
+        return FreeSpace()
+    tol = EWALD_TOL if tol is None else float(tol)
+    if images is not None:
+        params = paper_ewald(box, xi=xi, images=images)
+    else:
+        params = choose_ewald(box, tol, xi=xi)
+    return Periodic(params, RemainderTable(params, tol, margin=margin))

@@ -1,0 +1,57 @@
+"""The cells of a run put together: the bodies they meet, the integrator, the events.
+
+`Dynamics(scene, flow)` builds them for a scene; the loop (sim.run) calls
+`dyn.integrator.advance(state)` once per step and `dyn.events(state)` between steps. The
+integrator is an object behind that one call (cells.step.Integrator today).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+from pbem.cells.events import Events
+from pbem.cells.flow import coupled_mobility
+from pbem.cells.state import RunState
+from pbem.cells.step import Integrator
+from pbem.cells.walls import CellBodies
+from pbem.scene import Scene
+
+
+class Dynamics:
+    """Bodies, integrator and events of a cell run (eqs 2.8-2.12).
+
+    flow: cells.flow.CoupledFlow or None (the local part alone, for tests); wall_adhesion:
+    the Appendix A.1 pre-run; dt: its own step (default time.dt); warn: one-line warnings.
+    """
+
+    def __init__(self, scene: Scene, flow, wall_adhesion: bool = False,
+                 dt: float | None = None, warn=None):
+        if dt is not None and dt != scene.time.dt:  # the pre-run's own step: its own clock
+            scene = dataclasses.replace(scene, time=dataclasses.replace(scene.time, dt=dt))
+        self.scene = scene
+        self.flow = flow
+        self.bodies = CellBodies(scene, getattr(getattr(flow, "solver", None), "mesh", None))
+        self.integrator = Integrator(scene, flow, self.bodies, wall_adhesion=wall_adhesion,
+                                     warn=warn)
+        self.step_events = Events(scene, self.bodies, wall_adhesion=wall_adhesion)
+
+    def events(self, st: RunState) -> dict:
+        """Apply the between-step events at the new time; return their counts."""
+        ev = self.step_events.apply(st, self.integrator.take_pending())
+        it = self.integrator
+        if (st.bonds.m and it.warn is not None and not it.stiff_warned
+                and it.substeps(st) == 1):  # the multirate rk2 step handles stiff bonds
+            it.check_stiffness(st)
+        return ev
+
+    def coupled_mobility(self, pos):
+        """Return the run's discrete mobility (3n, 3n) of point forces at pos (n, 3) (cells.flow.coupled_mobility)."""
+        return coupled_mobility(self.flow, pos, self.scene.cells.radius, self.scene.box)
+
+    @property
+    def timers(self) -> dict:
+        """Return the seconds spent in the bond and event work (the flow keeps its own)."""
+        t = dict(self.integrator.timers)
+        for k, v in self.step_events.timers.items():
+            t[k] = t.get(k, 0.0) + v
+        return t

@@ -1,0 +1,155 @@
+"""What happens to the cells between steps (and at located instants within one).
+
+Bonds break beyond r_det and form within r_ad (§2.3), cells are kept out of the bodies,
+wrap in y and z, leave through x = Lx and enter at x = 0 at the influx rate; in the
+Appendix A.1 pre-run free cells stick to the walls instead of bonding. The wall-connected
+set (for l_st, N and the shed count) is updated last.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import defaultdict
+
+import numpy as np
+
+from pbem.cells import model as C
+from pbem.cells.state import RunState
+from pbem.cells.walls import CellBodies, push_out, push_out_mesh
+from pbem.scene import Scene
+
+
+def new_bond_ids(cells: C.CellSet, pos: np.ndarray, bonds: C.BondSet, ad, box):
+    """Return (ids (k, 2), distances (k,)) of the pairs that would bond with the cells at pos (n, 3)."""
+    return C.new_bonds(C.CellSet(cells.ids, pos, cells.state, cells.next_id), bonds,
+                       ad.r_ad, box, ad.pairs)
+
+
+def bond_events(st: RunState, brk: np.ndarray, form: np.ndarray, ad, box) -> tuple[int, int]:
+    """Break the bonds brk (m,) and all beyond r_det; form the pairs form (k, 2) ids and all within r_ad.
+
+    Return (broken, formed). Used at the located instant of a bond event within a step
+    (time.locate_events).
+    """
+    cells, bonds = st.cells, st.bonds
+    broken = formed = 0
+    if bonds.m:
+        _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
+        gone = brk | (r > ad.r_det)
+        bonds.keep(~gone)
+        st.n_detachments += int(gone.sum())
+        broken = int(gone.sum())
+    C.update_states(cells, bonds)
+    pairs, rest = C.new_bonds(cells, bonds, ad.r_ad, box, ad.pairs)
+    if len(form):  # the located pairs, a rounding away from r_ad; still allowed to bond
+        extra = C.drop_pairs(C.drop_pairs(form, pairs, cells.next_id), bonds.pairs,
+                             cells.next_id)
+        si, sj = cells.state[cells.rows(extra[:, 0])], cells.state[cells.rows(extra[:, 1])]
+        extra = extra[C.may_bond(si, sj, ad.pairs)]
+        if len(extra):
+            _, r = C.bond_geometry(cells.pos, cells.rows(extra), box)
+            pairs, rest = np.concatenate([pairs, extra]), np.concatenate([rest, r])
+    if len(pairs):
+        bonds.add(pairs, rest)
+        formed = len(pairs)
+    C.update_states(cells, bonds)
+    return broken, formed
+
+
+class Events:
+    """The between-step events of a run (or of the Appendix A.1 pre-run, wall_adhesion=True)."""
+
+    def __init__(self, scene: Scene, bodies: CellBodies, wall_adhesion: bool = False):
+        self.scene = scene
+        self.bodies = bodies
+        self.box = scene.box
+        self.ad = scene.adhesion
+        self.radius = scene.cells.radius
+        self.wall_adhesion = wall_adhesion
+        self.timers: dict[str, float] = defaultdict(float)
+
+    def apply(self, st: RunState, located: dict | None = None) -> dict:
+        """Apply the between-step events at the state's time; return their counts.
+
+        located: the counts of the bond events already applied within the step (Integrator.take_pending).
+        """
+        t0 = time.perf_counter()
+        cells, bonds, box = st.cells, st.bonds, self.box
+        analytic, meshed = self.bodies.analytic, self.bodies.meshed
+        ev = {"pushed": 0, "left": 0, "entered": 0, "stuck": 0, "broken": 0, "formed": 0,
+              **(located or {})}
+        mob = cells.state != C.WALL
+        if analytic and mob.any():
+            p, k = push_out(analytic, cells.pos[mob], box, self.radius)
+            cells.pos[mob] = p
+            ev["pushed"] = k
+            st.n_pushed += k
+        if meshed is not None and mob.any():
+            p, k = push_out_mesh(meshed, cells.pos[mob], box, self.radius)
+            cells.pos[mob] = p
+            ev["pushed"] += k
+            st.n_pushed += k
+        if box is not None:
+            for a in (1, 2):
+                cells.pos[:, a] = np.mod(cells.pos[:, a], box[a])
+            gone = (cells.pos[:, 0] >= box[0]) & (cells.state != C.WALL)
+            if gone.any():
+                gone_ids = cells.ids[gone]
+                cells.keep(~gone)
+                if bonds.m:
+                    bonds.keep(~np.isin(bonds.pairs, gone_ids).any(axis=1))
+                ev["left"] = int(gone.sum())
+                st.n_left += ev["left"]
+        if self.wall_adhesion:
+            free = np.flatnonzero(cells.state == C.FREE)
+            if len(free) and self.bodies.any:
+                stick = free[self.bodies.distance(cells.pos[free], self.ad.r_ad_wall)
+                             <= self.ad.r_ad_wall]
+                cells.state[stick] = C.WALL
+                ev["stuck"] = len(stick)
+        else:
+            if bonds.m:
+                _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
+                keep = r <= self.ad.r_det
+                k = int((~keep).sum())  # the located ones are counted already (bond_events)
+                ev["broken"] += k
+                st.n_detachments += k
+                bonds.keep(keep)
+            C.update_states(cells, bonds)
+            pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs)
+            if len(pairs):
+                bonds.add(pairs, rest)
+                ev["formed"] += len(pairs)
+            C.update_states(cells, bonds)
+        ev["entered"] = self.influx(st)
+        conn = C.wall_connected(cells, bonds)
+        now = cells.ids[conn]
+        lost = np.setdiff1d(st.connected, now, assume_unique=True)
+        # a cell that left through the outlet while connected was not shed from the wall
+        st.n_shed += int(np.isin(lost, cells.ids).sum())
+        st.connected = now
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return ev
+
+    def influx(self, st: RunState) -> int:
+        """Add the cells due by the state's time at x = 0, uniform in (y, z) outside bodies."""
+        rate = self.scene.cells.influx_rate
+        if rate <= 0 or self.box is None:
+            return 0
+        t = self.scene.time.at(st.step)
+        k = 0
+        while st.n_entered / rate <= t * (1 + 1e-12) + 1e-12:
+            p = self._inlet_point(st.rng)
+            st.cells.add(p[None, :], C.FREE)
+            st.n_entered += 1
+            k += 1
+        return k
+
+    def _inlet_point(self, rng: np.random.Generator) -> np.ndarray:
+        box = self.box
+        for _ in range(10000):
+            y, z = rng.random(2) * np.array(box[1:])
+            p = np.array([0.0, y, z])
+            if self.bodies.distance(p[None, :], self.radius)[0] >= self.radius:
+                return p
+        raise RuntimeError("no room at the inlet x = 0: the bodies cover it")

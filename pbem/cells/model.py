@@ -1,0 +1,256 @@
+"""Cells and Maxwell bonds: state arrays and the pure functions of §2.3 (eqs 2.8-2.10).
+
+Units: lengths a, time a/U, force mu a U; k* = k/(mu U), c* = c/(mu a).
+
+A bond joins two cells by a spring k in series with a dashpot c. With r the centre
+distance, L0 the distance at formation and x2 the dashpot extension (0 at formation),
+the spring extension is r - L0 - x2, so
+
+    f = k (r - L0 - x2)          (tension, > 0 pulls the two cells together)
+    dx2/dt = f / c               (eq. 2.9: k dX1 = c dX2/dt).
+
+Cells sit in a box periodic in y and z (and in x for the flow only): bond vectors use the
+minimum image in y and z; x is not wrapped because cells enter at x = 0 and leave at
+x >= Lx (docs/dynamics.md).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from pbem.cells.periodic import separation, separation_yz
+from pbem.numba_cache import drop_stale  # noqa: E402
+
+drop_stale(__file__, "periodic.py")  # bond_terms compiles periodic.separation_yz into this cache
+
+FREE, BONDED, WALL = 0, 1, 2
+STATE_NAMES = ("free", "bonded", "wall")
+
+
+@dataclass
+class CellSet:
+    """All cells of a run; rows ordered by id (ids only grow, so they stay sorted)."""
+
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))        # (n,)
+    pos: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))             # (n, 3), a
+    state: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int8))       # (n,)
+    next_id: int = 0
+
+    @property
+    def n(self) -> int:
+        return len(self.ids)
+
+    def add(self, pos: np.ndarray, state: int | np.ndarray) -> np.ndarray:
+        """Append cells at pos (k, 3) with state(s); return their new ids (k,)."""
+        pos = np.asarray(pos, float).reshape(-1, 3)
+        k = len(pos)
+        new = np.arange(self.next_id, self.next_id + k, dtype=np.int64)
+        self.next_id += k
+        self.ids = np.concatenate([self.ids, new])
+        self.pos = np.concatenate([self.pos, pos])
+        self.state = np.concatenate([self.state, np.broadcast_to(np.asarray(state, np.int8), (k,))])
+        return new
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Drop the rows where mask (n,) is False."""
+        self.ids, self.pos, self.state = self.ids[mask], self.pos[mask], self.state[mask]
+
+    def rows(self, ids: np.ndarray) -> np.ndarray:
+        """Return the rows of ids (any shape); every id must be present."""
+        return np.searchsorted(self.ids, ids)
+
+
+@dataclass
+class BondSet:
+    """Maxwell bonds between pairs of cell ids (i < j)."""
+
+    pairs: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))  # (m, 2) ids
+    rest: np.ndarray = field(default_factory=lambda: np.zeros(0))                  # (m,) L0, a
+    damper: np.ndarray = field(default_factory=lambda: np.zeros(0))                # (m,) x2, a
+
+    @property
+    def m(self) -> int:
+        return len(self.pairs)
+
+    def keep(self, mask: np.ndarray) -> None:
+        """Drop the bonds where mask (m,) is False."""
+        self.pairs, self.rest, self.damper = self.pairs[mask], self.rest[mask], self.damper[mask]
+
+    def add(self, pairs: np.ndarray, rest: np.ndarray) -> None:
+        """Append bonds (k, 2) ids with natural lengths rest (k,) and zero dashpot extension."""
+        self.pairs = np.concatenate([self.pairs, np.asarray(pairs, np.int64).reshape(-1, 2)])
+        self.rest = np.concatenate([self.rest, np.asarray(rest, float)])
+        self.damper = np.concatenate([self.damper, np.zeros(len(rest))])
+
+
+def bond_geometry(pos: np.ndarray, rows: np.ndarray, box) -> tuple[np.ndarray, np.ndarray]:
+    """Return (d (m, 3) from cell i to cell j, r (m,)) for bond rows (m, 2) of pos (n, 3)."""
+    d = separation(pos[rows[:, 0]], pos[rows[:, 1]], box)
+    return d, np.sqrt(np.einsum("ij,ij->i", d, d))
+
+
+@njit(cache=True)
+def tension(r, rest, damper, k):
+    """Return the Maxwell tension f = k (r - L0 - x2), force units mu a U: scalars, or arrays (m,).
+
+    The one definition of the spring: the numpy path calls it on arrays, the compiled bond
+    kernels (bond_terms) on scalars.
+    """
+    return k * (r - rest - damper)
+
+
+def dashpot_rate(f: np.ndarray, c: float) -> np.ndarray:
+    """Return dx2/dt = f / c (m,), a per unit time (eq. 2.9)."""
+    return f / c
+
+
+def net_forces(n: int, rows: np.ndarray, d: np.ndarray, r: np.ndarray, f: np.ndarray) -> np.ndarray:
+    """Return F (n, 3): sum over bonds of the tension along the bond (eq. 2.10)."""
+    F = np.zeros((n, 3))
+    if len(f) == 0:
+        return F
+    # r > 0 always: a bond forms at r >= L0 > 0 only between distinct cells; guard anyway
+    t = (f / np.maximum(r, 1e-300))[:, None] * d
+    # bincount, not np.add.at: ~10x faster, and this runs twice per bond sub-step
+    for c in range(3):
+        F[:, c] = (np.bincount(rows[:, 0], weights=t[:, c], minlength=n)
+                   - np.bincount(rows[:, 1], weights=t[:, c], minlength=n))
+    return F
+
+
+def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
+    """Return all row pairs (p, 2), p[:, 0] < p[:, 1], closer than r_max (y, z periodic)."""
+    from scipy.spatial import cKDTree
+
+    if len(pos) < 2:
+        return np.zeros((0, 2), np.int64)
+    if box is None:
+        tree = cKDTree(pos)
+    else:
+        # x is not periodic for cells: a period far beyond any separation disables its wrap
+        lx = 4.0 * (box[0] + np.ptp(pos[:, 0]) + r_max)
+        q = np.column_stack([np.mod(pos[:, 0] - pos[:, 0].min(), lx),
+                             np.mod(pos[:, 1], box[1]), np.mod(pos[:, 2], box[2])])
+        # cKDTree needs coordinates strictly below the period
+        q[:, 1] = np.where(q[:, 1] >= box[1], 0.0, q[:, 1])
+        q[:, 2] = np.where(q[:, 2] >= box[2], 0.0, q[:, 2])
+        tree = cKDTree(q, boxsize=[lx, box[1], box[2]])
+    p = tree.query_pairs(r_max, output_type="ndarray").astype(np.int64)
+    if len(p) == 0:
+        return np.zeros((0, 2), np.int64)
+    p.sort(axis=1)
+    return p[np.lexsort((p[:, 1], p[:, 0]))]  # deterministic order
+
+
+def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps") -> np.ndarray:
+    """Return which pairs of states (k,), (k,) may form a bond under [adhesion] pairs.
+
+    "eps": at least one of the two is wall-adherent or bonded (they produce EPS), so two
+    bonded cells that come close bond too; "free-eps": one is free and the other produces
+    EPS, so a cell bonds only when it is captured. Wall-wall pairs never bond (both fixed).
+    """
+    if pairs == "free-eps":
+        return (si == FREE) != (sj == FREE)
+    return ((si != FREE) | (sj != FREE)) & ~((si == WALL) & (sj == WALL))
+
+
+def pair_keys(ids: np.ndarray, next_id: int) -> np.ndarray:
+    """Return one int64 key (k,) per id pair (k, 2), distinct for ids up to next_id."""
+    n = np.int64(next_id + 1)
+    return ids[:, 0] * n + ids[:, 1]
+
+
+def drop_pairs(ids: np.ndarray, other: np.ndarray, next_id: int) -> np.ndarray:
+    """Return the rows of the id pairs ids (k, 2) that are not in other (m, 2), order kept."""
+    if len(ids) == 0 or len(other) == 0:
+        return ids
+    return ids[~np.isin(pair_keys(ids, next_id), pair_keys(other, next_id))]
+
+
+def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
+              pairs: str = "eps") -> tuple[np.ndarray, np.ndarray]:
+    """Return (ids (k, 2), rest (k,)) of the bonds that form now (§2.3): pairs within r_ad
+    that are not bonded yet and may bond (may_bond)."""
+    p = candidate_pairs(cells.pos, r_ad, box)
+    if len(p) == 0:
+        return np.zeros((0, 2), np.int64), np.zeros(0)
+    p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs)]
+    ids = cells.ids[p]  # rows are id-sorted, so ids[:, 0] < ids[:, 1]
+    if bonds.m and len(ids):
+        new = ~np.isin(pair_keys(ids, cells.next_id), pair_keys(bonds.pairs, cells.next_id))
+        ids, p = ids[new], p[new]
+    _, r = bond_geometry(cells.pos, p, box)
+    return ids, r
+
+
+def update_states(cells: CellSet, bonds: BondSet) -> None:
+    """Make free cells with a bond bonded, and bonded cells without one free (wall stays wall)."""
+    has = np.zeros(cells.n, bool)
+    if bonds.m:
+        has[cells.rows(bonds.pairs.reshape(-1))] = True
+    mobile = cells.state != WALL
+    cells.state[mobile & has] = BONDED
+    cells.state[mobile & ~has] = FREE
+
+
+def wall_connected(cells: CellSet, bonds: BondSet) -> np.ndarray:
+    """Return a mask (n,) of the non-wall cells joined to a wall cell through bonds."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = cells.n
+    out = np.zeros(n, bool)
+    if n == 0 or bonds.m == 0:
+        return out
+    rows = cells.rows(bonds.pairs)
+    g = coo_matrix((np.ones(len(rows)), (rows[:, 0], rows[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    wall_labels = np.unique(lab[cells.state == WALL])
+    out = np.isin(lab, wall_labels) & (cells.state != WALL)
+    return out
+
+
+# ---------------------------------------------------------------------------- compiled bonds
+def incidence(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (ptr (n+1,), ends (2m,)): cell i's bond ends are ends[ptr[i]:ptr[i+1]], in bond order.
+
+    An end e is bond e // 2, cell i being its first cell when e is even.
+    """
+    flat = np.ascontiguousarray(rows, np.int64).reshape(-1)
+    ends = np.argsort(flat, kind="stable").astype(np.int64)
+    ptr = np.zeros(n + 1, np.int64)
+    np.cumsum(np.bincount(flat, minlength=n), out=ptr[1:])
+    return ptr, ends
+
+
+@njit(cache=True, parallel=True)
+def bond_terms(x, s, rows, rest, k, Ly, Lz, T, f):
+    """Fill f (m,) with the tensions and T (m, 3) with each bond's force on its first cell."""
+    for b in prange(rows.shape[0]):
+        dx, dy, dz = separation_yz(x, rows[b, 0], rows[b, 1], Ly, Lz)
+        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        fb = tension(r, rest[b], s[b], k)
+        f[b] = fb
+        t = fb / max(r, 1e-300)
+        T[b, 0], T[b, 1], T[b, 2] = t * dx, t * dy, t * dz
+
+
+@njit(cache=True, inline="always")
+def gather(T, ptr, ends, i, F):
+    """Set F[i] to the net bond force on cell i: its bonds' terms in bond order (as a serial sum)."""
+    F[i, 0] = F[i, 1] = F[i, 2] = 0.0
+    for e in ends[ptr[i]:ptr[i + 1]]:
+        b = e >> 1
+        if e & 1:
+            F[i, 0] -= T[b, 0]
+            F[i, 1] -= T[b, 1]
+            F[i, 2] -= T[b, 2]
+        else:
+            F[i, 0] += T[b, 0]
+            F[i, 1] += T[b, 1]
+            F[i, 2] += T[b, 2]

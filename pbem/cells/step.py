@@ -1,0 +1,436 @@
+"""The time step of the cells: Heun's RK2 with adaptive sub-steps and a multirate local part.
+
+The loop calls `Integrator.advance(state)` once per step dt with the bond topology frozen;
+between steps `cells.events` forms and breaks bonds and moves cells in and out. Per stage
+(docs/dynamics.md): bond tensions and net forces F from the stage positions and dashpot
+extensions; the coupled flow velocity (cells.flow.CoupledFlow, eq. 2.12 with eq. 2.11
+solved per stage); positions and dashpot extensions advance together (Heun's RK2, or
+Euler for order tests).
+
+Hooks for investigations: `on_try(st, h, x1, xp, err)` after every tried (sub-)step (x1 the
+result, xp its first-order predictor, both (n, 3)) and `on_commit(st, x1, s1, err, h)` before a
+tried sub-step is taken; both lists start empty.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import defaultdict
+
+import numpy as np
+from numba import njit, prange
+
+from pbem.cells import model as C
+from pbem.cells.events import bond_events, new_bond_ids
+from pbem.cells.model import bond_terms, gather, incidence
+from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
+from pbem.cells.state import RunState
+from pbem.cells.walls import CellBodies, nearest_body, push_out_cell
+from pbem.scene import Scene
+
+from pbem.numba_cache import drop_stale  # noqa: E402
+
+# _local_heun compiles model.bond_terms/gather (and periodic.wrap) and walls.push_out_cell
+drop_stale(__file__, "model.py", "periodic.py", "walls.py")
+
+MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
+MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
+CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
+MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)step
+
+
+class Integrator:
+    """One time step dt of the cells (eqs 2.8-2.12): rk2 (adaptive, multirate) or euler.
+
+    scene: its [time], [adhesion] and [cells]; flow: cells.flow.CoupledFlow (or None for the
+    local part alone); bodies: cells.walls.CellBodies; the step is time.dt;
+    wall_adhesion: the Appendix A.1 pre-run (no bond events located); warn: one-line
+    warnings (None: silent).
+    """
+
+    def __init__(self, scene: Scene, flow, bodies: CellBodies, wall_adhesion: bool = False,
+                 warn=None):
+        self.scene = scene
+        self.flow = flow
+        self.bodies = bodies
+        self.box = scene.box
+        self.dt = scene.time.dt
+        self.warn = warn
+        self.wall_adhesion = wall_adhesion
+        self.ad = scene.adhesion
+        self.radius = scene.cells.radius
+        self.mobility = 1.0 / (6.0 * math.pi * self.radius)
+        self.multirate = True  # False: plain Heun even when stiff (tests show why not)
+        self.push_margin = float(self.radius)  # _local_heun: test far cells after this move
+        self.last_max_speed = 0.0  # largest cell speed over the last step dt, a U-units
+        self.last_error = 0.0  # the last sub-step's error indicator, a (see _difference)
+        self.last_substeps = 1  # sub-steps taken by the last step dt (adaptive rk2)
+        self.last_event_time = None  # time of the last located bond event (time.locate_events)
+        self.counts: dict[str, int] = defaultdict(int)  # steps (sub-steps taken), rejected, located
+        self.pending = {"broken": 0, "formed": 0}  # bond events located within the last step
+        self.timers: dict[str, float] = defaultdict(float)
+        self.tol_warned = self.fast_warned = self.stiff_warned = False
+        self.on_try: list = []
+        self.on_commit: list = []
+
+    def take_pending(self) -> dict:
+        """Return the counts of the bond events located within the last step, and reset them."""
+        p, self.pending = self.pending, {"broken": 0, "formed": 0}
+        return p
+
+    def forces(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
+               rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (net bond force F (n, 3), tension f (m,)) at a stage."""
+        t0 = time.perf_counter()
+        d, r = C.bond_geometry(pos, rows, self.box)
+        f = C.tension(r, bonds.rest, damper, self.ad.k)
+        F = C.net_forces(cells.n, rows, d, r, f)
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return F, f
+
+    def hydro(self, cells: C.CellSet, pos: np.ndarray, F: np.ndarray, mob: np.ndarray) -> np.ndarray:
+        """Return the flow velocity (len(mob), 3) at the mobile rows: eq. 2.12 without F/(6 pi a)."""
+        car = np.flatnonzero(cells.state == C.BONDED)
+        where = np.full(cells.n, -1, np.int64)
+        where[car] = np.arange(len(car))
+        v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob])
+        if len(car) and len(mob):
+            t0 = time.perf_counter()
+            v += rpy_pair_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
+            self.flow.timers["cell_cell_s"] += time.perf_counter() - t0
+        return v
+
+    def rates(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
+              rows: np.ndarray, mob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Return (velocity (len(mob), 3) of the mobile rows, dashpot rates (m,)) at a stage."""
+        F, f = self.forces(cells, bonds, pos, damper, rows)
+        v = self.hydro(cells, pos, F, mob)
+        v += self.mobility * F[mob]
+        return v, C.dashpot_rate(f, self.ad.c)
+
+    def stiffness(self, st: RunState, gain: np.ndarray | None = None) -> tuple[int, float]:
+        """Return (most bonds on a mobile cell q, the local part's relaxation rate lambda).
+
+        lambda = max over mobile cells of g q k/(6 pi a), plus k/c; g is the cell's gain
+        (cluster_gain; 1 without).
+        """
+        q = np.bincount(st.cells.rows(st.bonds.pairs).reshape(-1), minlength=st.cells.n)
+        q[st.cells.state == C.WALL] = 0
+        q_max = int(q.max()) if len(q) else 0
+        gq = float((q * gain).max()) if gain is not None and len(q) else float(q_max)
+        return q_max, gq * self.ad.k * self.mobility + self.ad.k / self.ad.c
+
+    def cluster_gain(self, st: RunState) -> np.ndarray:
+        """Return the gain g (n,) >= 1 of each cell's mobility in the multirate step's local part.
+
+        The local part moves a bonded cell with g/(6 pi a) times its bond force, and the
+        explicit part takes (g - 1)/(6 pi a) of it back, so the step is unchanged to second
+        order. In the stiff limit a mode of the mobility M is then damped if M < 2 g/(6 pi a)
+        (in the sense of quadratic forms), where with g = 1 only modes with less than twice
+        the self-mobility are: a dense cluster moved by its own flow is not. g is Gershgorin's
+        bound on RPY's M over the bonded cells within time.cluster_radius, times 0.6 for a
+        margin over the 1/2: g_i = max(1, 0.6 (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
+        "Dense clusters in the multirate step"). time.cluster_radius = 0: g = 1.
+        """
+        g = np.ones(st.cells.n)
+        rc = self.scene.time.cluster_radius
+        car = np.flatnonzero(st.cells.state == C.BONDED)
+        if rc <= 0 or len(car) < 2:
+            return g
+        t0 = time.perf_counter()
+        Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+        row = np.zeros(len(car))
+        cluster_row_bound(np.ascontiguousarray(st.cells.pos[car]), self.radius, rc, Ly, Lz, row)
+        g[car] = np.maximum(1.0, CLUSTER_MARGIN * (1.0 + row))
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return g
+
+    def substeps(self, st: RunState, h: float | None = None, gain: np.ndarray | None = None) -> int:
+        """Return the number of bond sub-steps per step h (default dt) that keeps lambda h <= 1."""
+        if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
+            return 1
+        return max(1, int(math.ceil(self.stiffness(st, gain)[1] * (h or self.dt))))
+
+    def advance(self, st: RunState) -> None:
+        """Move positions and dashpots over one step dt with the topology frozen.
+
+        With time.tol > 0 (rk2) the step is taken as 2^l equal sub-steps, l = st.level:
+        - a sub-step whose error indicator (_difference: the second-order result against its
+          first-order predictor, a) exceeds tol is taken again at half the size;
+        - the sub-step doubles after st.wait sub-steps in a row with indicator below tol / 5
+          (~0.8 tol at twice the size, the indicator being O(h^2)), at one that ends on the
+          coarser grid;
+        - st.wait doubles (to MAX_WAIT) each time a doubled sub-step fails at once and halves
+          when it holds, so a step held back by stability, not accuracy, does not pay a
+          rejected try every step.
+        Dense clusters need this: there the flow of the other cells (explicit in the multirate
+        step, _try) moves a cluster faster than its own drag does, and dt = 0.05 amplifies
+        that mode (docs/dynamics.md, "Adaptive sub-steps"). tol = 0: one step dt.
+        """
+        tol = self.scene.time.tol
+        self.last_max_speed, self.last_substeps = 0.0, 0  # over this step's sub-steps
+        t = self.scene.time.at(st.step)
+        if tol <= 0 or self.scene.time.scheme != "rk2":
+            x1, s1, err = self._try(st, self.dt)
+            self._take(st, x1, s1, err, self.dt, t)
+            return
+        ticks, done = 1 << MAX_LEVEL, 0
+        while done < ticks:
+            lev = st.level
+            h = self.dt / (1 << lev)
+            x1, s1, err = self._try(st, h)
+            if err > tol and lev < MAX_LEVEL:
+                if st.grown:  # just doubled, and failed at once: wait longer next time
+                    st.wait = min(2 * st.wait, MAX_WAIT)
+                st.level, st.streak, st.grown = lev + 1, 0, 0
+                self.counts["rejected"] += 1
+                continue
+            if err > tol and self.warn is not None and not self.tol_warned:
+                self.tol_warned = True
+                self.warn(f"warning: at t = {self.scene.time.at(st.step):g} the error indicator "
+                          f"{err:.3g} a exceeds time.tol = {tol:g} even at dt / {1 << MAX_LEVEL}; "
+                          f"taken anyway")
+            self._take(st, x1, s1, err, h, t + done * (self.dt / ticks))
+            done += ticks >> lev
+            if st.grown:  # the doubled sub-step held
+                st.wait, st.grown = max(1, st.wait // 2), 0
+            st.streak = st.streak + 1 if 5.0 * err < tol else 0
+            if lev > 0 and st.streak >= st.wait and done % (ticks >> (lev - 1)) == 0:
+                st.level, st.streak, st.grown = lev - 1, 0, 1
+
+    def _take(self, st: RunState, x1, s1, err: float, h: float, t: float) -> None:
+        """Commit a tried (sub-)step h from time t; with time.locate_events split it at bond events.
+
+        Without location a bond breaks, or forms, at the end of the first step past its
+        threshold, so its time is known to within a step and the trajectory is first order
+        after it. With it, the step is retaken to the first event (_first_event, the event's
+        time to O(h^2)), the event is applied there (_bond_events) and the rest of the step
+        is tried afresh; up to MAX_SPLITS times, after which events() handles the rest at the
+        step's end. Each located event costs two more tries (4 flow evaluations).
+        """
+        if self.scene.time.locate_events and not self.wall_adhesion:
+            for _ in range(MAX_SPLITS):
+                ev = self._first_event(st, x1)
+                if ev is None:
+                    break
+                theta, brk, form = ev
+                hs = theta * h
+                if hs > 1e-12 * h:
+                    xs, ss, es = self._try(st, hs)
+                    self._commit(st, xs, ss, es, hs)
+                t, h = t + hs, h - hs
+                b, f = bond_events(st, brk, form, self.ad, self.box)
+                self.pending["broken"] += b
+                self.pending["formed"] += f
+                self.counts["located"] += 1
+                self.last_event_time = t
+                x1, s1, err = self._try(st, h)
+        self._commit(st, x1, s1, err, h)
+
+    def _first_event(self, st: RunState, x1: np.ndarray):
+        """Return (theta, bond mask (m,), pairs (k, 2) ids) of a tried step's first bond event, or None.
+
+        theta in [0, 1) is the fraction of the step where a bond's length passes r_det or a
+        pair that may bond comes within r_ad, interpolated linearly in the centre distance
+        between the step's ends; the mask and the pairs are the events at that theta (ties
+        to 1e-9 come together).
+        """
+        cells, bonds, box, ad = st.cells, st.bonds, self.box, self.ad
+        th_b = np.full(bonds.m, np.inf)
+        if bonds.m:
+            rows = cells.rows(bonds.pairs)
+            _, r0 = C.bond_geometry(cells.pos, rows, box)
+            _, r1 = C.bond_geometry(x1, rows, box)
+            cross = (r1 > ad.r_det) & (r0 <= ad.r_det)
+            th_b[cross] = (ad.r_det - r0[cross]) / (r1[cross] - r0[cross])
+        ids, d1 = new_bond_ids(cells, x1, bonds, ad, box)
+        th_f = np.zeros(len(ids))
+        if len(ids):
+            _, d0 = C.bond_geometry(cells.pos, cells.rows(ids), box)
+            far = d0 > ad.r_ad  # the others are due now (a cell just became bonded)
+            th_f[far] = (d0[far] - ad.r_ad) / (d0[far] - d1[far])
+        theta = min(th_b.min(initial=np.inf), th_f.min(initial=np.inf))
+        if not theta < 1.0:
+            return None
+        tie = theta * (1.0 + 1e-9) + 1e-15
+        return theta, th_b <= tie, ids[th_f <= tie]
+
+    def _commit(self, st: RunState, x1, s1, err: float, h: float) -> None:
+        """Take a tried (sub-)step: new positions and dashpots, its speed and indicator."""
+        for hook in self.on_commit:
+            hook(st, x1, s1, err, h)
+        mob = np.flatnonzero(st.cells.state != C.WALL)
+        self._speed(st.cells.pos, x1, mob, st, h)
+        st.cells.pos, st.bonds.damper = x1, s1
+        self.last_error = err
+        self.last_substeps += 1
+        self.counts["steps"] += 1
+
+    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (positions (n, 3), dashpots (m,), error indicator, a) after a step h; st unchanged.
+
+        rk2: Heun's method. When the bonds are stiff (lambda h > 1, lambda = q k/(6 pi a)
+        + k/c for the cell with most bonds, q) the step is multirate instead: the flow
+        velocity (walls, other cells; the expensive part) is evaluated twice per step as in
+        Heun — at the start and at a predicted end — and, linear in time between the two,
+        drives n = ceil(lambda h) Heun sub-steps of the cheap, stiff local part
+        (F/(6 pi a) and the dashpots). Second order in h, and stable where plain Heun is not
+        (lambda h > 2). euler: forward Euler (for order tests; indicator 0).
+        """
+        cells, bonds = st.cells, st.bonds
+        mob = np.flatnonzero(cells.state != C.WALL)
+        rows = cells.rows(bonds.pairs)
+        x0, s0 = cells.pos, bonds.damper
+        gain = self.cluster_gain(st) if bonds.m and self.multirate else None
+        n_sub = self.substeps(st, h, gain)
+        self.timers["substeps"] += n_sub
+        if n_sub == 1:
+            v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
+            x1 = x0.copy()
+            x1[mob] += h * v0
+            s1 = s0 + h * g0
+            if self.scene.time.scheme != "rk2":
+                return x1, s1, 0.0
+            xe, se = x1, s1
+            v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)  # Heun: the trapezoid
+            x1 = x0.copy()
+            x1[mob] += (0.5 * h) * (v0 + v1)
+            s1 = s0 + (0.5 * h) * (g0 + g1)
+            return x1, s1, self._tried(st, h, x1, xe, _difference(x1[mob], xe[mob], s1, se))
+        gm = np.zeros(cells.n)  # the local part's mobility per cell; 0: wall cells stay put
+        gm[mob] = self.mobility * gain[mob]
+        back = (gm - self.mobility)[mob, None]  # what the explicit part takes back, per force
+        F0, _ = self.forces(cells, bonds, x0, s0, rows)
+        u0 = np.zeros_like(x0)
+        u0[mob] = self.hydro(cells, x0, F0, mob) - back * F0[mob]
+        xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h, mob)  # predictor
+        Fp, _ = self.forces(cells, bonds, xp, sp, rows)
+        u1 = np.zeros_like(x0)
+        u1[mob] = self.hydro(cells, xp, Fp, mob) - back * Fp[mob]
+        x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h, mob)
+        return x1, s1, self._tried(st, h, x1, xp, _difference(x1[mob], xp[mob], s1, sp))
+
+    def _tried(self, st: RunState, h: float, x1, xp, err: float) -> float:
+        """Call the on_try hooks with a tried step's result and predictor; return err."""
+        for hook in self.on_try:
+            hook(st, h, x1, xp, err)
+        return err
+
+    def _speed(self, x0, x1, mob, st: RunState, h: float) -> None:
+        """Record the largest cell speed of a (sub-)step h; warn once when it is implausibly large.
+
+        Cells are carried by a flow of speed ~|v_inf|; bond forces add F/(6 pi a). Speeds of
+        20 |v_inf| and more have so far meant an unstable step (dense clusters, docs/dynamics.md).
+        """
+        v = float(np.sqrt(((x1[mob] - x0[mob]) ** 2).sum(axis=1)).max()) / h if len(mob) else 0.0
+        self.last_max_speed = max(self.last_max_speed, v)
+        ref = max(float(np.linalg.norm(self.scene.flow)), 1e-12)
+        if v > 20.0 * ref and self.warn is not None and not self.fast_warned:
+            self.fast_warned = True
+            self.warn(f"warning: at t = {self.scene.time.at(st.step + 1):g} a cell moved at {v:.3g} a per unit "
+                      f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt "
+                      f"or time.tol")
+
+    def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt, mob=None):
+        """Integrate dX/dt = u(t) + gm F(X), dx2/dt = f/c over dt by n Heun sub-steps.
+
+        u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility.
+        With walls, the mobile rows mob are moved out of the bodies after every sub-step
+        (walls.push_out_cell, the projection walls.push_out makes between steps): a bonded
+        cell pulled onto a pillar then slides along it within the step instead of sinking in
+        and being put back at the step's end, a kick that the stiff bonds turned into a
+        transient in every following step.
+        """
+        t0 = time.perf_counter()
+        Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+        push = np.zeros(len(x0), np.bool_)
+        if self.bodies.analytic and mob is not None:
+            push[mob] = True
+        rows = np.ascontiguousarray(rows, np.int64)
+        ptr, ends = incidence(rows, len(x0))
+        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0), rows, ptr, ends,
+                           np.ascontiguousarray(bonds.rest), float(self.ad.k),
+                           1.0 / float(self.ad.c), gm, u0, u1, float(dt), int(n), Ly, Lz, push,
+                           *self.bodies.table, float(self.radius), self.push_margin)
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return x, s
+
+
+    def check_stiffness(self, st: RunState) -> None:
+        """Warn once when dt exceeds the explicit scheme's stability limit for the densest cell.
+
+        A cell with q bonds relaxes at about lambda = q k / (6 pi a) + k / c; Heun's method
+        (and Euler) are stable on the negative real axis for lambda dt <= 2. Only Euler and
+        plain Heun get here: rk2 sub-steps stiff bonds (advance).
+        """
+        q_max, lam = self.stiffness(st)
+        if lam * self.dt > 2.0:
+            self.stiff_warned = True
+            self.warn(f"warning: at t = {self.scene.time.at(st.step):g} a cell has {q_max} bonds: "
+                      f"lambda dt = {lam * self.dt:.2f} > 2, beyond the stability limit of the "
+                      f"explicit scheme; reduce time.dt below {2.0 / lam:.3g}")
+
+
+@njit(cache=True, parallel=True)
+def _local_heun(x0, s0, rows, ptr, ends, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
+                par, box, clearance, margin):
+    """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c.
+
+    After each sub-step the cells with push[i] are moved out of the bodies (walls.push_out_cell).
+    A cell that starts at clearance + margin or more from every body is only tested once it
+    has moved 0.9 margin from its start: before that it cannot be within clearance (the
+    distance is 1-Lipschitz), so the result is that of testing every cell at every sub-step.
+    """
+    N, m = x0.shape[0], s0.shape[0]
+    x, s = x0.copy(), s0.copy()
+    xa, sa = np.empty_like(x), np.empty_like(s)
+    Fa, Fb = np.zeros((N, 3)), np.zeros((N, 3))
+    T = np.zeros((m, 3))
+    fa, fb = np.zeros(m), np.zeros(m)
+    near = np.zeros(N, np.bool_)
+    for i in prange(N):
+        if push[i]:
+            near[i] = nearest_body(x0[i, 0], x0[i, 1], x0[i, 2], kinds, par, box)[0] < clearance + margin
+    far2 = (0.9 * margin) ** 2  # below this squared displacement a far cell stays out of reach
+    h = dt / n
+    for step in range(n):
+        wa, wb = step / n, (step + 1) / n
+        bond_terms(x, s, rows, rest, k, Ly, Lz, T, fa)
+        for b in prange(m):
+            sa[b] = s[b] + h * (fa[b] * inv_c)
+        for i in prange(N):
+            gather(T, ptr, ends, i, Fa)
+            for c in range(3):
+                xa[i, c] = x[i, c] + h * (u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c])
+        bond_terms(xa, sa, rows, rest, k, Ly, Lz, T, fb)
+        for b in prange(m):
+            s[b] += (0.5 * h) * ((fa[b] + fb[b]) * inv_c)
+        for i in prange(N):
+            gather(T, ptr, ends, i, Fb)
+            for c in range(3):
+                va = u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c]
+                vb = u0[i, c] + (u1[i, c] - u0[i, c]) * wb + gm[i] * Fb[i, c]
+                x[i, c] += (0.5 * h) * (va + vb)
+            if push[i]:
+                if not near[i]:
+                    d2 = ((x[i, 0] - x0[i, 0]) ** 2 + (x[i, 1] - x0[i, 1]) ** 2
+                          + (x[i, 2] - x0[i, 2]) ** 2)
+                    near[i] = d2 >= far2
+                if near[i]:
+                    push_out_cell(x, i, kinds, par, box, clearance)
+    return x, s
+
+
+
+def _difference(x, xp, s, sp) -> float:
+    """Return the largest |x - xp| (cell positions, rows) or |s - sp| (dashpots), a.
+
+    Between Heun's result and its Euler predictor (or the multirate step and its predictor
+    with the flow frozen at the start) this is the local error estimate of the first-order
+    step, O(dt^2): Heun-Euler's embedded pair.
+    """
+    e = float(np.sqrt(((x - xp) ** 2).sum(axis=1)).max()) if len(x) else 0.0
+    return max(e, float(np.abs(s - sp).max())) if len(s) else e
+
+

@@ -1,0 +1,220 @@
+"""Every picture pbem draws, in one module: matplotlib is imported here and nowhere else.
+
+Snapshots like the paper's Fig. 2, l_st(t) and N(t) (Fig. 3b), the velocity on a slice, and
+convergence studies (error against run time). Each function writes a PNG and returns its path
+or nothing; none of them is needed to compute anything.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from pbem.output.runfile import nearest_snapshot, read_series, read_snapshot, scene_of
+
+COLOURS = {0: "#9e9e9e", 1: "#2e7d32", 2: "#c62828"}  # free grey, bonded green, wall red
+SHADE_MIN_FRACTION = 0.006  # of the time axis: the narrowest dissociation band drawn (~4 px)
+
+
+def plot_snapshot(run_dir: str | Path, t: float) -> Path:
+    """Draw the snapshot nearest t: side view (x-z) and top view (x-y); return DIR/snapshot_t<t>.png."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.collections import LineCollection
+    from matplotlib.patches import Circle, Rectangle
+
+    from pbem.output.files import temp_name
+
+    d = Path(run_dir)
+    h5 = d / "run.h5"
+    scene = scene_of(h5)
+    snap = read_snapshot(h5, nearest_snapshot(h5, t))
+    box = scene.box
+    fig, axes = plt.subplots(2, 1, figsize=(10, 6.2), constrained_layout=True)
+    for ax, (a, b), title in ((axes[0], (0, 2), "side view (x, z)"),
+                              (axes[1], (0, 1), "top view (x, y)")):
+        p = snap.positions
+        if len(snap.bond_index):
+            seg = np.stack([p[snap.bond_index[:, 0]][:, [a, b]], p[snap.bond_index[:, 1]][:, [a, b]]],
+                           axis=1)
+            # a bond across a periodic face would draw across the box: leave those out
+            if box is not None:
+                ok = np.abs(seg[:, 0, 1] - seg[:, 1, 1]) < 0.5 * box[b]
+                seg = seg[ok]
+            ax.add_collection(LineCollection(seg, colors="#66bb6a", linewidths=0.6, zorder=1))
+        for code, name in ((0, "free"), (1, "bonded"), (2, "wall")):
+            m = snap.states == code
+            ax.scatter(p[m, a], p[m, b], s=6 if code == 0 else 9, c=COLOURS[code],
+                       label=f"{name} ({int(m.sum())})", zorder=2 + code, linewidths=0)
+        if b == 1:
+            for body in scene.bodies:
+                if body.kind == "pillar" and body.section == "square":
+                    h = body.side / 2
+                    for dy in ((0.0, -box[1], box[1]) if box else (0.0,)):
+                        ax.add_patch(Rectangle((body.center[0] - h, body.center[1] - h + dy),
+                                               body.side, body.side, color="#455a64", zorder=0))
+                elif body.kind == "pillar":
+                    ax.add_patch(Circle(body.center[:2], body.radius, color="#455a64", zorder=0))
+        elif b == 2:
+            for body in scene.bodies:
+                if body.kind == "pillar":
+                    h = body.half_extent_xy()[0]
+                    ax.axvspan(body.center[0] - h, body.center[0] + h, color="#cfd8dc", zorder=0)
+        if box is not None:
+            ax.set_xlim(0, box[a])
+            ax.set_ylim(0, box[b])
+        ax.set_aspect("equal")
+        ax.set_xlabel(f"{'xyz'[a]}* = {'xyz'[a]}/a")
+        ax.set_ylabel(f"{'xyz'[b]}* = {'xyz'[b]}/a")
+        ax.set_title(title, fontsize=9)
+    axes[0].legend(loc="upper right", fontsize=8, markerscale=2)
+    fig.suptitle(f"t* = {snap.t:g}: {len(snap.ids)} cells, {len(snap.bonds)} bonds")
+    out = d / f"snapshot_t{snap.t:g}.png"
+    tmp = temp_name(out)
+    fig.savefig(tmp, dpi=110, format="png")
+    plt.close(fig)
+    tmp.replace(out)
+    return out
+
+
+def plot_run(out: str | Path) -> Path:
+    """Draw DIR/streamer.png: l_st*(t*) and the number of adherent cells N(t*) from run.h5."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    out = Path(out)
+    fig = series_figure(read_series(out / "run.h5"))
+    FigureCanvasAgg(fig)
+    png = out / "streamer.png"
+    tmp = png.with_name(f".{png.name}.tmp{os.getpid()}")
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, png)
+    return png
+
+
+def series_figure(series: dict[str, np.ndarray]):
+    """Return the streamer figure (two panels sharing t*) for a series dict."""
+    from matplotlib.figure import Figure
+
+    t = np.asarray(series.get("t", []), dtype=float)
+    lst = np.asarray(series.get("streamer_length", []), dtype=float)
+    nad = np.asarray(series.get("n_adherent", []), dtype=float)
+    fig = Figure(figsize=(7.0, 5.5), dpi=110)
+    ax1, ax2 = fig.subplots(2, 1, sharex=True)
+    few = len(t) <= 30
+    ax1.plot(t, lst, "-", color="C0", marker="o" if few else None, ms=4)
+    ax2.plot(t, nad, "-", color="C1", marker="o" if few else None, ms=4,
+             drawstyle="steps-post")
+    ax1.set_ylabel(r"$l_{st}^* = l_{st}/a$")
+    ax2.set_ylabel(r"$N$ (adherent cells)")
+    ax2.set_xlabel(r"$t^* = tU/a$")
+    ax1.set_title("streamer length downstream of the third pillar row", fontsize=10)
+    note = None
+    if len(t) == 0:
+        note = "no output rows yet: the series is empty"
+        ax1.set_xlim(0.0, 1.0)
+    elif len(t) == 1:
+        note = f"only one output row (t* = {t[0]:g})"
+        ax1.set_xlim(t[0] - 1.0, t[0] + 1.0)
+    if note:
+        for ax in (ax1, ax2):
+            ax.text(0.5, 0.92, note, transform=ax.transAxes, ha="center", va="top",
+                    color="0.35")
+    from pbem.output.metrics import dissociations
+
+    events = dissociations(t, lst) if len(t) > 1 else []
+    # A fall within one output row of a long run would be a sub-pixel hairline: widen each
+    # band, about its middle, to a fraction of the axis that stays visible.
+    min_w = SHADE_MIN_FRACTION * (float(t[-1] - t[0]) if len(t) > 1 else 0.0)
+    for k, e in enumerate(events):  # each descent into a low, shaded on both panels
+        a, b = e.t_fall, e.t_low
+        if b - a < min_w:
+            mid = 0.5 * (a + b)
+            a, b = mid - 0.5 * min_w, mid + 0.5 * min_w
+        for ax in (ax1, ax2):
+            ax.axvspan(a, b, color="C3", alpha=0.25, lw=0,
+                       label="dissociation (pbem.output.metrics)" if k == 0 and ax is ax1 else None)
+    if events:
+        ax1.legend(loc="upper left", fontsize=8, frameon=False)
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.3)
+    fig.tight_layout()
+    return fig
+
+
+# -- XDMF ---------------------------------------------------------------------------------------
+
+
+def plot_slice(out: Path, x: np.ndarray, y: np.ndarray, z0: float, u: np.ndarray) -> None:
+    """Draw DIR/slice.png: speed and streamlines on the plane z = z0."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    speed = np.linalg.norm(u, axis=2)
+    w = 9.0
+    h = max(2.5, w * (y[-1] - y[0]) / max(x[-1] - x[0], 1e-9) + 1.2)
+    fig, ax = plt.subplots(figsize=(w, h), dpi=110)
+    im = ax.pcolormesh(x, y, speed, shading="auto", cmap="viridis")
+    # inside rigid bodies the velocity is zero up to discretisation noise: no streamlines there
+    still = speed < 0.05 * max(float(np.median(speed)), 1e-300)
+    ux = np.ma.masked_where(still, u[..., 0])
+    uy = np.ma.masked_where(still, u[..., 1])
+    ax.streamplot(x, y, ux, uy, color="w", linewidth=0.5, density=1.2, arrowsize=0.6)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x / a")
+    ax.set_ylabel("y / a")
+    ax.set_title(f"|u| / U on the plane z = {z0:g} (eq. 2.1)", fontsize=10)
+    fig.colorbar(im, ax=ax, shrink=0.8)
+    fig.tight_layout()
+    tmp = out / ".slice.png.tmp"
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, out / "slice.png")
+
+
+def plot_convergence(rows, key, ref_name, order, path: Path,
+          ylabel: str = "relative error of the body forces") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    from matplotlib.ticker import NullFormatter
+
+    pts = [(r["time_s"], r["error"], r["value"]) for r in rows if r["error"]]
+    fig, (ax, bx) = plt.subplots(1, 2, figsize=(9.5, 4.0), dpi=110)
+    if pts:
+        t, e, v = zip(*pts)
+        ax.loglog(t, e, "o-")
+        for ti, ei, vi in pts:
+            ax.annotate(f"{vi}", (ti, ei), textcoords="offset points", xytext=(5, 5), fontsize=8)
+        x = np.array([float(vi) for vi in v])
+        bx.loglog(x, e, "o-", label="measured")
+        if np.isfinite(order) and len(x) > 1:
+            c = np.polyfit(np.log(x), np.log(np.array(e)), 1)
+            xx = np.geomspace(x.min(), x.max(), 20)
+            bx.loglog(xx, np.exp(np.polyval(c, np.log(xx))), "--", label=f"fit: order {order:.2f}")
+        bx.legend(fontsize=8)
+        bx.set_xticks(x)
+        bx.set_xticklabels([f"{vi}" for vi in v], fontsize=8)
+        ax.set_xticks(t)
+        ax.set_xticklabels([f"{ti:.3g}" for ti in t], fontsize=8)
+    for a in (ax, bx):
+        a.grid(True, which="both", alpha=0.3)
+        for axis in (a.xaxis, a.yaxis):
+            axis.set_minor_formatter(NullFormatter())
+    ax.set_xlabel("run time (s)")
+    ax.set_ylabel(ylabel)
+    ax.set_title("error against run time", fontsize=10)
+    bx.set_xlabel(key)
+    bx.set_title(f"error against {key}", fontsize=10)
+    fig.suptitle(f"reference: {ref_name}", fontsize=9)
+    fig.tight_layout()
+    tmp = path.with_name("." + path.name)
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    tmp.replace(path)

@@ -1,0 +1,1 @@
+"""Runs: the step loop with output, checkpoints and restart; convergence studies."""

@@ -1,0 +1,283 @@
+"""A time-dependent cell run: set-up, the step loop, output, checkpoints and restart.
+
+The loop is deterministic given the scene and the checkpoint, so a run resumed with
+--restart from its last checkpoint reproduces the run that was never stopped bit for bit
+(on one rank; tests/test_dynamics.py).
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import time
+from pathlib import Path
+from typing import Callable
+
+from pbem.cells.dynamics import Dynamics
+from pbem.cells.flow import build_flow
+from pbem.cells.state import RunState, initial_state
+from pbem.errors import InputError, Interrupted
+from pbem.scene import Scene
+from pbem.sim.progress import Progress, StopRequest
+from pbem.sim.series import series_row, snapshot_fields
+from pbem.sim.wallcells import wall_cells, write_cell_file
+
+RUN_FILE = "run.h5"
+
+
+# what a restart may change: the end time, and the step control (a new trajectory from the
+# checkpoint on, recorded in run.h5's `restarts`); anything else is another run
+RESTART_MAY_CHANGE = ("t_end", "tol", "cluster_radius", "locate_events")
+
+
+def scene_key(scene: Scene) -> str:
+    """Return the scene as canonical JSON without the [time] keys a restart may change."""
+    raw = json.loads(json.dumps(scene.raw, default=str))
+    for k in RESTART_MAY_CHANGE:
+        raw.get("time", {}).pop(k, None)
+    return json.dumps(raw, sort_keys=True)
+
+
+def _time_controls(scene: Scene) -> dict:
+    """Return the step-control values a restart may change (RESTART_MAY_CHANGE but t_end)."""
+    return {k: getattr(scene.time, k) for k in RESTART_MAY_CHANGE if k != "t_end"}
+
+
+
+# ---------------------------------------------------------------------------- the run
+def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, dict, dict]:
+    """Validate a restart request; return (run file to write, in place?, arrays, attrs). Writes nothing."""
+    from pbem.output.runfile import read_checkpoint, read_root_attrs
+
+    if not restart.is_file():
+        raise InputError("--restart", f"{restart}: file not found")
+    root = read_root_attrs(restart)
+    arrays, attrs = read_checkpoint(restart)
+    if root.get("scene_key") != scene_key(scene):
+        raise InputError("--restart", f"{restart} was written for a different scene (only "
+                                      "time.t_end, time.tol, time.cluster_radius and "
+                                      "time.locate_events may change on a restart)")
+    t_ck = scene.time.at(int(attrs["step"]))
+    if t_ck > scene.time.t_end + 1e-9:
+        raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "
+                                       f"t = {t_ck:g}")
+    target = out / RUN_FILE
+    in_place = target.exists() and os.path.samefile(target, restart)
+    if target.exists() and not in_place:
+        raise InputError("--out", f"{target} exists and is not the restart file; choose a new "
+                                  "folder")
+    return target, in_place, arrays, attrs
+
+
+def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix: str = "",
+                progress: Callable[[str], None] | None = None, built=None) -> dict:
+    """Run the cells of a scene to time.t_end; write run.h5/.xdmf, summary.json, streamer.png.
+
+    built: (solver, flow) of build_flow for a scene with the same walls and sums (only
+    [time], [adhesion], [cells] or [output] differ), reused and left to the caller to destroy.
+    """
+    from pbem.bem.solver import default_mesh_dir, log
+    from pbem.output.matplotlib import plot_run
+    from pbem.output.runfile import write_xdmf
+
+    progress = progress or log
+    target = out / RUN_FILE
+    ck = None
+    if restart is not None:
+        target, in_place, arrays, attrs = check_restart(scene, Path(restart), out)
+        ck = (arrays, attrs)
+    elif target.exists():
+        raise InputError("--out", f"{target} exists: choose a new folder, or continue it with "
+                                  f"--restart {target}")
+    t_setup = time.perf_counter()
+    solver, flow = built if built is not None else build_flow(scene, prefix=prefix, progress=progress)
+    owned = solver if built is None else None  # destroyed here
+    flow.timers.clear()  # this run's own timings and counts, also when the flow is reused
+    flow.counts.clear()
+    rank0 = solver is None or solver.info.get("rank", 0) == 0
+    if not rank0:
+        progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
+    try:
+        dyn = Dynamics(scene, flow, warn=progress)
+        if ck is None:
+            wpos, wsrc = wall_cells(scene, flow, progress, default_mesh_dir())
+            st = initial_state(scene, wpos, dyn)
+        else:
+            st = RunState.from_arrays(*ck)
+            wsrc = "checkpoint"
+        setup_s = time.perf_counter() - t_setup
+        rf = _open_run_file(scene, target, restart, st, rank0)
+        agree = None
+        if solver is not None and solver.op is not None and solver.op.ranks > 1:
+            from pbem.bem.petsc import any_rank
+
+            agree = lambda flag: any_rank(flag, solver.op.comm)  # noqa: E731 - all ranks stop together
+        try:
+            summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None, agree=agree)
+        except Interrupted:
+            if rf is not None:
+                rf.close()
+                rf = None
+                write_xdmf(target)  # ParaView plays what was written before the stop
+            raise
+        finally:
+            if rf is not None:
+                rf.close()
+        if rank0:
+            write_xdmf(target)
+            plot = plot_run(out)
+            summary = _summary(scene, solver, flow, dyn, summary, target, setup_s, wsrc)
+            from pbem.output.files import write_json
+
+            write_json(out / "summary.json", summary)
+            if ck is None and wpos is not None:
+                write_cell_file(out / "wall_cells.csv", wpos, f"wall-adherent cells ({wsrc})")
+            progress(f"wrote {target}, {target.with_suffix('.xdmf')}, {plot} and "
+                     f"{out / 'summary.json'}")
+        return summary
+    finally:
+        if owned is not None:
+            owned.destroy()
+
+
+def _open_run_file(scene: Scene, target: Path, restart, st: RunState, rank0: bool):
+    """Create run.h5 (fresh), or continue the restart file truncated to its checkpoint."""
+    from pbem.output.runfile import RunFile
+
+    if not rank0:
+        return None
+    target.parent.mkdir(parents=True, exist_ok=True)
+    if restart is None:
+        import pbem
+
+        return RunFile.create(target, {"pbem_version": pbem.__version__,
+                                       "scene_toml": json.dumps(scene.raw, default=str),
+                                       "scene_key": scene_key(scene),
+                                       "seed": scene.cells.seed})
+    restart = Path(restart)
+    if not (target.exists() and os.path.samefile(target, restart)):
+        tmp = target.with_name(target.name + ".tmp")
+        shutil.copyfile(restart, tmp)
+        tmp.replace(target)
+    rf = RunFile.open_for_restart(target)
+    rf.truncate_after(scene.time.at(st.step))
+    _record_restart(rf, scene, round(scene.time.at(st.step), 9))  # no float noise in the log
+    return rf
+
+
+def _record_restart(rf, scene: Scene, t: float) -> None:
+    """Append {t, step control before -> after} to run.h5's `restarts`; keep the scene current."""
+    from pbem.scene import parse_scene
+
+    attrs = rf.root_attrs()
+    before = _time_controls(parse_scene(json.loads(attrs["scene_toml"])))
+    now = _time_controls(scene)
+    log = json.loads(attrs["restarts"]) if "restarts" in attrs else []
+    log = [r for r in log if r["t"] < t - 1e-9]  # restarts after the checkpoint were undone
+    log.append({"t": t, "changed": {k: [before[k], now[k]] for k in now if before[k] != now[k]}})
+    rf.set_root_attrs({"restarts": json.dumps(log),
+                       "scene_toml": json.dumps(scene.raw, default=str)})
+    rf.flush()
+
+
+def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
+          agree: Callable[[bool], bool] | None = None) -> dict:
+    """Step to t_end, writing series rows and snapshots every output.every, checkpoints.
+
+    SIGINT or SIGTERM ends the loop after the current step with a checkpoint there
+    (Interrupted); `agree` makes every MPI rank stop at the same step.
+    """
+    dt = scene.time.dt
+    n_end = scene.time.n_steps
+    n_out = scene.output.every_steps(dt)
+    n_ck = scene.output.checkpoint_steps(dt)
+
+    def output():
+        if rf is None:
+            return
+        rf.append_series(series_row(st, dyn))
+        ec, eb = snapshot_fields(st, scene.adhesion, scene.box)
+        rf.write_snapshot(scene.time.at(st.step), st.cells.ids, st.cells.pos, st.cells.state,
+                          st.bonds.pairs, extra_cells=ec, extra_bonds=eb)
+
+    def checkpoint():
+        if rf is not None:
+            rf.write_checkpoint(*st.arrays())
+            rf.flush()
+
+    if fresh:
+        output()
+        checkpoint()
+    bar = Progress(progress, n_end, "run", start=st.step, per_unit=1.0 / dt)
+    t0 = time.perf_counter()
+    n0 = st.step
+    max_cells = st.cells.n
+    with StopRequest() as stop:
+        if n_end > st.step:  # after the handlers are in place: a signal from now on is caught
+            progress(f"stepping t = {scene.time.at(st.step):g} -> {scene.time.at(n_end):g} ({n_end - st.step} steps "
+                     f"of {dt:g}); Ctrl-C or SIGTERM stops after the current step with a "
+                     "checkpoint")
+        while st.step < n_end:
+            dyn.integrator.advance(st)
+            st.step += 1
+            dyn.events(st)
+            max_cells = max(max_cells, st.cells.n)
+            if st.step % n_out == 0:
+                output()
+            on_grid = st.step % n_ck == 0 or st.step == n_end
+            if on_grid:
+                checkpoint()
+            if agree(bool(stop.signum)) if agree is not None else stop.signum:
+                if not on_grid:
+                    checkpoint()
+                bar.close()
+                raise Interrupted(stop.signum or signal.SIGTERM, scene.time.at(st.step),
+                                  rf.path if rf is not None else "")
+            m = series_row(st, dyn) if bar.tty or st.step % 50 == 0 else None
+            if m is not None:
+                bar.update(st.step, f"t={scene.time.at(st.step):.2f} cells {st.cells.n} bonds {st.bonds.m} "
+                                    f"N {m['n_adherent']} l_st {m['streamer_length']:.1f}"
+                                    + (f" dt/{1 << st.level}" if st.level else ""))
+    bar.close()
+    wall_s = time.perf_counter() - t0
+    return {"steps": st.step - n0, "loop_s": wall_s, "max_cells": max_cells,
+            "final": series_row(st, dyn)}
+
+
+def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float, wsrc: str) -> dict:
+    """Return summary.json: the static solve's fields plus `streamer` and `dynamics`."""
+    from pbem.bem.solver import summary_dict
+    from pbem.output.metrics import streamer_summary
+    from pbem.output.runfile import read_series
+
+    s = summary_dict(solver.solution()) if solver is not None else {
+        "pbem_version": __import__("pbem").__version__, "bodies": [], "box": scene.box,
+        "flow": list(scene.flow)}
+    s["streamer"] = streamer_summary(read_series(target), scene.output.average_from,
+                                     scene.time.t_end, dyn.bodies.x_face)
+    steps = max(loop["steps"], 1)
+    tm = {k: v for k, v in flow.timers.items()}
+    tm.update({k: v for k, v in dyn.timers.items()})
+    substeps = tm.pop("substeps", float(steps))
+    s["dynamics"] = {
+        "scheme": scene.time.scheme, "dt": scene.time.dt, "t_end": scene.time.t_end,
+        "steps_this_run": loop["steps"], "loop_s": loop["loop_s"], "setup_s": setup_s,
+        "per_step_s": loop["loop_s"] / steps,
+        "per_step_breakdown_s": {k: v / steps for k, v in sorted(tm.items())},
+        "mean_bond_substeps": substeps / steps,  # > 1: the multirate rk2 step was active
+        "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
+        "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
+        "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
+        "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
+        "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
+        "point_sums": flow.sums.describe() if flow.sums else None,
+        "node_point_sums": (flow.node_sums.describe()
+                            if flow.node_sums is not None and flow.node_sums is not flow.sums else None),
+        "wall_flow": flow.wallflow.describe() if flow.wallflow is not None else None,
+        "cell_wall_blob_radius": flow.blobs.eps if flow.blobs is not None else None,
+        "influx_density_per_area": (scene.cells.influx_rate / (scene.box[1] * scene.box[2])
+                                    if scene.box else None),
+    }
+    return s
