@@ -26,7 +26,7 @@ import time, numpy as np
 t0 = time.perf_counter()
 from pbem.bem import kernels
 from pbem.bem.greens import FreeSpace
-from pbem.bem.parameters import QuadratureParams
+from pbem.parameters import QuadratureParams
 from test_kernels import geodesic_sphere
 m = geodesic_sphere(3)
 t1 = time.perf_counter()
@@ -82,7 +82,7 @@ def main() -> None:
     from pbem.bem import kernels
     from pbem.bem import quadrature as qd
     from pbem.bem.greens import FreeSpace, make_green
-    from pbem.bem.parameters import QuadratureParams
+    from pbem.parameters import QuadratureParams
     from test_kernels import geodesic_sphere
 
     print(f"numba {numba.__version__}, threads {numba.get_num_threads()}, numpy {np.__version__}")

@@ -35,7 +35,7 @@ import numpy as np
 from _timing import best_time
 from pbem.bem import ewald, greens
 from pbem.bem import pointsums as ps
-from pbem.scene import PAPER_BOX, paper_bodies
+from pbem.presets import PAPER_BOX, paper_bodies
 
 CUBE = (20.0, 20.0, 20.0)
 

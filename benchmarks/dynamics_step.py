@@ -89,7 +89,8 @@ def main() -> None:
     from pbem.cells.dynamics import Dynamics
     from pbem.cells.state import RunState
     from pbem.bem.petsc import init_petsc
-    from pbem.scene import load_scene, paper_scene_toml
+    from pbem.scene import load_scene
+    from pbem.presets import paper_scene_toml
     from pbem.cells.flow import build_flow
 
     init_petsc([])

@@ -53,8 +53,9 @@ def main() -> None:
 
     init_petsc(petsc)
     from pbem.bem.solver import solve_scene
-    from pbem.bem.geometry import PAPER_MESH_SIZE
-    from pbem.scene import paper_bodies, parse_scene
+    from pbem.presets import PAPER_MESH_SIZE
+    from pbem.scene import parse_scene
+    from pbem.presets import paper_bodies
 
     size = args.size or PAPER_MESH_SIZE
     scene = parse_scene({"domain": {"box": [175.0, 50.0, 50.0]}, "ewald": {"tol": args.tol},

@@ -45,7 +45,8 @@ def main() -> None:
     from pbem.cells import model as C
     from pbem.bem.petsc import init_petsc
     from pbem.bem.spectral import EwaldMeshSum
-    from pbem.scene import load_scene, paper_scene_toml
+    from pbem.scene import load_scene
+    from pbem.presets import paper_scene_toml
     from pbem.bem.pointsums import PointSums
     from pbem.cells.flow import build_flow
 

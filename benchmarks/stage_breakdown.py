@@ -29,7 +29,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 
 def main() -> None:
-    from pbem.scene import paper_scene_toml, parse_scene
+    from pbem.scene import parse_scene
+    from pbem.presets import paper_scene_toml
     from pbem.bem.pointsums import PointSums
     from pbem.cells.flow import build_flow
     from pbem.bem.wallflow import WallFlow

@@ -5,7 +5,7 @@ Usage: .venv/bin/python benchmarks/time_step.py [--cells 40] [--radius 1.5] [--k
                                                 [--tols 0.5,0.2,0.1,0.05,0.02]
                                                 [--cluster-radius 4]
 
-The scene is scene.cluster_scene_raw: n free cells within --radius of a wall cell, unbounded,
+The scene is presets.cluster_scene_raw: n free cells within --radius of a wall cell, unbounded,
 uniform flow, every pair bonded (k* = --k, c* = 1000). Its collective mobility is ~n times a
 cell's own, the stiff mode that made the paper run burst at t* ~ 537 with fixed dt = 0.05
 (docs/dynamics.md, "Adaptive sub-steps"). Rows: fixed steps and adaptive sub-steps
@@ -64,7 +64,7 @@ def main() -> None:
     ap.add_argument("--cluster-radius", type=float, default=4.0)
     args = ap.parse_args()
 
-    from pbem.scene import cluster_scene_raw
+    from pbem.presets import cluster_scene_raw
 
     def raw(dt, tol, rc=0.0):
         return cluster_scene_raw(n=args.cells, radius=args.radius, k=args.k, dt=dt, tol=tol,

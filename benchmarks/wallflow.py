@@ -71,7 +71,9 @@ def main() -> None:
     from pbem.bem.solver import build_green, build_mesh
     import tomllib
 
-    from pbem.scene import paper_scene_toml, parse_scene
+    from pbem.scene import parse_scene
+
+    from pbem.presets import paper_scene_toml
     from pbem.bem.wallflow import WallFlow
     from test_wallflow import RefSum
 

@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "scene":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
-            from pbem.scene import paper_scene_toml
+            from pbem.presets import paper_scene_toml
 
             try:
                 sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant,

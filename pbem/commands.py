@@ -30,7 +30,7 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
     """Solve a scene and write summary.json and fields.h5/.xdmf into out (cells: run.h5)."""
     import math
 
-    from pbem.bem.solver import log, solve_scene, write_outputs
+    from pbem.bem.solver import log, on_root, solve_scene
     from pbem.output.files import prepare_out
     from pbem.scene import load_scene
 
@@ -53,7 +53,7 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
     write_outputs(sol, outp)
     if slice_z is not None:
         _slice(sol, outp, slice_z, slice_spacing)
-    if sol.info.get("rank", 0) == 0:
+    if on_root(sol):
         _print_forces(sol)
         log(f"wrote {outp / 'summary.json'}" + (f" and {outp / 'fields.xdmf'}" if sol.mesh else ""))
     return 0
@@ -61,7 +61,6 @@ def run(scene_path: str, out: str, petsc_args: list[str], prefix: str = "",
 
 def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> int:
     """Run the cells of a scene in time (run.h5, run.xdmf, summary.json, streamer.png)."""
-    from pbem.bem.solver import log
     from pbem.output.files import prepare_out
     from pbem.sim.run import check_restart, run_dynamic, RUN_FILE
 
@@ -157,7 +156,7 @@ def compact(src: str, dst: str, every: float) -> int:
     s = Path(src)
     _, attrs = read_checkpoint(s, key="RUN.h5")
     scene = scene_of(s)
-    t_ck = int(attrs["step"]) * scene.time.dt
+    t_ck = scene.time.at(int(attrs["step"]))
     tol = 1e-6 * every
 
     def keep(t: float) -> bool:
@@ -174,11 +173,11 @@ def _slice(sol, outp: Path, z0: float, spacing: float | None) -> None:
     """Evaluate the velocity on the plane z = z0 and write slice.h5/.xdmf/.png (rank 0)."""
     import time
 
-    from pbem.bem.solver import log, plane_grid
+    from pbem.bem.solver import log, on_root, plane_grid
     from pbem.output.files import write_slice
     from pbem.output.matplotlib import plot_slice
 
-    if sol.info.get("rank", 0) != 0:
+    if not on_root(sol):
         return
     if sol.mesh is None:
         log("no bodies: the velocity is the background flow everywhere; no slice written")
@@ -285,3 +284,18 @@ def converge(scene_path: str, vary: str, out: str, petsc_args: list[str],
     outp = prepare_out(out)
     _init_petsc(petsc_args)
     return run_convergence(scenes, key, values, outp, reference=reference)
+
+
+def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
+    """Write summary.json and fields.h5/.xdmf (rank 0 only)."""
+    from pbem.bem.solver import on_root, summary_dict
+    from pbem.output.files import write_fields, write_json
+
+    if not on_root(sol):
+        return
+    s = summary_dict(sol)
+    if extra:
+        s.update(extra)
+    if sol.mesh is not None:
+        write_fields(out, sol.mesh, sol.traction)
+    write_json(out / "summary.json", s)

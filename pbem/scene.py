@@ -13,10 +13,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from pbem.errors import InputError
-from pbem.bem.parameters import EWALD_TOL, QuadratureParams
+from pbem.parameters import EWALD_TOL, QuadratureParams
 
 # Allowed keys per section; anything else is an error (typos must not pass silently).
 _DOMAIN_KEYS = {"box", "flow"}
@@ -603,111 +601,3 @@ def parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
-
-
-# --------------------------------------------------------------------------- test scenes
-
-def cluster_scene_raw(n: int = 40, radius: float = 1.5, k: float = 100.0, c: float = 1000.0,
-                      dt: float = 0.05, tol: float = 0.2, t_end: float = 2.0, seed: int = 2,
-                      every: float | None = None, checkpoint_every: float | None = None,
-                      cluster_radius: float = TimeSpec.cluster_radius) -> dict:
-    """Return a dense cluster scene (raw dict): n free cells within radius (a) of a wall cell.
-
-    Unbounded, uniform flow U = 1, every pair within r_ad = 3a bonds after the first step. The
-    cluster's collective mobility is ~n times a cell's own: the stiff case of the paper run's
-    clogged gaps at t* ~ 537 in miniature (docs/dynamics.md, "Adaptive sub-steps").
-    """
-    rng = np.random.default_rng(seed)
-    p = rng.normal(size=(n, 3))
-    p *= (radius * rng.random(n) ** (1 / 3) / np.linalg.norm(p, axis=1))[:, None]
-    place = [{"position": [0.0, 0.0, 0.0], "state": "wall"}]
-    place += [{"position": [float(v) for v in q], "state": "free"} for q in p]
-    return {"domain": {"flow": [1.0, 0.0, 0.0]}, "cells": {"radius": 1.0, "place": place},
-            "adhesion": {"k": k, "c": c, "r_ad": 3.0, "r_det": 1e3},
-            "time": {"t_end": t_end, "dt": dt, "tol": tol, "cluster_radius": cluster_radius},
-            "output": {"every": every or t_end, "checkpoint_every": checkpoint_every or t_end}}
-
-
-# --------------------------------------------------------------------------- paper scene
-
-# Our reading of Fig. 1: rows of two 15a pillars, 10a gaps, rows spanning x in [20a, 85a]
-# so that 90a remain downstream of the third row (the paper's l_st max = 90a).
-PAPER_BOX = (175.0, 50.0, 50.0)
-PAPER_SIDE = 15.0
-PAPER_ROWS_X = (27.5, 52.5, 77.5)
-
-
-def paper_bodies(layout: str = "staggered") -> list[dict[str, Any]]:
-    """Return the six square pillars of the paper (layout 'staggered' or 'aligned')."""
-    if layout not in ("staggered", "aligned"):
-        raise InputError("layout", f"must be 'staggered' or 'aligned', got {layout!r}")
-    out = []
-    for r, x in enumerate(PAPER_ROWS_X):
-        shift = 12.5 if (layout == "staggered" and r == 1) else 0.0
-        for c, y in enumerate((12.5, 37.5)):
-            yy = (y + shift) % PAPER_BOX[1]
-            out.append({"kind": "pillar", "name": f"row{r + 1}_{c + 1}", "section": "square",
-                        "center": [x, yy], "side": PAPER_SIDE})
-    return out
-
-
-def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: bool = True) -> str:
-    """Return the paper's scene (§2.1, with §3.1's cells unless cells=False) as TOML text.
-
-    variant 'full' is the paper's resolution.
-    """
-    from pbem.bem.geometry import PAPER_MESH_SIZE
-
-    if variant not in ("coarse", "full"):
-        raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")
-    size, tol = (PAPER_MESH_SIZE, 1e-6) if variant == "full" else (3.0, 1e-4)
-    lines = [
-        f"# The paper's pillar array (seed paper §2.1, Fig. 1), layout = {layout!r}, variant = {variant!r}.",
-        "# Six square pillars 15a x 15a, 10a gaps, three rows spanning x in [20a, 85a];",
-        "# the staggered layout shifts the middle row by half a pitch in y (docs/scene.md).",
-        "[domain]",
-        f"box = [{PAPER_BOX[0]}, {PAPER_BOX[1]}, {PAPER_BOX[2]}]",
-        "flow = [1.0, 0.0, 0.0]",
-        "",
-        "[ewald]",
-        f"tol = {tol:g}",
-        "",
-        "[mesh]",
-        f"size = {size}" + ("   # the paper's resolution, ~1920 triangles per pillar" if variant == "full"
-                             else "   # coarse; `pbem scene paper --variant full` for the paper's"),
-    ]
-    for b in paper_bodies(layout):
-        lines += ["", "[[bodies]]", f'kind = "pillar"', f'name = "{b["name"]}"',
-                  f'section = "square"', f"center = [{b['center'][0]}, {b['center'][1]}]",
-                  f"side = {b['side']}"]
-    if not cells:
-        return "\n".join(lines) + "\n"
-    lines += [
-        "",
-        "# §3.1: the run of Figs 2-3 (docs/dynamics.md gives our readings of the paper)",
-        "[cells]",
-        "radius = 1.0",
-        "influx_rate = 4.0             # cells per unit time through the whole inlet x = 0",
-        "seed = 1",
-        "wall_adherent = 100           # Appendix A.1 pre-run, cached in the mesh folder",
-        "wall_adherent_dt = 0.25       # its time step: tracers in the steady base flow",
-        "",
-        "[adhesion]",
-        "k = 100.0                     # k* = k / (mu U)",
-        "c = 1000.0                    # c* = c / (mu a)",
-        "r_ad = 3.0",
-        "r_det = 12.0",
-        "r_ad_wall = 1.0               # Appendix A.1",
-        "",
-        "[time]",
-        "t_end = 1600.0",
-        "dt = 0.05",
-        'scheme = "rk2"',
-        "cluster_radius = 4.0          # the clogged gaps' dense clusters (docs/dynamics.md)",
-        "",
-        "[output]",
-        "every = 1.0                   # snapshot and series interval (t*)",
-        "checkpoint_every = 50.0",
-        "# average_from = t_end / 4 by default: time averages over [400, 1600], growth excluded",
-    ]
-    return "\n".join(lines) + "\n"

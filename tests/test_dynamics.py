@@ -12,7 +12,8 @@ from pbem.sim.converge import observed_order
 from pbem.cells.dynamics import Dynamics
 from pbem.cells.flow import CoupledFlow
 from pbem.cells.state import initial_state
-from pbem.scene import cluster_scene_raw, parse_scene
+from pbem.scene import parse_scene
+from pbem.presets import cluster_scene_raw
 from pbem.bem.pointsums import PointSums
 from pbem.sim.run import run_dynamic
 

@@ -21,7 +21,8 @@ import pytest
 
 import pbem.bem.geometry as geometry
 from pbem.errors import InputError
-from pbem.bem.geometry import (PAPER_MESH_SIZE, build_mesh, import_mesh, pillar_mesh,
+from pbem.presets import PAPER_MESH_SIZE
+from pbem.bem.geometry import (build_mesh, import_mesh, pillar_mesh,
                            sphere_mesh)
 
 BOX = (60.0, 50.0, 20.0)

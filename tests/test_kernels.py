@@ -7,7 +7,7 @@ from pbem.bem import kernels
 from pbem.bem import quadrature as qd
 from pbem.bem.greens import FreeSpace, make_green
 from pbem.bem.mesh import SurfaceMesh
-from pbem.bem.parameters import QuadratureParams
+from pbem.parameters import QuadratureParams
 
 EX = np.array([1.0, 0.0, 0.0])
 # quadrature far beyond the defaults: the 'converged' reference of the quadrature itself

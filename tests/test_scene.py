@@ -3,7 +3,8 @@
 import pytest
 
 from pbem.errors import InputError
-from pbem.scene import paper_bodies, parse_scene, override, _check_overlaps
+from pbem.scene import parse_scene, override, _check_overlaps
+from pbem.presets import paper_bodies
 
 
 def base(**kw):

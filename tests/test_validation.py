@@ -140,7 +140,7 @@ def test_pillar_traction_is_z_invariant():
 
 def _plane_flux_error(size, remainder):
     """Return |mean u_x - U| over a y-z plane between the images of a z-spanning pillar."""
-    from pbem.bem.parameters import QuadratureParams
+    from pbem.parameters import QuadratureParams
 
     Ly = Lz = 12.0
     raw = {"domain": {"box": [20.0, Ly, Lz]}, "mesh": {"size": size}, "ewald": {"tol": 1e-7},

@@ -8,7 +8,7 @@ import pytest
 
 from pbem.bem import kernels
 from pbem.bem.greens import FreeSpace, make_green
-from pbem.bem.parameters import QuadratureParams
+from pbem.parameters import QuadratureParams
 from pbem.bem.wallflow import PREFACTOR, WallFlow
 from test_kernels import geodesic_sphere, periodic_sphere
 

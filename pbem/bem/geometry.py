@@ -42,14 +42,6 @@ GEOMETRY_VERSION = 1
 # Delaunay (5); see tests/test_geometry.py::test_paper_size_triangle_count_and_quality.
 MESH_ALGORITHM = 6
 
-# Target edge length that reproduces the paper's ~1920 triangles per 15 x 15 x 50 square
-# pillar (paper section 2.4). Calibration, gmsh 4.15.2, Frontal-Delaunay, the six paper
-# pillars (triangles per pillar; merged nodes = triangles / 2 on the periodic tube):
-#   size 1.85 -> 2320; 1.875-1.92 -> 2092-2130; 1.925-1.97 -> 1918-1932; 2.0 -> 1860-1864.
-# The count moves in jumps (number of segments on the rims and vertical edges), so the
-# value sits in the middle of the ~1920 plateau, where round-off cannot tip it over a jump.
-PAPER_MESH_SIZE = 1.95
-
 # Corner grading (mesh.corner_size): when mesh.corner_distance is not given, the size grows
 # from corner_size at a square pillar's vertical edge to mesh.size over this many mesh.size.
 CORNER_DISTANCE_FACTOR = 4.0

@@ -20,7 +20,7 @@ from numba import njit, prange
 
 from pbem.bem.ewald import (EwaldParams, _real_err_density, _real_error, _recip_error, _solve_decay,
                             choose_ewald, g_scale, paper_ewald)
-from pbem.bem.parameters import EWALD_TOL
+from pbem.parameters import EWALD_TOL
 
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
 # Below xi*r = 1 the closed form of J^I - S loses digits to cancellation (E2 - 1 = O(x^3)),

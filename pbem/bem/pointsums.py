@@ -69,7 +69,7 @@ from numba import njit, prange
 
 from pbem.bem import greens
 from pbem.bem.greens import remainder_eval, stokeslet_eval
-from pbem.bem.parameters import EWALD_TOL
+from pbem.parameters import EWALD_TOL
 from pbem.bem.spectral import EwaldMeshSum, _inputs
 
 

@@ -15,7 +15,7 @@ from typing import Any, Callable
 import numpy as np
 
 from pbem.bem.mesh import SurfaceMesh
-from pbem.bem.parameters import QuadratureParams
+from pbem.parameters import QuadratureParams
 from pbem.scene import Scene
 
 
@@ -299,6 +299,11 @@ def plane_grid(sol: Solution, z0: float, spacing: float | None = None):
     return x, y, np.column_stack([X.ravel(), Y.ravel(), np.full(X.size, z0)])
 
 
+def on_root(obj) -> bool:
+    """Return True on MPI rank 0, or without MPI; obj: a WallSolver, a Solution or None (no walls)."""
+    return obj is None or obj.info.get("rank", 0) == 0
+
+
 def summary_dict(sol: Solution) -> dict[str, Any]:
     """Return the summary.json contract for a solution."""
     bodies = []
@@ -318,17 +323,3 @@ def summary_dict(sol: Solution) -> dict[str, Any]:
         "timings": sol.info.get("timings"),
         "ranks": sol.info.get("ranks", 1),
     }
-
-
-def write_outputs(sol: Solution, out: Path, extra: dict[str, Any] | None = None) -> None:
-    """Write summary.json and fields.h5/.xdmf (rank 0 only)."""
-    from pbem.output.files import write_fields, write_json
-
-    if sol.info.get("rank", 0) != 0:
-        return
-    s = summary_dict(sol)
-    if extra:
-        s.update(extra)
-    if sol.mesh is not None:
-        write_fields(out, sol.mesh, sol.traction)
-    write_json(out / "summary.json", s)

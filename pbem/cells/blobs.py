@@ -26,6 +26,11 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from pbem.bem.quadrature import subdivided_rule
+from pbem.cells.periodic import minimum_image, wrap
+
+from pbem.numba_cache import drop_stale  # noqa: E402
+
+drop_stale(__file__, "periodic.py")  # _surface_sum compiles periodic.wrap into this cache
 
 
 @njit(cache=True)
@@ -108,7 +113,7 @@ def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic, ce
             for c in range(3):
                 d[c] = tgt[t, c] - cen[e, c]
                 if periodic:
-                    d[c] -= box[c] * np.rint(d[c] / box[c])
+                    d[c] = wrap(d[c], box[c])
             dc = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
             if dc - rad[e] >= reach2 or abs(d[0] * ax + d[1] * ay + d[2] * az) >= reach2 * an:
                 continue
@@ -136,13 +141,6 @@ def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic, ce
         for c in range(3):
             out[t, c] = acc[c]
     return out
-
-
-def _min_image(d: np.ndarray, box) -> np.ndarray:
-    if box is not None:
-        L = np.asarray(box, float)
-        d = d - L * np.rint(d / L)
-    return d
 
 
 class BlobCoupling:
@@ -187,7 +185,7 @@ class BlobCoupling:
         if len(k) == 0:
             return out
         n = np.concatenate([np.asarray(x, np.int64) for x in lists])
-        K = blob_minus_stokeslet(_min_image(self.mesh.nodes[n] - src[k], self.box), self.eps)
+        K = blob_minus_stokeslet(minimum_image(self.mesh.nodes[n] - src[k], self.box), self.eps)
         v = np.einsum("pij,pj->pi", K, F[k])
         for c in range(3):
             out[:, c] = np.bincount(n, weights=v[:, c], minlength=self.mesh.n_nodes)

@@ -112,12 +112,12 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
     solver = None
     wallflow = None
     if scene.bodies:
-        from pbem.bem.solver import WallSolver
+        from pbem.bem.solver import WallSolver, on_root
         from pbem.bem.wallflow import WallFlow
 
         solver = WallSolver(scene, prefix=prefix, mesh_dir=mesh_dir, progress=progress,
                             condition=False)
-        if solver.info.get("rank", 0) != 0:
+        if not on_root(solver):
             progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
         green = solver.green
         sums = PointSums(green, tol)

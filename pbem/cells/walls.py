@@ -16,13 +16,14 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
+from pbem.cells.periodic import minimum_image, wrap
 from pbem.scene import Body
 
+from pbem.numba_cache import drop_stale  # noqa: E402
+
+drop_stale(__file__, "periodic.py")  # nearest_body compiles periodic.wrap into this cache
+
 SPHERE, CIRCLE, SQUARE = 0, 1, 2  # body kinds of body_table
-
-
-def _wrap(d: np.ndarray, L: float | None) -> np.ndarray:
-    return d - L * np.rint(d / L) if L else d
 
 
 def signed_distance(b: Body, p: np.ndarray, box) -> tuple[np.ndarray, np.ndarray]:
@@ -32,18 +33,17 @@ def signed_distance(b: Body, p: np.ndarray, box) -> tuple[np.ndarray, np.ndarray
     normal is one of the two faces (any is valid).
     """
     p = np.asarray(p, float).reshape(-1, 3)
-    L = box if box is not None else (None, None, None)
     nrm = np.zeros_like(p)
     if b.kind == "sphere":
-        d = np.column_stack([_wrap(p[:, k] - b.center[k], L[k]) for k in range(3)])
+        d = minimum_image(p - np.asarray(b.center, float), box)
         r = np.linalg.norm(d, axis=1)
         safe = np.where(r > 0, r, 1.0)
         nrm = np.where((r > 0)[:, None], d / safe[:, None], np.array([1.0, 0.0, 0.0]))
         return r - b.radius, nrm
     if b.kind != "pillar":
         return np.full(len(p), np.inf), nrm
-    dx = _wrap(p[:, 0] - b.center[0], L[0])
-    dy = _wrap(p[:, 1] - b.center[1], L[1])
+    d = minimum_image(p - np.array([b.center[0], b.center[1], 0.0]), box)
+    dx, dy = d[:, 0], d[:, 1]
     if b.section == "circle":
         r = np.hypot(dx, dy)
         safe = np.where(r > 0, r, 1.0)
@@ -121,21 +121,16 @@ def body_table(bodies) -> tuple[np.ndarray, np.ndarray]:
     return np.array(kinds, np.int64), np.array(par, float).reshape(-1, 4)
 
 
-@njit(cache=True, inline="always")
-def _wrapped(d, L):
-    return d - L * np.rint(d / L) if L > 0.0 else d
-
-
 @njit(cache=True)
 def nearest_body(x, y, z, kinds, par, box):
     """Return (signed distance, outward normal nx, ny, nz) of (x, y, z) to the nearest body."""
     best, bx, by, bz = np.inf, 0.0, 0.0, 0.0
     for b in range(kinds.shape[0]):
-        dx = _wrapped(x - par[b, 0], box[0])
-        dy = _wrapped(y - par[b, 1], box[1])
+        dx = wrap(x - par[b, 0], box[0])
+        dy = wrap(y - par[b, 1], box[1])
         nx = ny = nz = 0.0
         if kinds[b] == SPHERE:
-            dz = _wrapped(z - par[b, 2], box[2])
+            dz = wrap(z - par[b, 2], box[2])
             r = math.sqrt(dx * dx + dy * dy + dz * dz)
             if r > 0.0:
                 nx, ny, nz = dx / r, dy / r, dz / r
@@ -307,9 +302,9 @@ def mesh_nearest(x, y, z, verts, start, centre, half, box, cutoff):
     best, bx, by, bz, bb = np.inf, 0.0, 0.0, 0.0, -1
     for b in range(len(start) - 1):
         # the point's image nearest the body, then its distance to the bounding box
-        qx = centre[b, 0] + _wrapped(x - centre[b, 0], box[0])
-        qy = centre[b, 1] + _wrapped(y - centre[b, 1], box[1])
-        qz = centre[b, 2] + _wrapped(z - centre[b, 2], box[2])
+        qx = centre[b, 0] + wrap(x - centre[b, 0], box[0])
+        qy = centre[b, 1] + wrap(y - centre[b, 1], box[1])
+        qz = centre[b, 2] + wrap(z - centre[b, 2], box[2])
         ex = max(abs(qx - centre[b, 0]) - half[b, 0], 0.0)
         ey = max(abs(qy - centre[b, 1]) - half[b, 1], 0.0)
         ez = max(abs(qz - centre[b, 2]) - half[b, 2], 0.0)

@@ -15,6 +15,7 @@ from typing import Any
 
 import numpy as np
 
+from pbem.cells.periodic import separation
 from pbem.output.matplotlib import plot_convergence
 from pbem.scene import Scene, override
 
@@ -64,7 +65,7 @@ def observed_order(x: np.ndarray, err: np.ndarray) -> float:
 def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
                     reference: str = "auto") -> int:
     """Solve each scene, compare forces with the reference, write CSV and PNG; return 0."""
-    from pbem.bem.solver import log, solve_scene, summary_dict
+    from pbem.bem.solver import log, on_root, solve_scene, summary_dict
     from pbem.output.files import write_json
 
     # warm-up: the first solve in a process pays for loading compiled kernels and PETSc
@@ -76,9 +77,8 @@ def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
         runs.append((v, sol))
         rd = out / "runs" / f"{key}={v}"
         rd.mkdir(parents=True, exist_ok=True)
-        if sol.info.get("rank", 0) == 0:
+        if on_root(sol):
             write_json(rd / "summary.json", summary_dict(sol))
-    rank = runs[0][1].info.get("rank", 0)
     # an analytic reference measures the discretisation error, so it serves mesh knobs; for
     # ewald.* the mesh error would swamp the Ewald error, so those compare with the finest run
     ana = analytic_forces(scenes[-1]) if (reference == "auto" and key.startswith("mesh.")) else None
@@ -101,7 +101,7 @@ def run_convergence(scenes: list[Scene], key: str, values: list[Any], out: Path,
     xs = np.array([float(r["value"]) for r in rows if r["error"] is not None])
     es = np.array([r["error"] for r in rows if r["error"] is not None])
     order = observed_order(xs, es)
-    if rank != 0:
+    if not on_root(runs[0][1]):
         return 0
     with open(out / ".convergence.csv.tmp", "w", newline="") as fh:
         w = csv.writer(fh)
@@ -148,10 +148,7 @@ def position_error(ids, pos, ref_ids, ref_pos, box) -> tuple[float, int]:
     Minimum image in y and z for a box (cells do not wrap in x).
     """
     common, ia, ib = np.intersect1d(ids, ref_ids, return_indices=True)
-    d = pos[ia] - ref_pos[ib]
-    if box is not None:
-        L = np.array(box[1:], float)
-        d[:, 1:] -= L * np.rint(d[:, 1:] / L)
+    d = separation(ref_pos[ib], pos[ia], box)
     err = float(np.sqrt((d ** 2).sum(axis=1)).max()) if len(common) else float("nan")
     return err, len(ids) + len(ref_ids) - 2 * len(common)
 

@@ -78,7 +78,7 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
     built: (solver, flow) of build_flow for a scene with the same walls and sums (only
     [time], [adhesion], [cells] or [output] differ), reused and left to the caller to destroy.
     """
-    from pbem.bem.solver import default_mesh_dir, log
+    from pbem.bem.solver import default_mesh_dir, log, on_root
     from pbem.output.matplotlib import plot_run
     from pbem.output.runfile import write_xdmf
 
@@ -96,7 +96,7 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
     owned = solver if built is None else None  # destroyed here
     flow.timers.clear()  # this run's own timings and counts, also when the flow is reused
     flow.counts.clear()
-    rank0 = solver is None or solver.info.get("rank", 0) == 0
+    rank0 = on_root(solver)
     if not rank0:
         progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
     try:
