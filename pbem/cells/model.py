@@ -99,13 +99,17 @@ def tension(r, rest, damper, k):
     """Return the Maxwell tension f = k (r - L0 - x2), force units mu a U: scalars, or arrays (m,).
 
     The one definition of the spring: the numpy path calls it on arrays, the compiled bond
-    kernels (bond_terms) on scalars.
+    kernels (bond_terms) on scalars; dashpot_rate is the other half of the law.
     """
     return k * (r - rest - damper)
 
 
-def dashpot_rate(f: np.ndarray, c: float) -> np.ndarray:
-    """Return dx2/dt = f / c (m,), a per unit time (eq. 2.9)."""
+@njit(cache=True)
+def dashpot_rate(f, c):
+    """Return the dashpot's rate dx2/dt = f / c (eq. 2.9), a per unit time: scalars, or arrays (m,).
+
+    With tension, the whole bond law: the numpy path and the compiled sub-steps both call it.
+    """
     return f / c
 
 

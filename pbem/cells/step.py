@@ -23,7 +23,7 @@ from numba import njit, prange
 
 from pbem.cells import model as C
 from pbem.cells.events import bond_events, new_bond_ids
-from pbem.cells.model import bond_terms, gather, incidence
+from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
 from pbem.cells.walls import CellBodies, nearest_body, push_out_cell
@@ -351,7 +351,7 @@ class Integrator:
         ptr, ends = incidence(rows, len(x0))
         x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0), rows, ptr, ends,
                            np.ascontiguousarray(bonds.rest), float(self.ad.k),
-                           1.0 / float(self.ad.c), gm, u0, u1, float(dt), int(n), Ly, Lz, push,
+                           float(self.ad.c), gm, u0, u1, float(dt), int(n), Ly, Lz, push,
                            *self.bodies.table, float(self.radius), self.push_margin)
         self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
@@ -373,7 +373,7 @@ class Integrator:
 
 
 @njit(cache=True, parallel=True)
-def _local_heun(x0, s0, rows, ptr, ends, rest, k, inv_c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
+def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
                 par, box, clearance, margin):
     """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c.
 
@@ -398,14 +398,14 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, inv_c, gm, u0, u1, dt, n, Ly, 
         wa, wb = step / n, (step + 1) / n
         bond_terms(x, s, rows, rest, k, Ly, Lz, T, fa)
         for b in prange(m):
-            sa[b] = s[b] + h * (fa[b] * inv_c)
+            sa[b] = s[b] + h * dashpot_rate(fa[b], c)
         for i in prange(N):
             gather(T, ptr, ends, i, Fa)
             for c in range(3):
                 xa[i, c] = x[i, c] + h * (u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c])
         bond_terms(xa, sa, rows, rest, k, Ly, Lz, T, fb)
         for b in prange(m):
-            s[b] += (0.5 * h) * ((fa[b] + fb[b]) * inv_c)
+            s[b] += (0.5 * h) * (dashpot_rate(fa[b], c) + dashpot_rate(fb[b], c))
         for i in prange(N):
             gather(T, ptr, ends, i, Fb)
             for c in range(3):
