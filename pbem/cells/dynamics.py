@@ -2,7 +2,8 @@
 
 `Dynamics(scene, flow)` builds them for a scene; the loop (sim.run) calls
 `dyn.integrator.advance(state)` once per step and `dyn.events(state)` between steps. The
-integrator is an object behind that one call (cells.step.Integrator today).
+integrator is an object behind that one call, chosen by time.scheme (INTEGRATORS;
+cells.step.Integrator for both of today's schemes).
 """
 
 from __future__ import annotations
@@ -15,6 +16,12 @@ from pbem.cells.state import RunState
 from pbem.cells.step import Integrator
 from pbem.cells.walls import CellBodies
 from pbem.scene import Scene
+
+# the integrator of each time.scheme. What the loop and the run's summary use of one:
+# advance(state) (one step dt, topology frozen), take_pending() (bond events located within
+# it), counts / timers, last_max_speed / last_substeps (the series row), and for the
+# stiffness warning substeps(state), check_stiffness(state), warn, stiff_warned.
+INTEGRATORS = {"rk2": Integrator, "euler": Integrator}
 
 
 class Dynamics:
@@ -31,8 +38,8 @@ class Dynamics:
         self.scene = scene
         self.flow = flow
         self.bodies = CellBodies(scene, getattr(getattr(flow, "solver", None), "mesh", None))
-        self.integrator = Integrator(scene, flow, self.bodies, wall_adhesion=wall_adhesion,
-                                     warn=warn)
+        self.integrator = INTEGRATORS[scene.time.scheme](scene, flow, self.bodies,
+                                                         wall_adhesion=wall_adhesion, warn=warn)
         self.step_events = Events(scene, self.bodies, wall_adhesion=wall_adhesion)
 
     def events(self, st: RunState) -> dict:
