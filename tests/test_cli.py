@@ -88,10 +88,10 @@ def test_no_bodies_scene_needs_no_solver(tmp_path):
     assert s["operator"] is None and s["ewald"] is None and s["bodies"] == []
 
 
-def test_run_writes_summary_and_paraview_fields(tmp_path):
+@pytest.mark.slow
+def test_run_writes_summary_and_paraview_fields(tmp_path, cli_env):
     """A fixed sphere in free space: summary.json contract and an XDMF that meshio reads."""
     import json
-    import os
 
     import h5py
     import meshio
@@ -99,9 +99,8 @@ def test_run_writes_summary_and_paraview_fields(tmp_path):
 
     (tmp_path / "s.toml").write_text('[mesh]\nsize = 0.5\n[[bodies]]\nkind = "sphere"\n'
                                      'name = "ball"\ncenter = [0.0, 0.0, 0.0]\nradius = 1.0\n')
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
     r = subprocess.run([*PBEM, "run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=300, env=env)
+                       capture_output=True, text=True, timeout=300, env=cli_env)
     assert r.returncode == 0, r.stderr
     s = json.loads((tmp_path / "o" / "summary.json").read_text())
     assert s["bodies"][0]["name"] == "ball" and s["bodies"][0]["kind"] == "sphere"
@@ -122,7 +121,7 @@ def test_run_writes_summary_and_paraview_fields(tmp_path):
     assert np.allclose(F, s["bodies"][0]["force"], rtol=1e-10, atol=1e-10)
 
 
-def test_mesh_command_writes_vtu_and_counts(tmp_path):
+def test_mesh_command_writes_vtu_and_counts(tmp_path, own_mesh_dir):
     import json
     import os
 
@@ -131,7 +130,7 @@ def test_mesh_command_writes_vtu_and_counts(tmp_path):
     (tmp_path / "s.toml").write_text('[domain]\nbox = [20.0, 20.0, 10.0]\n[mesh]\nsize = 1.0\n'
                                      '[[bodies]]\nkind = "pillar"\nsection = "square"\n'
                                      'center = [0.0, 10.0]\nside = 6.0\n')
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
+    env = dict(os.environ, PBEM_MESH_DIR=str(own_mesh_dir))  # its own cache: looked at below
     r = subprocess.run([*PBEM, "mesh", str(tmp_path / "s.toml"), "--out", str(tmp_path / "m")],
                        capture_output=True, text=True, timeout=120, env=env)
     assert r.returncode == 0, r.stderr
@@ -149,18 +148,16 @@ def test_mesh_command_writes_vtu_and_counts(tmp_path):
     assert list((tmp_path / "meshes").glob("*.vtu"))
 
 
-def test_run_slice_velocity_matches_stokes_solution(tmp_path):
+@pytest.mark.slow
+def test_run_slice_velocity_matches_stokes_solution(tmp_path, cli_env):
     """--slice Z writes the velocity on a plane; for a fixed sphere it is Stokes' solution."""
-    import os
-
     import h5py
 
     (tmp_path / "s.toml").write_text('[mesh]\nsize = 0.4\n[[bodies]]\nkind = "sphere"\n'
                                      'center = [0.0, 0.0, 0.0]\nradius = 1.0\n')
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
     r = subprocess.run([*PBEM, "run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o"),
                         "--slice", "0.5", "--slice-spacing", "0.5"],
-                       capture_output=True, text=True, timeout=300, env=env)
+                       capture_output=True, text=True, timeout=300, env=cli_env)
     assert r.returncode == 0, r.stderr
     assert (tmp_path / "o" / "slice.png").stat().st_size > 1000
     assert "slice.h5:/velocity_3d" in (tmp_path / "o" / "slice.xdmf").read_text()
@@ -190,6 +187,7 @@ def _cell_scene(tmp_path, **time):
     return p
 
 
+@pytest.mark.slow
 def test_cell_run_outputs_restart_and_plot(tmp_path):
     """A cell run writes run.h5/.xdmf/summary/plot; refuses to overwrite; restarts; plots."""
     import h5py
@@ -233,6 +231,7 @@ def test_cell_run_outputs_restart_and_plot(tmp_path):
     assert r.returncode == 2 and "DIR" in r.stderr
 
 
+@pytest.mark.slow
 def test_sigterm_ends_a_cell_run_with_a_checkpoint_it_resumes_from(tmp_path):
     """SIGTERM mid-run: one line naming the restart, status 143, run.h5 resumes to t_end."""
     import h5py

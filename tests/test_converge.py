@@ -2,11 +2,11 @@
 
 import csv
 import json
-import os
 import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from pbem.sim.converge import hasimoto_K, observed_order
 
@@ -18,11 +18,11 @@ def pbem(*args, env=None):
                           text=True, timeout=600, env=env)
 
 
-def test_converge_mesh_size_against_stokes_drag(tmp_path):
+@pytest.mark.slow
+def test_converge_mesh_size_against_stokes_drag(tmp_path, cli_env):
     (tmp_path / "s.toml").write_text(SPHERE)
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"))
     r = pbem("converge", str(tmp_path / "s.toml"), "--vary", "mesh.size=0.6,0.42,0.3",
-             "--out", str(tmp_path / "c"), env=env)
+             "--out", str(tmp_path / "c"), env=cli_env)
     assert r.returncode == 0, r.stderr
     rows = list(csv.DictReader(open(tmp_path / "c" / "convergence.csv")))
     assert [float(x["mesh.size"]) for x in rows] == [0.6, 0.42, 0.3]
@@ -78,6 +78,7 @@ checkpoint_every = 0.8
 """
 
 
+@pytest.mark.slow
 def test_converge_time_step_of_a_cell_run_is_second_order(tmp_path):
     """time.dt of a cell run (two cells held by Maxwell bonds in uniform flow, fixed steps):
     the final positions against the dt = 0.0025 run converge at RK2's order 2 (the reference's
@@ -98,14 +99,14 @@ def test_converge_time_step_of_a_cell_run_is_second_order(tmp_path):
     assert r.returncode == 2 and "--out" in r.stderr and len(r.stderr.splitlines()) == 1
 
 
-def test_cell_convergence_with_walls_built_once_is_the_separate_runs(tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_cell_convergence_with_walls_built_once_is_the_separate_runs(tmp_path, mesh_dir):
     """time.dt leaves the walls as they are: the runs that share one factored operator end
     where runs that build their own do, bit for bit."""
     from pbem.sim.converge import final_cells, run_cell_convergence
     from pbem.scene import override, parse_scene
     from pbem.sim.run import run_dynamic
 
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     raw = {"domain": {"box": [20.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]}, "ewald": {"tol": 1e-4},
            "mesh": {"size": 2.0},
            "bodies": [{"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0],

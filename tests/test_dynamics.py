@@ -75,6 +75,7 @@ class TestSingleBond:
         assert st.bonds.m == 1 and st.bonds.rest[0] == pytest.approx(self.r0)
         assert list(st.cells.state) == [C.WALL, C.BONDED]
 
+    @pytest.mark.slow
     def test_creep_matches_exact(self):
         dt, T = 0.01, 4.0
         dyn, st = make(bond_scene(self.k, self.c, self.r0, dt=dt, t_end=T))
@@ -90,6 +91,7 @@ class TestSingleBond:
         s = cell_x(st, 1) - self.r0 - st.bonds.damper[0]
         assert s == pytest.approx(tau * (1 - math.exp(-T / tau)), rel=1e-4)
 
+    @pytest.mark.slow
     def test_break_time(self):
         from scipy.optimize import brentq
 
@@ -303,12 +305,12 @@ def test_influx_outflow_balance():
     assert (st.cells.pos[:, 0] < 20.0).all() and (st.cells.pos[:, 0] >= 0).all()
 
 
-def test_no_cell_inside_a_pillar(tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_no_cell_inside_a_pillar(mesh_dir):
     """Cells pulled toward a pillar by bonds stay outside it (centre at least a from the wall)."""
     from pbem.cells.walls import nearest_wall
 
     p = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path))
     sc = box_scene(t_end=2.0, rate=0.0, bodies=[p], box=(20.0, 10.0, 10.0),
                    place=[{"position": [7.0, 5.0, 5.0], "state": "wall"},
                           {"position": [5.0, 5.3, 5.0], "state": "free"}])
@@ -352,6 +354,7 @@ def _assert_same_run(full, half):
     return sa
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("locate", [False, True])
 def test_restart_is_bit_for_bit(tmp_path, locate):
     """Stop at t = 10, restart to 20: identical snapshots and series to a run never stopped."""
@@ -368,6 +371,7 @@ def test_restart_is_bit_for_bit(tmp_path, locate):
     assert sa["n_detachments"][-1] > 0
 
 
+@pytest.mark.slow
 def test_restart_from_a_compacted_copy_is_bit_for_bit(tmp_path):
     """`pbem compact` keeps series, checkpoint and every 4th snapshot; a restart from it into a
     new folder continues bit for bit as the run never stopped, with the same snapshot numbers."""
@@ -429,6 +433,7 @@ def test_restart_with_adaptive_substeps_is_bit_for_bit(tmp_path):
     assert sa["substeps"][sa["t"] > 0.5].max() > 1  # the step control was active after the stop
 
 
+@pytest.mark.slow
 def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(tmp_path,
                                                                                monkeypatch):
     """SIGINT at step 73 (off the output and checkpoint grids): checkpoint there; resume exact."""
@@ -468,6 +473,7 @@ def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(
     assert sa["n_bonds"].max() > 0
 
 
+@pytest.mark.slow
 def test_restart_may_change_the_step_control_and_records_it(tmp_path):
     """time.cluster_radius 0 -> 4 on a restart at t = 0.5: accepted, recorded, takes effect."""
     import json
@@ -493,9 +499,9 @@ def test_restart_may_change_the_step_control_and_records_it(tmp_path):
 PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
 
 
-def test_restart_with_walls_is_bit_for_bit(tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_restart_with_walls_is_bit_for_bit(tmp_path, mesh_dir):
     """Same with a pillar: LU solves every stage, wall flow, cells pushed out of the pillar."""
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     place = [{"position": [7.0, 4.0, 2.0], "state": "wall"},
              {"position": [7.0, 6.0, 6.0], "state": "wall"},
              {"position": [5.5, 4.5, 2.5], "state": "free"}]
@@ -508,21 +514,21 @@ def test_restart_with_walls_is_bit_for_bit(tmp_path, monkeypatch):
     assert sa["n_bonds"].max() > 0
 
 
-def test_wall_adherent_cells_appendix_a1(tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_wall_adherent_cells_appendix_a1(own_mesh_dir):
     """A.1 pre-run: n cells stick within r_ad_wall of the pillar, outside it; cached bit for bit."""
     from pbem.cells.flow import build_flow
     from pbem.sim.wallcells import wall_cells
     from pbem.cells.walls import nearest_wall
 
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     raw_sc = box_scene(t_end=1.0, rate=8.0, bodies=[PILLAR], dt=0.1)
     raw = dict(raw_sc.raw)
     raw["cells"] = dict(raw["cells"], wall_adherent=6, wall_adherent_dt=0.2)
     sc = parse_scene(raw)
     solver, flow = build_flow(sc, progress=lambda m: None)
     try:
-        p1, src1 = wall_cells(sc, flow, lambda m: None, tmp_path / "meshes")
-        p2, src2 = wall_cells(sc, flow, lambda m: None, tmp_path / "meshes")
+        p1, src1 = wall_cells(sc, flow, lambda m: None, own_mesh_dir)  # generated, then cached
+        p2, src2 = wall_cells(sc, flow, lambda m: None, own_mesh_dir)
     finally:
         solver.destroy()
     assert p1.shape == (6, 3) and src1 == src2 and np.array_equal(p1, p2)
@@ -560,6 +566,7 @@ def cluster_raw(dt, tol, t_end, every=None, checkpoint=None, cluster_radius=0.0)
                              cluster_radius=cluster_radius)
 
 
+@pytest.mark.slow
 class TestDenseCluster:
     """40 cells within 1.5a, bonded to each other and to a wall cell, in uniform flow (unbounded).
 
@@ -669,6 +676,7 @@ def test_pair_correction_sums_every_pair_once(box):
     assert np.abs(want).max() > 0
 
 
+@pytest.mark.slow
 def test_dense_cluster_mobility_is_positive_definite():
     """300 cells in a ball of radius 5a (free space): RPY pairs keep the mobility SPD.
 
@@ -718,9 +726,8 @@ def test_mobility_single_cell_periodic_is_hasimoto():
     assert np.allclose(M, want * np.eye(3), rtol=0, atol=2e-5 * want), M / want
 
 
-def test_mobility_is_symmetric_positive_definite_away_from_walls(tmp_path, monkeypatch):
+def test_mobility_is_symmetric_positive_definite_away_from_walls(mesh_dir):
     """Cells two mesh sizes or more from a pillar: the coupled mobility is SPD (as Stokes' is)."""
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     sc = box_scene(bodies=[PILLAR])  # pillar x in [8, 12], y in [3, 7]; mesh.size 2
     pos = [[4.0, 5.0, 5.0], [5.5, 5.5, 2.0], [16.0, 5.0, 5.0], [10.0, 1.0 - 0.5, 5.0]]
     M = _mobility(sc, pos)
@@ -731,7 +738,8 @@ def test_mobility_is_symmetric_positive_definite_away_from_walls(tmp_path, monke
     assert eig.min() > 0.2 * m_self, eig / m_self
 
 
-def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
+@pytest.mark.slow
+def test_mobility_is_positive_definite_touching_walls(mesh_dir):
     """Cells touching the pillar (centre a from the face, mesh.size 2a): SPD with the blob coupling.
 
     The paper's point coupling (cell_blob = 0) is indefinite here (smallest eigenvalue about
@@ -739,7 +747,6 @@ def test_mobility_is_positive_definite_touching_walls(tmp_path, monkeypatch):
     """
     from pbem.scene import override
 
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     sc = box_scene(bodies=[PILLAR])
     pos = [[7.0, 5.0, 5.0], [6.9, 4.0, 5.0], [7.0, 3.5, 2.0], [10.0, 2.0, 5.0]]
     m_self = 1.0 / (6.0 * math.pi)
@@ -775,7 +782,7 @@ def test_compiled_push_out_matches_numpy():
     assert nearest_wall(sc.bodies, q[rows], sc.box)[0].min() >= 1.0 - 1e-9
 
 
-def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
+def test_cells_stay_out_of_walls_within_a_step(mesh_dir):
     """The multirate step's local part keeps mobile cells out of a pillar at every sub-step.
 
     A cell bonded to a wall cell on the upstream face is driven into the face at 20 U (the
@@ -785,7 +792,6 @@ def test_cells_stay_out_of_walls_within_a_step(tmp_path, monkeypatch):
     from pbem.cells.flow import build_flow
     from pbem.cells.walls import nearest_wall
 
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     place = [{"position": [7.0, 5.0, 5.0], "state": "wall"},   # on the face x = 8
              {"position": [6.9, 6.5, 5.0], "state": "free"}]   # 1.1a from it
     sc = parse_scene(dict(box_scene(t_end=1.0, rate=0.0, dt=0.05, bodies=[PILLAR],

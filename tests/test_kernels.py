@@ -124,6 +124,7 @@ class ConvergenceCase:
         assert rate > self.min_rate, f"observed rate {rate:.2f} < {self.min_rate} (errors {err})"
 
 
+@pytest.mark.slow
 class TestSphereRowSums(ConvergenceCase):
     """Free space: (1/8pi) int G f dS = e_x on a sphere for f = (3/2) e_x (Stokes drag 6 pi a U)."""
 
@@ -256,6 +257,7 @@ def test_periodic_edges_mode_is_lattice_invariant(periodic_green):
     assert np.abs(A1 - A0).max() < 1e-12 * np.abs(A0).max()
 
 
+@pytest.mark.slow
 def test_periodic_nodes_mode_converges_to_brute_force(periodic_green):
     # node-pair R (P1 interpolated, with image-shift corrections): O(h^2) off the exact operator
     errs, hs, ncorr = [], [], []

@@ -1,12 +1,13 @@
 """One rank and two ranks (ScaLAPACK LU) give the same answer to 1e-8."""
 
 import json
-import os
 import shutil
 import subprocess
 import sys
 
 import pytest
+
+pytestmark = pytest.mark.slow  # each test runs `pbem run` serially and under mpiexec -n 2
 
 SCENE = """
 [domain]
@@ -27,12 +28,16 @@ radius = 1.0
 """
 
 
-def run_one_and_two_ranks(tmp_path, scene_text: str) -> None:
+@pytest.fixture
+def mpi_env(cli_env):
+    """Return cli_env for `pbem run` on one rank or two under mpiexec (also as root)."""
+    return dict(cli_env, NUMBA_NUM_THREADS="1", OMPI_ALLOW_RUN_AS_ROOT="1",
+                OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1", OMPI_MCA_rmaps_base_oversubscribe="1")
+
+
+def run_one_and_two_ranks(tmp_path, scene_text: str, env: dict) -> None:
     """Run `pbem run` on the scene serially into tmp/one and under mpiexec -n 2 into tmp/two."""
     (tmp_path / "s.toml").write_text(scene_text)
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
-               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
     cmd = [sys.executable, "-m", "pbem.cli", "run", str(tmp_path / "s.toml")]
     r1 = subprocess.run(cmd + ["--out", str(tmp_path / "one")], env=env, capture_output=True,
                         text=True, timeout=600)
@@ -44,8 +49,8 @@ def run_one_and_two_ranks(tmp_path, scene_text: str) -> None:
 
 @pytest.mark.mpi
 @pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
-def test_one_and_two_ranks_agree(tmp_path):
-    run_one_and_two_ranks(tmp_path, SCENE)
+def test_one_and_two_ranks_agree(tmp_path, mpi_env):
+    run_one_and_two_ranks(tmp_path, SCENE, mpi_env)
     s1 = json.loads((tmp_path / "one" / "summary.json").read_text())
     s2 = json.loads((tmp_path / "two" / "summary.json").read_text())
     assert s1["ranks"] == 1 and s2["ranks"] == 2
@@ -87,12 +92,12 @@ every = 0.5
 
 @pytest.mark.mpi
 @pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
-def test_cell_run_one_and_two_ranks_agree(tmp_path):
+def test_cell_run_one_and_two_ranks_agree(tmp_path, mpi_env):
     """A coupled cell run (LU solve every stage) on 2 ranks matches 1 rank to 1e-8."""
     import h5py
     import numpy as np
 
-    run_one_and_two_ranks(tmp_path, CELL_SCENE)
+    run_one_and_two_ranks(tmp_path, CELL_SCENE, mpi_env)
     with h5py.File(tmp_path / "one" / "run.h5") as a, h5py.File(tmp_path / "two" / "run.h5") as b:
         assert sorted(a["snapshots"]) == sorted(b["snapshots"])
         assert a["series/n_bonds"][()].max() >= 2  # both placed cells bonded: LU solves ran
@@ -105,7 +110,7 @@ def test_cell_run_one_and_two_ranks_agree(tmp_path):
 
 @pytest.mark.mpi
 @pytest.mark.skipif(shutil.which("mpiexec") is None, reason="mpiexec not installed")
-def test_sigterm_stops_both_ranks_at_one_step(tmp_path):
+def test_sigterm_stops_both_ranks_at_one_step(tmp_path, mpi_env):
     """SIGTERM to mpiexec: the ranks agree on the step (no hang), one message, a checkpoint."""
     import signal
     import time
@@ -113,12 +118,9 @@ def test_sigterm_stops_both_ranks_at_one_step(tmp_path):
     from pbem.output.runfile import read_checkpoint
 
     (tmp_path / "s.toml").write_text(CELL_SCENE.replace("t_end = 1.0", "t_end = 1000.0"))
-    env = dict(os.environ, PBEM_MESH_DIR=str(tmp_path / "meshes"), NUMBA_NUM_THREADS="1",
-               OMPI_ALLOW_RUN_AS_ROOT="1", OMPI_ALLOW_RUN_AS_ROOT_CONFIRM="1",
-               OMPI_MCA_rmaps_base_oversubscribe="1")
     out = tmp_path / "two"
     p = subprocess.Popen(["mpiexec", "-n", "2", sys.executable, "-m", "pbem.cli", "run",
-                          str(tmp_path / "s.toml"), "--out", str(out)], env=env,
+                          str(tmp_path / "s.toml"), "--out", str(out)], env=mpi_env,
                          stderr=subprocess.PIPE, text=True)
     for line in p.stderr:
         if "stepping t = 0" in line:  # rank 0 has its handlers in place (rank 1 is silent)

@@ -11,10 +11,7 @@ from pbem.bem.solver import solve_scene
 from pbem.sim.converge import hasimoto_K, observed_order
 from pbem.scene import parse_scene
 
-
-@pytest.fixture(autouse=True)
-def _mesh_cache(tmp_path_factory, monkeypatch):
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path_factory.getbasetemp() / "meshes"))
+pytestmark = [pytest.mark.slow, pytest.mark.usefixtures("mesh_dir")]
 
 
 def sphere_scene(size, box=None, tol=None, xi=None, radius=1.0, flow=(1.0, 0.0, 0.0)):

@@ -275,24 +275,16 @@ def test_empty_and_bad_inputs(free_case):
 
 # ----------------------------------------------------------------------------- a solved pillar
 @pytest.fixture(scope="module")
-def pillar_solution(tmp_path_factory):
-    import os
-
+def pillar_solution(mesh_cache):
     from pbem.bem.solver import solve_scene
     from pbem.scene import parse_scene
 
     raw = {"domain": {"box": [12.0, 12.0, 6.0], "flow": [1.0, 0.0, 0.0]}, "mesh": {"size": 1.0},
            "ewald": {"tol": 1e-6},
            "bodies": [{"kind": "pillar", "section": "square", "center": [6.0, 6.0], "side": 5.0}]}
-    old = os.environ.get("PBEM_MESH_DIR")
-    os.environ["PBEM_MESH_DIR"] = str(tmp_path_factory.getbasetemp() / "meshes")
-    try:
+    with pytest.MonkeyPatch.context() as mp:  # module scope: no monkeypatch fixture
+        mp.setenv("PBEM_MESH_DIR", str(mesh_cache))
         return solve_scene(parse_scene(raw), progress=lambda msg: None)
-    finally:
-        if old is None:
-            del os.environ["PBEM_MESH_DIR"]
-        else:
-            os.environ["PBEM_MESH_DIR"] = old
 
 
 # measured on this coarse pillar (h / Lz = 0.19; the paper mesh has 0.05), max error / max|u|

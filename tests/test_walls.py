@@ -102,13 +102,12 @@ def mesh_scene(path, place):
         "output": {"every": 0.5, "checkpoint_every": 0.5}})
 
 
-def test_run_keeps_cells_off_an_imported_body(tmp_path, monkeypatch):
+def test_run_keeps_cells_off_an_imported_body(tmp_path, mesh_dir):
     """A cell put inside the body is moved out by the step's events; a placed one is refused."""
     from pbem.cells.dynamics import Dynamics
     from pbem.cells.state import initial_state
     from pbem.cells.flow import build_flow
 
-    monkeypatch.setenv("PBEM_MESH_DIR", str(tmp_path / "meshes"))
     path, _ = sphere_file(tmp_path / "ball.vtu", size=0.8)
     outside = [{"position": [float(CENTRE[0]) - R - 2.0, float(CENTRE[1]), float(CENTRE[2])],
                 "state": "free"}]
