@@ -5,11 +5,11 @@ Usage: .venv/bin/python benchmarks/local_substeps.py [RUN.h5] [--t 860] [--reps 
 
 Loads the run's snapshot nearest --t (default: the paper run, out/streamers-coarse/run.h5),
 and times, median of --reps:
-- `Dynamics._local`: the sub-steps of one predictor or corrector (the step's count from the
+- `Integrator._local` (cells/step.py): the sub-steps of one predictor or corrector (the step's count from the
   cluster gain), with flow terms of 3 a per unit time (random, fixed seed), on all numba
   threads and on one (the ratio is the parallel speed-up, measured in the same run);
 - the same without the wall contact (what the contact tests cost);
-- `Dynamics.cluster_gain` (the x-window pair sum).
+- `Integrator.cluster_gain` (the x-window pair sum).
 No flow solve: nothing but the state and the scene is needed.
 """
 
@@ -30,7 +30,7 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
-from pbem import cells as C  # noqa: E402
+from pbem.cells import model as C  # noqa: E402
 from pbem.cells.dynamics import Dynamics
 from pbem.cells.state import RunState  # noqa: E402
 from pbem.output.runfile import nearest_snapshot, scene_of  # noqa: E402

@@ -3,7 +3,7 @@
 Usage: .venv/bin/python benchmarks/response_tol.py [--variant full|coarse] [--cells 2000]
                                                    [--bonded 0.2] [--tols 1e-6,1e-5,1e-4,1e-3,1e-2]
 
-One coupled stage (dynamics.CoupledFlow.velocity: the bonded cells' Stokeslets at the wall
+One coupled stage (cells.flow.CoupledFlow.velocity: the bonded cells' Stokeslets at the wall
 nodes, one LU solve, the wall flow at every mobile cell) on the dynamics_step.py layout
 (100 wall cells, a fraction --bonded in streamers, the rest free), with bond forces of that
 layout scaled to |F| ~ 10 (the paper run's bonded cells carry 1-30). For each tolerance of the

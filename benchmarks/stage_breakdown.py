@@ -3,7 +3,7 @@
 Usage: .venv/bin/python benchmarks/stage_breakdown.py [--variant full|coarse] [--cells 2000]
                                                       [--bonded 479] [--reps 3]
 
-Per stage with force-carrying cells (dynamics.CoupledFlow.velocity): the bonded cells'
+Per stage with force-carrying cells (cells.flow.CoupledFlow.velocity): the bonded cells'
 Stokeslets at the wall nodes (cells -> nodes), one LU solve, and the wall flow at every
 mobile cell for the traction f0 + f_c (34 680 far-field sources at full resolution). Also
 timed: the same wall flow split as the prepared base flow + the flow of f_c alone, and that

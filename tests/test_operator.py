@@ -187,7 +187,7 @@ def test_mult_and_keep_operator(system):
 
 def normal_constraints(normals: np.ndarray, weights: np.ndarray, body: np.ndarray,
                        scale: float) -> list[tuple[np.ndarray, np.ndarray]]:
-    """Return [(u_c, w_c)] per body c from raw nodal arrays (api.null_space_constraints: from a mesh).
+    """Return [(u_c, w_c)] per body c from raw nodal arrays (bem.solver.null_space_constraints: from a mesh).
 
     u_c = scale * normals on c, w_c^T f = sum a_i n_i.f_i.
 

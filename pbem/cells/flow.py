@@ -28,7 +28,7 @@ INV8PI = 1.0 / (8.0 * math.pi)
 class CoupledFlow:
     """Velocity of eq. 2.12 at target points for given cell forces (solves eq. 2.11 as needed).
 
-    solver: api.WallSolver or None (no bodies); wallflow: evaluator of -(1/8pi) int G f dS at
+    solver: bem.solver.WallSolver or None (no bodies); wallflow: evaluator of -(1/8pi) int G f dS at
     points (wallflow.WallFlow); sums: a callable (n_src, n_tgt) -> point-sum object with
     evaluate(src, F, tgt, self_index) = sum J^E F (pointsums), for the cells' Stokeslets at
     cells; node_sums: the same for their Stokeslets at the wall nodes (default sums).

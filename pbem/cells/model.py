@@ -127,6 +127,14 @@ def net_forces(n: int, rows: np.ndarray, d: np.ndarray, r: np.ndarray, f: np.nda
     return F
 
 
+def bond_forces(pos: np.ndarray, rows: np.ndarray, rest: np.ndarray, damper: np.ndarray,
+                k: float, box) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Return (net bond force F (n, 3), tension f (m,), length r (m,)) of bonds rows (m, 2) at pos (n, 3)."""
+    d, r = bond_geometry(pos, rows, box)
+    f = tension(r, rest, damper, k)
+    return net_forces(len(pos), rows, d, r, f), f, r
+
+
 def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
     """Return all row pairs (p, 2), p[:, 0] < p[:, 1], closer than r_max (y, z periodic)."""
     from scipy.spatial import cKDTree

@@ -27,7 +27,7 @@ class RunState:
     n_left: int = 0             # cells that left through x = Lx, cumulative
     n_pushed: int = 0           # cell centres moved out of a body, cumulative
     connected: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ids
-    # adaptive rk2 (Dynamics.advance): the next sub-step is dt / 2^level; streak counts the
+    # adaptive rk2 (cells.step.Integrator.advance): the next sub-step is dt / 2^level; streak counts the
     # sub-steps in a row at this level with a small indicator, and at streak >= wait the
     # sub-step doubles; grown = 1 from then until a sub-step of the new size is taken
     level: int = 0

@@ -83,9 +83,7 @@ class Integrator:
                rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Return (net bond force F (n, 3), tension f (m,)) at a stage."""
         t0 = time.perf_counter()
-        d, r = C.bond_geometry(pos, rows, self.box)
-        f = C.tension(r, bonds.rest, damper, self.ad.k)
-        F = C.net_forces(cells.n, rows, d, r, f)
+        F, f, _ = C.bond_forces(pos, rows, bonds.rest, damper, self.ad.k, self.box)
         self.timers["bonds_s"] += time.perf_counter() - t0
         return F, f
 

@@ -34,8 +34,6 @@ def snapshot_fields(st: RunState, ad, box) -> tuple[dict, dict]:
     """Return per-cell (force (n, 3), connected (n,)) and per-bond (tension, length (m,)) fields."""
     cells, bonds = st.cells, st.bonds
     rows = cells.rows(bonds.pairs)
-    d, r = C.bond_geometry(cells.pos, rows, box)
-    f = C.tension(r, bonds.rest, bonds.damper, ad.k)
-    F = C.net_forces(cells.n, rows, d, r, f)
+    F, f, r = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, ad.k, box)
     conn = np.isin(cells.ids, st.connected).astype(np.int8)
     return {"force": F, "connected": conn}, {"tension": f, "length": r}
