@@ -51,5 +51,5 @@ class QuadratureParams:
     # wall nodes, and the velocity it takes from the walls' response, are spread over a blob
     # of radius cell_blob * mesh.size (exact point coupling beyond 2 * that from the walls).
     # 0 is the paper's point coupling, whose mobility is indefinite for cells touching a
-    # wall (docs/dynamics.md, "Dense clusters")
+    # wall (docs/journal.md, "Dense clusters")
     cell_blob: float = 0.5

@@ -681,7 +681,7 @@ def test_dense_cluster_mobility_is_positive_definite():
     """300 cells in a ball of radius 5a (free space): RPY pairs keep the mobility SPD.
 
     With the paper's Stokeslet beyond 2a (RPY only inside) the same cluster is indefinite:
-    the a^2 term matters at these densities (docs/dynamics.md, "Dense clusters").
+    the a^2 term matters at these densities (docs/journal.md, "Dense clusters").
     """
     rng = np.random.default_rng(3)
     pts = rng.standard_normal((300, 3))

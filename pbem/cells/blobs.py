@@ -2,7 +2,7 @@
 
 A point force a from a wall meshed at h = 2-3a is not resolved by collocation: the no-slip
 response eq. 2.11 gives it is too strong and not symmetric, and the coupled mobility of
-cells near the walls gets negative eigenvalues (docs/dynamics.md, "Dense clusters"). Here a
+cells near the walls gets negative eigenvalues (docs/journal.md, "Dense clusters"). Here a
 cell's force is spread, for its coupling with the walls only, over the blob
 
     b = (4/3) shell(eps) - (1/3) shell(2 eps)

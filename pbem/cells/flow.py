@@ -161,7 +161,7 @@ def coupled_mobility(flow: CoupledFlow, pos: np.ndarray, radius: float, box) -> 
     self-mobility, the periodic Stokeslets made RPY at short range and the walls' response (one
     solve of eq. 2.11 each, so 3n solves). The exact Stokes mobility is symmetric positive
     definite; this one's asymmetry and negative eigenvalues measure how well the mesh
-    resolves cells near the walls (docs/dynamics.md, "Dense clusters").
+    resolves cells near the walls (docs/journal.md, "Dense clusters").
     """
     pos = np.asarray(pos, float).reshape(-1, 3)
     n = len(pos)

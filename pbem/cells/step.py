@@ -129,7 +129,7 @@ class Integrator:
         the self-mobility are: a dense cluster moved by its own flow is not. g is Gershgorin's
         bound on RPY's M over the bonded cells within time.cluster_radius, times 0.6 for a
         margin over the 1/2: g_i = max(1, 0.6 (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
-        "Dense clusters in the multirate step"). time.cluster_radius = 0: g = 1.
+        "Cluster gain"). time.cluster_radius = 0: g = 1.
         """
         g = np.ones(st.cells.n)
         rc = self.scene.time.cluster_radius
