@@ -59,10 +59,20 @@ def stokeslet_eval(rx, ry, rz, out):
 
 
 def minimum_image(r: np.ndarray, box) -> np.ndarray:
-    """Return r shifted by lattice vectors into [-L_k/2, L_k/2] per axis, shape (...,3)."""
-    L = np.asarray(box, dtype=float)
+    """Return r (..., 3) shifted by lattice vectors into [-L_k/2, L_k/2] per axis of box (3,).
+
+    The one minimum image of separations in numpy (the compiled kernels' scalar twin is
+    cells.periodic.wrap). An axis whose period is 0 or None is not periodic, and box None
+    none (for the cells, which do not wrap in x: box (0, Ly, Lz)).
+    """
     r = np.asarray(r, dtype=float)
-    return r - L * np.round(r / L)
+    if box is None:
+        return r.copy()
+    L = np.array([float(v) if v else 0.0 for v in box])
+    if np.all(L > 0):
+        return r - L * np.round(r / L)
+    Ls = np.where(L > 0, L, 1.0)
+    return np.where(L > 0, r - Ls * np.round(r / Ls), r)
 
 
 def _unpack6(v6: np.ndarray) -> np.ndarray:

@@ -26,7 +26,8 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from pbem.bem.quadrature import subdivided_rule
-from pbem.cells.periodic import minimum_image, wrap
+from pbem.bem.greens import minimum_image
+from pbem.cells.periodic import wrap
 
 from pbem.numba_cache import drop_stale  # noqa: E402
 

@@ -16,7 +16,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from pbem.cells.periodic import minimum_image, wrap
+from pbem.bem.greens import minimum_image
+from pbem.cells.periodic import wrap
 from pbem.scene import Body
 
 from pbem.numba_cache import drop_stale  # noqa: E402
