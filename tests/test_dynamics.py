@@ -572,7 +572,7 @@ class TestDenseCluster:
 
     The cluster's collective mobility is ~20 times a cell's own. The plain multirate step
     (time.cluster_radius = 0, the default) takes the other cells' flow explicitly and diverges at
-    dt = 0.05, as the paper run did at t* ~ 537 (docs/dynamics.md). Two remedies must each
+    dt = 0.05, as the paper run did at t* ~ 537 (docs/journal.md). Two remedies must each
     stay on the converged trajectory (fixed dt = 0.05 / 32, plain): the adaptive sub-steps of
     time.tol = 0.2a to within tol, and the cluster gain with fixed steps to within 0.1a.
     """
