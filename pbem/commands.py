@@ -5,7 +5,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from pbem.errors import InputError, Interrupted, SolverError
+from pbem.errors import BlowUp, InputError, Interrupted, SolverError
 
 
 def _init_petsc(petsc_args: list[str]) -> None:
@@ -79,6 +79,13 @@ def _run_dynamic(scene, out: str, petsc_args, prefix: str, slice_z, restart) -> 
     except SolverError as e:
         print(f"pbem: solver failed: {e}", file=sys.stderr)
         return 1
+    except BlowUp as e:
+        if e.run_file:  # rank 0 speaks
+            kept = (f"the checkpoint at t = {e.t_checkpoint:g}" if e.t_checkpoint is not None
+                    else "no checkpoint")
+            print(f"pbem: {e}; {e.run_file} keeps {kept} (try a smaller time.dt or time.tol)",
+                  file=sys.stderr)
+        return e.status
     except Interrupted as e:
         if e.run_file:  # rank 0 speaks
             print(f"pbem: {e}, after writing a checkpoint there; continue with "

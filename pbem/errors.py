@@ -1,4 +1,5 @@
-"""The one error type that reaches the user as a single line (exit status 2)."""
+"""The errors that reach the user as a single line: bad input (exit status 2), a failed solver (1),
+a stop by signal (128 + signal), a blow-up of the cell dynamics (3)."""
 
 
 class InputError(Exception):
@@ -28,3 +29,18 @@ class Interrupted(Exception):
     def status(self) -> int:
         """Return the shell's status for a process ended by this signal (128 + signal number)."""
         return 128 + self.signum
+
+
+class BlowUp(RuntimeError):
+    """The cell dynamics produced a value that is not finite: the run stops, exit status 3.
+
+    Raised before the value is taken into the state, so nothing non-finite reaches run.h5;
+    the run file keeps its last checkpoint (t_checkpoint, set by the loop).
+    """
+
+    status = 3
+
+    def __init__(self, t: float, what: str):
+        self.t, self.what = float(t), what
+        self.run_file, self.t_checkpoint = "", None
+        super().__init__(f"blow-up in the step from t = {self.t:g}: {what}")

@@ -267,3 +267,59 @@ def test_bad_restart_file_is_one_line(tmp_path):
     r = run("run", str(sc), "--out", str(tmp_path / "o"), "--restart", str(bad))
     assert r.returncode == 2 and "--restart" in r.stderr and "Traceback" not in r.stderr
     assert not (tmp_path / "o").exists()
+
+
+BLOWUP_SCENE = """
+[domain]
+flow = [1.0, 0.0, 0.0]
+[cells]
+radius = 1.0
+[[cells.place]]
+position = [0.0, 0.0, 0.0]
+state = "wall"
+[[cells.place]]
+position = [2.5, 0.0, 0.0]
+state = "free"
+[adhesion]
+k = 10000.0
+c = 1000000.0
+r_ad = 3.0
+r_det = 1e300
+[time]
+t_end = 30.0
+dt = 0.1
+scheme = "euler"
+[output]
+every = 0.5
+checkpoint_every = 0.5
+"""
+
+
+def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_written(tmp_path, capsys):
+    """Forward Euler at lambda dt = 53 on a bond that never breaks grows x52 per step (exact
+    property of the scheme): the run stops at the step that takes a cell past BLOWUP_BOUND,
+    says so in one line, and run.h5 ends at the last finite checkpoint and output row."""
+    import h5py
+
+    from pbem.cells.step import BLOWUP_BOUND
+    from pbem.cli import main
+
+    scene = tmp_path / "b.toml"
+    scene.write_text(BLOWUP_SCENE)
+    out = tmp_path / "o"
+    assert main(["run", str(scene), "--out", str(out)]) == 3
+    err = capsys.readouterr().err.strip().splitlines()
+    assert "Traceback" not in "\n".join(err)
+    last = err[-1]
+    assert last.startswith("pbem: blow-up in the step from t = ") and "cell 1 moved to" in last, last
+    t_blow = float(last.split("from t = ")[1].split(":")[0])
+    t_ck = float(last.split("keeps the checkpoint at t = ")[1].split(" ")[0])
+    assert 0.0 < t_blow < 30.0 and t_blow - 0.5 < t_ck <= t_blow, last
+    with h5py.File(out / "run.h5", "r") as f:
+        s = f["series"]
+        assert all(np.isfinite(s[k][()]).all() for k in s)
+        assert t_blow - 0.5 < s["t"][-1] <= t_blow + 1e-9  # no row of the failed step
+        assert f["checkpoint"].attrs["step"] == round(t_ck / 0.1)
+        pos = f["checkpoint"]["pos"][()]
+        assert np.isfinite(pos).all() and np.abs(pos).max() < BLOWUP_BOUND
+    assert not (out / "summary.json").exists()

@@ -27,6 +27,7 @@ from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
 from pbem.cells.walls import CellBodies, nearest_body, push_out_cell
+from pbem.errors import BlowUp
 from pbem.scene import Scene
 
 from pbem.numba_cache import drop_stale  # noqa: E402
@@ -38,6 +39,9 @@ MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
 MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)step
+# a (positions, dashpot extensions): no run's cells get this far; beyond it the pair searches
+# and point sums overflow. A step that takes a value past it (or to NaN or inf) is a blow-up.
+BLOWUP_BOUND = 1e12
 
 
 class Integrator:
@@ -256,6 +260,9 @@ class Integrator:
 
     def _commit(self, st: RunState, x1, s1, err: float, h: float) -> None:
         """Take a tried (sub-)step: new positions and dashpots, its speed and indicator."""
+        # NaN and inf fail the comparison too
+        if not ((np.abs(x1) < BLOWUP_BOUND).all() and (np.abs(s1) < BLOWUP_BOUND).all()):
+            raise BlowUp(self.scene.time.at(st.step), _runaway(st, x1, s1))
         for hook in self.on_commit:
             hook(st, x1, s1, err, h)
         mob = np.flatnonzero(st.cells.state != C.WALL)
@@ -419,6 +426,18 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, 
                     push_out_cell(x, i, kinds, par, box, clearance)
     return x, s
 
+
+
+def _runaway(st: RunState, x1: np.ndarray, s1: np.ndarray) -> str:
+    """Return which cell's position, or which bond's dashpot extension, went past BLOWUP_BOUND first."""
+    bad = np.flatnonzero(~(np.abs(x1) < BLOWUP_BOUND).all(axis=1))
+    if len(bad):
+        i = int(bad[0])
+        return (f"cell {int(st.cells.ids[i])} moved to {x1[i].tolist()} ({len(bad)} cell(s) "
+                f"beyond {BLOWUP_BOUND:g} a or not finite)")
+    b = int(np.flatnonzero(~(np.abs(s1) < BLOWUP_BOUND))[0])
+    i, j = (int(v) for v in st.bonds.pairs[b])
+    return f"the dashpot extension of bond {i}-{j} became {float(s1[b])!r}"
 
 
 def _difference(x, xp, s, sp) -> float:

@@ -18,7 +18,7 @@ from typing import Callable
 from pbem.cells.dynamics import Dynamics
 from pbem.cells.flow import build_flow
 from pbem.cells.state import RunState, initial_state
-from pbem.errors import InputError, Interrupted
+from pbem.errors import BlowUp, InputError, Interrupted
 from pbem.scene import Scene
 from pbem.sim.progress import Progress, StopRequest
 from pbem.sim.series import series_row, snapshot_fields
@@ -116,6 +116,13 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
             agree = lambda flag: any_rank(flag, solver.op.comm)  # noqa: E731 - all ranks stop together
         try:
             summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None, agree=agree)
+        except BlowUp as e:
+            if rf is not None:
+                e.run_file = str(rf.path)
+                rf.close()
+                rf = None
+                write_xdmf(target)
+            raise
         except Interrupted:
             if rf is not None:
                 rf.close()
@@ -202,10 +209,13 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
         rf.write_snapshot(scene.time.at(st.step), st.cells.ids, st.cells.pos, st.cells.state,
                           st.bonds.pairs, extra_cells=ec, extra_bonds=eb)
 
+    last_ck = [st.step]  # the run file's latest checkpoint (the restart's own on a restart)
+
     def checkpoint():
         if rf is not None:
             rf.write_checkpoint(*st.arrays())
             rf.flush()
+        last_ck[0] = st.step
 
     if fresh:
         output()
@@ -220,7 +230,12 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
                      f"of {dt:g}); Ctrl-C or SIGTERM stops after the current step with a "
                      "checkpoint")
         while st.step < n_end:
-            dyn.integrator.advance(st)
+            try:
+                dyn.integrator.advance(st)
+            except BlowUp as e:  # nothing of this step is written; the last checkpoint stays
+                bar.close()
+                e.t_checkpoint = scene.time.at(last_ck[0])
+                raise
             st.step += 1
             dyn.events(st)
             max_cells = max(max_cells, st.cells.n)
