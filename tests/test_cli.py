@@ -269,30 +269,15 @@ def test_bad_restart_file_is_one_line(tmp_path):
     assert not (tmp_path / "o").exists()
 
 
-BLOWUP_SCENE = """
-[domain]
-flow = [1.0, 0.0, 0.0]
-[cells]
-radius = 1.0
-[[cells.place]]
-position = [0.0, 0.0, 0.0]
-state = "wall"
-[[cells.place]]
-position = [2.5, 0.0, 0.0]
-state = "free"
-[adhesion]
-k = 10000.0
-c = 1000000.0
-r_ad = 3.0
-r_det = 1e300
-[time]
-t_end = 30.0
-dt = 0.1
-scheme = "euler"
-[output]
-every = 0.5
-checkpoint_every = 0.5
-"""
+def blowup_scene() -> str:
+    """Return run/scenes/single_bond.toml made unstable: k* = 1e4, a bond that never breaks, Euler at dt = 0.1."""
+    text = (Path(__file__).resolve().parents[1] / "run" / "scenes" / "single_bond.toml").read_text()
+    for a, b in (("k = 10.0", "k = 10000.0"), ("c = 20.0", "c = 1000000.0"),
+                 ("r_det = 12.0", "r_det = 1e300"), ("dt = 0.01", 'dt = 0.1\nscheme = "euler"'),
+                 ("checkpoint_every = 10.0", "checkpoint_every = 0.5")):
+        assert a in text, a
+        text = text.replace(a, b)
+    return text
 
 
 def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_written(tmp_path, capsys):
@@ -305,7 +290,7 @@ def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_wri
     from pbem.cli import main
 
     scene = tmp_path / "b.toml"
-    scene.write_text(BLOWUP_SCENE)
+    scene.write_text(blowup_scene())
     out = tmp_path / "o"
     assert main(["run", str(scene), "--out", str(out)]) == 3
     err = capsys.readouterr().err.strip().splitlines()
