@@ -18,11 +18,10 @@ import time
 import numpy as np
 from numba import njit, prange
 
-from pbem.bem.ewald import (EwaldParams, _real_err_density, _real_error, _recip_error, _solve_decay,
-                            choose_ewald, g_scale, paper_ewald)
+from pbem.bem.ewald import (_TWO_OVER_SQRTPI, EwaldParams, _real_err_density, _real_error,
+                            _recip_error, _solve_decay, choose_ewald, g_scale, paper_ewald)
 from pbem.parameters import EWALD_TOL
 
-_TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
 # Below xi*r = 1 the closed form of J^I - S loses digits to cancellation (E2 - 1 = O(x^3)),
 # so a power series is used there; 24 terms reach 1e-23 at x = 1.
 _SERIES_X = 1.0

@@ -19,12 +19,6 @@ from pbem.cells.walls import CellBodies, push_out, push_out_mesh
 from pbem.scene import Scene
 
 
-def new_bond_ids(cells: C.CellSet, pos: np.ndarray, bonds: C.BondSet, ad, box):
-    """Return (ids (k, 2), distances (k,)) of the pairs that would bond with the cells at pos (n, 3)."""
-    return C.new_bonds(C.CellSet(cells.ids, pos, cells.state, cells.next_id), bonds,
-                       ad.r_ad, box, ad.pairs)
-
-
 def bond_events(st: RunState, brk: np.ndarray, form: np.ndarray, ad, box) -> tuple[int, int]:
     """Break the bonds brk (m,) and all beyond r_det; form the pairs form (k, 2) ids and all within r_ad.
 

@@ -22,7 +22,7 @@ import numpy as np
 from numba import njit, prange
 
 from pbem.cells import model as C
-from pbem.cells.events import bond_events, new_bond_ids
+from pbem.cells.events import bond_events
 from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
@@ -246,7 +246,8 @@ class Integrator:
             _, r1 = C.bond_geometry(x1, rows, box)
             cross = (r1 > ad.r_det) & (r0 <= ad.r_det)
             th_b[cross] = (ad.r_det - r0[cross]) / (r1[cross] - r0[cross])
-        ids, d1 = new_bond_ids(cells, x1, bonds, ad, box)
+        ids, d1 = C.new_bonds(C.CellSet(cells.ids, x1, cells.state, cells.next_id), bonds,
+                              ad.r_ad, box, ad.pairs)
         th_f = np.zeros(len(ids))
         if len(ids):
             _, d0 = C.bond_geometry(cells.pos, cells.rows(ids), box)
