@@ -35,7 +35,7 @@ BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bo
 _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
-SCHEMES = ("rk2", "euler")
+SCHEMES = ("rk2", "ros2", "euler")
 
 DEFAULT_TOL = EWALD_TOL
 DEFAULT_SIZE = 1.5

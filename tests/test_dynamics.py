@@ -114,13 +114,31 @@ class TestRK2Order:
         run_steps(dyn, st, int(round(T / dt)))
         return abs(cell_x(st, 1) - single_bond_exact(T, k, c, r0))
 
-    @pytest.mark.parametrize("scheme, expected", [("rk2", 2.0), ("euler", 1.0)])
-    def test_order(self, scheme, expected):
-        dts = np.array([0.2, 0.1, 0.05])
+    # ros2 from dt = 0.1: at 0.2 its error (gamma = 1.7) is still pre-asymptotic (order 1.7)
+    @pytest.mark.parametrize("scheme, expected, dt0", [("rk2", 2.0, 0.2), ("ros2", 2.0, 0.1),
+                                                       ("euler", 1.0, 0.2)])
+    def test_order(self, scheme, expected, dt0):
+        dts = dt0 * np.array([1.0, 0.5, 0.25])
         errs = np.array([self._error(scheme, dt) for dt in dts])
         rate = observed_order(dts, np.array(errs))
         print(f"{scheme}: dt {dts} errors {errs} observed order {rate:.2f}")
         assert abs(rate - expected) < 0.2, f"observed order {rate:.2f}, expected {expected}"
+
+
+class TestStiffBond:
+    """ros2 on a bond far stiffer than its step: k* = 1e4 (lambda dt = 530 at dt = 1), the exact creep."""
+
+    @pytest.mark.parametrize("c", [20.0, 1e5])
+    def test_creep_at_dt_1(self, c):
+        k, r0, dt, T = 1e4, 2.5, 1.0, 10.0
+        dyn, st = make(bond_scene(k, c, r0, dt=dt, t_end=T, scheme="ros2"))
+        worst = 0.0
+        for _ in range(int(T / dt)):
+            run_steps(dyn, st, 1)
+            worst = max(worst, abs(cell_x(st, 1) - single_bond_exact(st.step * dt, k, c, r0)))
+        print(f"k* = {k:g}, c* = {c:g}, dt = {dt}: largest |r - r_exact| {worst:.2e} a")
+        assert worst < 1e-3, worst
+        assert st.bonds.m == 1
 
 
 class TestLocatedEvents:

@@ -2,8 +2,8 @@
 
 `Dynamics(scene, flow)` builds them for a scene; the loop (sim.run) calls
 `dyn.integrator.advance(state)` once per step and `dyn.events(state)` between steps. The
-integrator is an object behind that one call, chosen by time.scheme (INTEGRATORS;
-cells.step.Integrator for both of today's schemes).
+integrator is an object behind that one call, chosen by time.scheme (INTEGRATORS:
+cells.step.Integrator for rk2 and euler, cells.implicit.Ros2Integrator for ros2).
 """
 
 from __future__ import annotations
@@ -12,6 +12,7 @@ import dataclasses
 
 from pbem.cells.events import Events
 from pbem.cells.flow import coupled_mobility
+from pbem.cells.implicit import Ros2Integrator
 from pbem.cells.state import RunState
 from pbem.cells.step import Integrator
 from pbem.cells.walls import CellBodies
@@ -21,7 +22,7 @@ from pbem.scene import Scene
 # advance(state) (one step dt, topology frozen), take_pending() (bond events located within
 # it), counts / timers, last_max_speed / last_substeps (the series row), and for the
 # stiffness warning substeps(state), check_stiffness(state), warn, stiff_warned.
-INTEGRATORS = {"rk2": Integrator, "euler": Integrator}
+INTEGRATORS = {"rk2": Integrator, "ros2": Ros2Integrator, "euler": Integrator}
 
 
 class Dynamics:

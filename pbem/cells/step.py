@@ -123,7 +123,7 @@ class Integrator:
         gq = float((q * gain).max()) if gain is not None and len(q) else float(q_max)
         return q_max, gq * self.ad.k * self.mobility + self.ad.k / self.ad.c
 
-    def cluster_gain(self, st: RunState) -> np.ndarray:
+    def cluster_gain(self, st: RunState, margin: float = CLUSTER_MARGIN) -> np.ndarray:
         """Return the gain g (n,) >= 1 of each cell's mobility in the multirate step's local part.
 
         The local part moves a bonded cell with g/(6 pi a) times its bond force, and the
@@ -131,8 +131,8 @@ class Integrator:
         order. In the stiff limit a mode of the mobility M is then damped if M < 2 g/(6 pi a)
         (in the sense of quadratic forms), where with g = 1 only modes with less than twice
         the self-mobility are: a dense cluster moved by its own flow is not. g is Gershgorin's
-        bound on RPY's M over the bonded cells within time.cluster_radius, times 0.6 for a
-        margin over the 1/2: g_i = max(1, 0.6 (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
+        bound on RPY's M over the bonded cells within time.cluster_radius, times margin (0.6
+        over the 1/2): g_i = max(1, margin (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
         "Cluster gain"). time.cluster_radius = 0: g = 1.
         """
         g = np.ones(st.cells.n)
@@ -144,7 +144,7 @@ class Integrator:
         Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
         row = np.zeros(len(car))
         cluster_row_bound(np.ascontiguousarray(st.cells.pos[car]), self.radius, rc, Ly, Lz, row)
-        g[car] = np.maximum(1.0, CLUSTER_MARGIN * (1.0 + row))
+        g[car] = np.maximum(1.0, margin * (1.0 + row))
         self.timers["bonds_s"] += time.perf_counter() - t0
         return g
 
@@ -173,7 +173,7 @@ class Integrator:
         tol = self.scene.time.tol
         self.last_max_speed, self.last_substeps = 0.0, 0  # over this step's sub-steps
         t = self.scene.time.at(st.step)
-        if tol <= 0 or self.scene.time.scheme != "rk2":
+        if tol <= 0 or self.scene.time.scheme == "euler":
             x1, s1, err = self._try(st, self.dt)
             self._take(st, x1, s1, err, self.dt, t)
             return

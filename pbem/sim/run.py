@@ -29,7 +29,7 @@ RUN_FILE = "run.h5"
 
 # what a restart may change: the end time, and the step control (a new trajectory from the
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
-RESTART_MAY_CHANGE = ("t_end", "tol", "cluster_radius", "locate_events")
+RESTART_MAY_CHANGE = ("t_end", "scheme", "tol", "cluster_radius", "locate_events")
 
 
 def scene_key(scene: Scene) -> str:
@@ -56,9 +56,9 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
     root = read_root_attrs(restart)
     arrays, attrs = read_checkpoint(restart)
     if root.get("scene_key") != scene_key(scene):
+        keys = ", ".join(f"time.{k}" for k in RESTART_MAY_CHANGE)
         raise InputError("--restart", f"{restart} was written for a different scene (only "
-                                      "time.t_end, time.tol, time.cluster_radius and "
-                                      "time.locate_events may change on a restart)")
+                                      f"{keys} may change on a restart)")
     t_ck = scene.time.at(int(attrs["step"]))
     if t_ck > scene.time.t_end + 1e-9:
         raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "

@@ -1,0 +1,243 @@
+"""A linearly implicit time step of the cells: ROS2, stiff bonds implicit, the flow explicit.
+
+time.scheme = "ros2". The right-hand side is the whole of eqs 2.8-2.12, y = (X, x2):
+
+    dX/dt = u(X) + F/(6 pi a),   dx2/dt = f/c,
+
+with u the flow of the walls and the other cells (cells.flow.CoupledFlow and the RPY pair
+correction; explicit, two evaluations per step as in Heun). ROS2 (Verwer, Spee, Blom and
+Hundsdorfer 1999, gamma = 1 + 1/sqrt 2) with W = I - gamma h J:
+
+    W k1 = h f(y0),   W k2 = h f(y0 + k1) - 2 k1,   y1 = y0 + (3 k1 + k2) / 2.
+
+It is second order for any W, and J here is the local part only: the bond springs and
+dashpots with the cell's mobility g/(6 pi a) (g: the cluster gain, Integrator.cluster_gain).
+In the stiff limit a mode with mobility M is damped when M < 4 gamma g/(6 pi a) = 6.8 g/(6 pi a)
+(with g = 1: any cluster whose collective mobility is under 6.8 times a cell's own), and with
+J exact (M = g/(6 pi a)) it is L-stable: bonds of any stiffness relax within one step instead of
+setting its size. The dashpots are eliminated exactly from the linear system (a bond's axial
+stiffness k becomes k/(1 + gamma h k/c)), so W's solve is over the mobile bonded cells alone:
+(G^-1 + gamma h K) kx = G^-1 r, K the bond network's stiffness (3x3 blocks: k_eff e e^T along
+the bond, max(f, 0)/r across it; symmetric positive semi-definite), solved matrix-free by
+block-Jacobi conjugate gradients (cg_solve; ~40 iterations on the run of record's t* = 1600
+state, where a sparse LU's factor alone cost 6 times the two solves).
+The error indicator is |y1 - (y0 + k1)| (ROS2 against its linearly implicit Euler stage,
+O(h^2)), in a as for rk2, and drives the same sub-steps (Integrator.advance, time.tol).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+from numba import njit, prange
+
+from pbem.cells import model as C
+from pbem.cells.periodic import separation_yz
+from pbem.cells.state import RunState
+from pbem.cells.step import Integrator, _difference
+
+from pbem.numba_cache import drop_stale  # noqa: E402
+
+drop_stale(__file__, "periodic.py")  # bond_blocks compiles periodic.separation_yz
+
+GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # ROS2's gamma: L-stable with the exact Jacobian
+# ROS2 with W's mobility g/(6 pi a) damps modes of mobility below 4 gamma g/(6 pi a) in the
+# stiff limit; the gain g (Integrator.cluster_gain) is taken at this fraction of the Gershgorin
+# bound, a factor ~2 inside that limit.
+ROS2_MARGIN = 2.0 / (4.0 * GAMMA)
+CG_RTOL = 1e-10  # W's solve: relative residual (far below any step's error)
+CG_MAXIT = 2000
+
+
+@njit(cache=True, parallel=True)
+def bond_blocks(x, s, rows, rest, k, keff, Ly, Lz, B):
+    """Fill B (m, 3, 3) with each bond's stiffness block k_eff e e^T + max(f, 0)/r (I - e e^T)."""
+    for b in prange(rows.shape[0]):
+        dx, dy, dz = separation_yz(x, rows[b, 0], rows[b, 1], Ly, Lz)
+        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        r = max(r, 1e-300)
+        e0, e1, e2 = dx / r, dy / r, dz / r
+        ft = max(C.tension(r, rest[b], s[b], k), 0.0) / r
+        e = (e0, e1, e2)
+        for p in range(3):
+            for q in range(3):
+                B[b, p, q] = (keff - ft) * e[p] * e[q] + (ft if p == q else 0.0)
+
+
+@njit(cache=True, parallel=True)
+def _apply(v, d, ptr, ends, rows, B, carry, gh, out):
+    """Set out (n, 3) to W' v: d_i v_i + gh sum over i's bonds of B_b (v_i - v_other) (carry rows)."""
+    for i in prange(v.shape[0]):
+        o0, o1, o2 = d[i] * v[i, 0], d[i] * v[i, 1], d[i] * v[i, 2]
+        if carry[i]:
+            for e in ends[ptr[i]:ptr[i + 1]]:
+                b = e >> 1
+                j = rows[b, 1] if (e & 1) == 0 else rows[b, 0]
+                w0, w1, w2 = v[i, 0], v[i, 1], v[i, 2]
+                if carry[j]:
+                    w0 -= v[j, 0]
+                    w1 -= v[j, 1]
+                    w2 -= v[j, 2]
+                o0 += gh * (B[b, 0, 0] * w0 + B[b, 0, 1] * w1 + B[b, 0, 2] * w2)
+                o1 += gh * (B[b, 1, 0] * w0 + B[b, 1, 1] * w1 + B[b, 1, 2] * w2)
+                o2 += gh * (B[b, 2, 0] * w0 + B[b, 2, 1] * w1 + B[b, 2, 2] * w2)
+        out[i, 0], out[i, 1], out[i, 2] = o0, o1, o2
+
+
+@njit(cache=True, parallel=True)
+def _block_jacobi(d, ptr, ends, B, carry, gh, P):
+    """Fill P (n, 3, 3) with the inverses of W's diagonal blocks d_i I + gh sum_b B_b."""
+    for i in prange(d.shape[0]):
+        a = np.zeros((3, 3))
+        for p in range(3):
+            a[p, p] = d[i]
+        if carry[i]:
+            for e in ends[ptr[i]:ptr[i + 1]]:
+                a += gh * B[e >> 1]
+        P[i] = np.linalg.inv(a)
+
+
+@njit(cache=True, parallel=True)
+def _dot(a, b):
+    """Return sum(a * b) over (n, 3) arrays."""
+    s = 0.0
+    for i in prange(a.shape[0]):
+        s += a[i, 0] * b[i, 0] + a[i, 1] * b[i, 1] + a[i, 2] * b[i, 2]
+    return s
+
+
+@njit(cache=True, parallel=True)
+def _precondition(P, r, z):
+    """Set z (n, 3) to the block-diagonal P (n, 3, 3) times r."""
+    for i in prange(r.shape[0]):
+        for p in range(3):
+            z[i, p] = P[i, p, 0] * r[i, 0] + P[i, p, 1] * r[i, 1] + P[i, p, 2] * r[i, 2]
+
+
+@njit(cache=True)
+def cg_solve(rhs, d, ptr, ends, rows, B, carry, gh, P, rtol, maxit):
+    """Return (x (n, 3), iterations) solving W' x = rhs by block-Jacobi CG to |r| <= rtol |rhs|.
+
+    W' = diag(d) + gh K (K the bond network's stiffness, blocks B (m, 3, 3) between carry
+    cells) is symmetric positive definite: d > 0 and every B_b positive semi-definite.
+    """
+    n = rhs.shape[0]
+    x = np.zeros((n, 3))
+    r = rhs.copy()
+    z = np.empty((n, 3))
+    q = np.empty((n, 3))
+    _precondition(P, r, z)
+    p = z.copy()
+    rz = _dot(r, z)
+    stop = (rtol * rtol) * _dot(rhs, rhs)
+    it = 0
+    while it < maxit and _dot(r, r) > stop:
+        _apply(p, d, ptr, ends, rows, B, carry, gh, q)
+        alpha = rz / _dot(p, q)
+        x += alpha * p
+        r -= alpha * q
+        _precondition(P, r, z)
+        rz_new = _dot(r, z)
+        p = z + (rz_new / rz) * p
+        rz = rz_new
+        it += 1
+    return x, it
+
+
+class Ros2Integrator(Integrator):
+    """One time step dt of the cells by ROS2 (module docstring); sub-steps by time.tol as rk2."""
+
+    def substeps(self, st: RunState, h: float | None = None, gain=None) -> int:
+        """Return 1: no bond sub-steps, the bonds are implicit."""
+        return 1
+
+    def check_stiffness(self, st: RunState) -> None:
+        """Do nothing: ROS2 is stable for bonds of any stiffness."""
+
+    def _gain(self, st: RunState) -> np.ndarray:
+        """Return the cells' mobility gain g (n,) in W (cluster_gain at ROS2_MARGIN)."""
+        return self.cluster_gain(st, ROS2_MARGIN)
+
+    def _solver(self, st: RunState, rows, mob, h: float, gain: np.ndarray):
+        """Return solve(rx (n, 3), rs (m,)) -> (kx (n, 3), ks (m,)) of W k = r at the step's start."""
+        t0 = time.perf_counter()
+        cells, bonds, ad = st.cells, st.bonds, self.ad
+        n, m = cells.n, bonds.m
+        gh = GAMMA * h
+        a = gh * ad.k / ad.c  # the dashpot's implicit factor
+        keff = ad.k / (1.0 + a)
+        g = np.zeros(n)
+        g[mob] = self.mobility * gain[mob]
+        carry = np.zeros(n, np.bool_)  # the unknowns of W's solve: mobile cells with a bond
+        if m:
+            carry[rows.reshape(-1)] = True
+            carry &= g > 0
+            rows = np.ascontiguousarray(rows, np.int64)
+            ptr, ends = C.incidence(rows, n)
+            Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+            B = np.empty((m, 3, 3))
+            bond_blocks(np.ascontiguousarray(cells.pos), np.ascontiguousarray(bonds.damper), rows,
+                        np.ascontiguousarray(bonds.rest), float(ad.k), float(keff), Ly, Lz, B)
+            d = np.where(carry, 1.0 / np.where(g > 0, g, 1.0), 1.0)
+            P = np.empty((n, 3, 3))
+            _block_jacobi(d, ptr, ends, B, carry, gh, P)
+            d_, r_ = C.bond_geometry(cells.pos, rows, self.box)
+            e = d_ / np.maximum(r_, 1e-300)[:, None]
+        self.timers["implicit_s"] += time.perf_counter() - t0
+
+        def solve(rx, rs):
+            if not m:
+                return rx.copy(), rs.copy()
+            t1 = time.perf_counter()
+            w = (gh * keff) * rs  # the dashpots' residual, carried into the positions
+            t = w[:, None] * e
+            rhs = np.zeros((n, 3))
+            for c in range(3):
+                rhs[:, c] = (np.bincount(rows[:, 1], weights=t[:, c], minlength=n)
+                             - np.bincount(rows[:, 0], weights=t[:, c], minlength=n))
+            rhs = np.where(carry[:, None], rhs + rx * d[:, None], 0.0)
+            y, it = cg_solve(rhs, d, ptr, ends, rows, B, carry, gh, P, CG_RTOL, CG_MAXIT)
+            kx = np.where(carry[:, None], y, rx)
+            delta = np.einsum("ij,ij->i", e, kx[rows[:, 1]] - kx[rows[:, 0]])
+            ks = (rs + (a * delta)) / (1.0 + a)
+            self.counts["cg_iterations"] += it
+            self.timers["implicit_s"] += time.perf_counter() - t1
+            return kx, ks
+
+        return solve
+
+    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (positions (n, 3), dashpots (m,), error indicator, a) after a ROS2 step h; st unchanged."""
+        cells, bonds = st.cells, st.bonds
+        mob = np.flatnonzero(cells.state != C.WALL)
+        rows = cells.rows(bonds.pairs)
+        x0, s0 = cells.pos, bonds.damper
+        gain = self._gain(st) if bonds.m else np.ones(cells.n)
+        solve = self._solver(st, rows, mob, h, gain)
+        rx, rs = self._rhs(cells, bonds, x0, s0, rows, mob, h)
+        k1x, k1s = solve(rx, rs)
+        xp, sp_ = x0 + k1x, s0 + k1s  # linearly implicit Euler: the first-order stage
+        self._push(xp, mob)
+        rx, rs = self._rhs(cells, bonds, xp, sp_, rows, mob, h)
+        k2x, k2s = solve(rx - 2.0 * k1x, rs - 2.0 * k1s)
+        x1 = x0 + 1.5 * k1x + 0.5 * k2x
+        s1 = s0 + 1.5 * k1s + 0.5 * k2s
+        self._push(x1, mob)
+        return x1, s1, self._tried(st, h, x1, xp, _difference(x1[mob], xp[mob], s1, sp_))
+
+    def _rhs(self, cells, bonds, x, s, rows, mob, h: float):
+        """Return (h dX/dt (n, 3), zero on wall cells; h dx2/dt (m,)) at a stage."""
+        v, gs = self.rates(cells, bonds, x, s, rows, mob)
+        rx = np.zeros_like(x)
+        rx[mob] = h * v
+        return rx, h * gs
+
+    def _push(self, x: np.ndarray, mob: np.ndarray) -> None:
+        """Move the mobile cells of x (in place) out of the analytic bodies (walls.push_out_rows)."""
+        if not self.bodies.analytic or not len(mob):
+            return
+        from pbem.cells.walls import push_out_rows
+        kinds, par, box = self.bodies.table[:3]
+        push_out_rows(x, mob.astype(np.int64), kinds, par, box, float(self.radius))
