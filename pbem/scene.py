@@ -27,7 +27,8 @@ _BODY_KEYS = {
 }
 _TOP_KEYS = {"domain", "ewald", "mesh", "quadrature", "bodies", "cells", "adhesion", "time",
              "output"}
-_CELLS_KEYS = {"radius", "influx_rate", "seed", "wall_adherent", "wall_adherent_file",
+_CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
+               "wall_adherent", "wall_adherent_file",
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs"}
@@ -89,6 +90,8 @@ class CellsSpec:
     wall_adherent_file: Path | None = None
     wall_adherent_dt: float | None = None  # time step of the A.1 pre-run (default time.dt)
     place: tuple[PlacedCell, ...] = ()
+    contact: float = 0.0                # steric contact stiffness k_c* (mu U); 0 = off (the paper)
+    contact_distance: float = 2.0       # centres closer than this push apart (a); default 2 radius
 
 
 @dataclass(frozen=True)
@@ -367,6 +370,14 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     radius = _num(ce.get("radius", 1.0), "cells.radius", positive=True)
     rate = _num(ce.get("influx_rate", 0.0), "cells.influx_rate", nonneg=True)
     seed = _int(ce.get("seed", 0), "cells.seed")
+    contact = _num(ce.get("contact", 0.0), "cells.contact", nonneg=True)
+    d_c = _num(ce.get("contact_distance", 2.0 * radius), "cells.contact_distance", positive=True)
+    if d_c > 2.0 * radius * (1.0 + 1e-12):
+        raise InputError("cells.contact_distance", f"must be at most 2 cells.radius = "
+                                                   f"{2.0 * radius:g} (cells touch there), got {d_c:g}")
+    if contact > 0 and time_spec.scheme != "ros2":
+        raise InputError("cells.contact", f"needs time.scheme = \"ros2\" (the contact is in its "
+                                          f"implicit part), got {time_spec.scheme!r}")
     box = scene.box
     if rate > 0 and box is None:
         raise InputError("cells.influx_rate", "needs domain.box (cells enter through the plane "
@@ -414,7 +425,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         placed.append(PlacedCell(pos, st))
     scene.cells = CellsSpec(radius=radius, influx_rate=rate, seed=seed, wall_adherent=n_wall,
                             wall_adherent_file=wfile, wall_adherent_dt=w_dt,
-                            place=tuple(placed))
+                            place=tuple(placed), contact=contact, contact_distance=d_c)
     scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w, pairs=pairs)
     scene.time = time_spec
     scene.output = OutputSpec(every=every, checkpoint_every=ck, average_from=avg)

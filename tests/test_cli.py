@@ -188,6 +188,31 @@ def _cell_scene(tmp_path, **time):
 
 
 @pytest.mark.slow
+def test_restart_changes_step_and_scheme(tmp_path):
+    """A restart may take another time.dt and time.scheme; a checkpoint off the new grid is refused."""
+    import h5py
+
+    out = tmp_path / "o"
+    r = run("run", str(_cell_scene(tmp_path, t_end=2.1)), "--out", str(out))
+    assert r.returncode == 0, r.stderr
+    before = (out / "run.h5").read_bytes()
+    r = run("run", str(_cell_scene(tmp_path, t_end=3.0, dt=0.25)), "--out", str(out),
+            "--restart", str(out / "run.h5"))  # 2.1 / 0.25 = 8.4 steps
+    assert r.returncode == 2 and r.stderr.startswith("pbem: error: time.dt") and "Traceback" not in r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1 and (out / "run.h5").read_bytes() == before
+    r = run("run", str(_cell_scene(tmp_path, t_end=3.0, dt=0.05, scheme="ros2")), "--out",
+            str(out), "--restart", str(out / "run.h5"))
+    assert r.returncode == 0, r.stderr
+    s = json.loads((out / "summary.json").read_text())["dynamics"]
+    assert s["steps_this_run"] == 18 and s["scheme"] == "ros2" and s["dt"] == 0.05
+    with h5py.File(out / "run.h5", "r") as h:
+        t = h["series/t"][()]
+        assert t[-1] == 3.0 and np.all(np.diff(t) > 0)
+        log = json.loads(h.attrs["restarts"])
+    assert log[-1]["changed"] == {"dt": [0.1, 0.05], "scheme": ["rk2", "ros2"]}, log
+
+
+@pytest.mark.slow
 def test_cell_run_outputs_restart_and_plot(tmp_path):
     """A cell run writes run.h5/.xdmf/summary/plot; refuses to overwrite; restarts; plots."""
     import h5py

@@ -141,6 +141,68 @@ class TestStiffBond:
         assert st.bonds.m == 1
 
 
+class TestContact:
+    """[cells] contact (ros2): a steric push apart closer than contact_distance, in W's implicit part."""
+
+    def test_free_pair_separates_to_contact_distance(self):
+        """Two free cells 1a apart in still fluid: they end at d_c = 2a, their centroid fixed (the
+        contact forces are equal and opposite, and both cells carry theirs into the flow)."""
+        raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
+               "cells": {"radius": 1.0, "contact": 1e3,
+                         "place": [{"position": [0.0, 0.0, 0.0]}, {"position": [0.6, 0.8, 0.0]}]},
+               "adhesion": {"k": 10.0, "c": 20.0, "r_ad": 0.5, "r_det": 12.0},
+               "time": {"t_end": 5.0, "dt": 0.1, "scheme": "ros2", "tol": 0.0},
+               "output": {"every": 5.0, "checkpoint_every": 5.0}}
+        dyn, st = make(parse_scene(raw))
+        c0 = st.cells.pos.mean(axis=0)
+        r = []
+        for _ in range(50):
+            run_steps(dyn, st, 1)
+            r.append(float(np.linalg.norm(st.cells.pos[1] - st.cells.pos[0])))
+        assert st.bonds.m == 0
+        assert abs(r[-1] - 2.0) < 1e-6, r[-5:]
+        assert max(r) < 2.0 + 1e-9, max(r)  # no overshoot past the contact (L-stable)
+        assert np.abs(st.cells.pos.mean(axis=0) - c0).max() < 1e-12
+
+    @pytest.mark.parametrize("k_c, dt", [(1e3, 0.1), (1e4, 0.5)])
+    def test_cell_held_on_wall_cell(self, k_c, dt):
+        """A free cell carried onto a wall cell by U = 1 rests where its own mobility times the
+        contact force cancels U (the wall cell carries no force into the flow):
+        r = d_c - 6 pi a U / k_c, at lambda dt = k_c dt / (6 pi a) up to 265."""
+        raw = {"domain": {"flow": [-1.0, 0.0, 0.0]},
+               "cells": {"radius": 1.0, "contact": k_c,
+                         "place": [{"position": [0.0, 0.0, 0.0], "state": "wall"},
+                                   {"position": [4.0, 0.0, 0.0]}]},
+               "adhesion": {"k": 10.0, "c": 20.0, "r_ad": 0.5, "r_det": 12.0},
+               "time": {"t_end": 20.0, "dt": dt, "scheme": "ros2", "tol": 0.0},
+               "output": {"every": 20.0, "checkpoint_every": 20.0}}
+        dyn, st = make(parse_scene(raw))
+        run_steps(dyn, st, int(round(20.0 / dt)))
+        r = float(np.linalg.norm(st.cells.pos[1] - st.cells.pos[0]))
+        exact = 2.0 - 6.0 * math.pi / k_c
+        print(f"k_c = {k_c:g}, dt = {dt}: r = {r:.9f}, exact {exact:.9f}")
+        assert abs(r - exact) < 1e-6, (r, exact)
+
+
+def test_cell_thrown_upstream_leaves_and_is_said():
+    """A free cell carried back through the inlet x = 0 is removed and counted in n_left, once said."""
+    from pbem.bem.solver import build_green
+
+    raw = {"domain": {"box": [10.0, 10.0, 10.0], "flow": [-1.0, 0.0, 0.0]}, "ewald": {"tol": 1e-4},
+           "cells": {"radius": 1.0, "place": [{"position": [0.55, 5.0, 5.0]}, {"position": [5.0, 5.0, 5.0]}]},
+           "adhesion": {"k": 10.0, "c": 20.0, "r_ad": 0.5, "r_det": 12.0},
+           "time": {"t_end": 1.0, "dt": 0.1, "tol": 0.0}, "output": {"every": 1.0}}
+    scene = parse_scene(raw)
+    said = []
+    dyn = Dynamics(scene, CoupledFlow(scene, sums=PointSums(build_green(scene), 1e-6)), warn=said.append)
+    st = initial_state(scene, None, dyn)
+    run_steps(dyn, st, 5)  # x = 0.55 - 0.5 > 0: still in
+    assert st.cells.n == 2 and st.n_left == 0
+    run_steps(dyn, st, 1)
+    assert list(st.cells.ids) == [1] and st.n_left == 1
+    assert len(said) == 1 and "cell 0 left the box upstream" in said[0], said
+
+
 class TestLocatedEvents:
     """time.locate_events: a step split at each break or formation is second order through it.
 

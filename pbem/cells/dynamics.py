@@ -42,11 +42,18 @@ class Dynamics:
         self.integrator = INTEGRATORS[scene.time.scheme](scene, flow, self.bodies,
                                                          wall_adhesion=wall_adhesion, warn=warn)
         self.step_events = Events(scene, self.bodies, wall_adhesion=wall_adhesion)
+        self.upstream_warned = False
 
     def events(self, st: RunState) -> dict:
         """Apply the between-step events at the new time; return their counts."""
         ev = self.step_events.apply(st, self.integrator.take_pending())
         it = self.integrator
+        if ev.get("upstream") and it.warn is not None and not self.upstream_warned:
+            self.upstream_warned = True
+            cid, p = self.step_events.first_upstream
+            it.warn(f"warning: at t = {self.scene.time.at(st.step):g} cell {cid} left the box "
+                    f"upstream (x = {p[0]:.3g} < 0): removed, and counted in n_left as cells "
+                    f"through the outlet are")
         if (st.bonds.m and it.warn is not None and not it.stiff_warned
                 and it.substeps(st) == 1):  # the multirate rk2 step handles stiff bonds
             it.check_stiffness(st)

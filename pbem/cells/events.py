@@ -61,6 +61,7 @@ class Events:
         self.radius = scene.cells.radius
         self.wall_adhesion = wall_adhesion
         self.timers: dict[str, float] = defaultdict(float)
+        self.first_upstream = None  # (id, position) of the first cell that left through x = 0
 
     def apply(self, st: RunState, located: dict | None = None) -> dict:
         """Apply the between-step events at the state's time; return their counts.
@@ -86,7 +87,14 @@ class Events:
         if box is not None:
             for a in (1, 2):
                 cells.pos[:, a] = np.mod(cells.pos[:, a], box[a])
-            gone = (cells.pos[:, 0] >= box[0]) & (cells.state != C.WALL)
+            # a cell leaves the box through the outlet x = Lx, or back through the inlet x = 0
+            # (thrown upstream by a cluster's flow; nothing upstream of the inlet is modelled)
+            up = (cells.pos[:, 0] < 0.0) & (cells.state != C.WALL)
+            gone = ((cells.pos[:, 0] >= box[0]) & (cells.state != C.WALL)) | up
+            ev["upstream"] = int(up.sum())
+            if up.any() and self.first_upstream is None:
+                i = int(np.flatnonzero(up)[0])
+                self.first_upstream = (int(cells.ids[i]), cells.pos[i].tolist())
             if gone.any():
                 gone_ids = cells.ids[gone]
                 cells.keep(~gone)

@@ -47,6 +47,9 @@ GAMMA = 1.0 + 1.0 / math.sqrt(2.0)  # ROS2's gamma: L-stable with the exact Jaco
 # stiff limit; the gain g (Integrator.cluster_gain) is taken at this fraction of the Gershgorin
 # bound, a factor ~2 inside that limit.
 ROS2_MARGIN = 2.0 / (4.0 * GAMMA)
+# [cells] contact: the pairs within contact_distance + this (times a) at a step's start are
+# the step's contact pairs, so a pair that closes faster than this per step is missed for it
+CONTACT_MARGIN = 0.5
 CG_RTOL = 1e-10  # W's solve: relative residual (far below any step's error)
 CG_MAXIT = 2000
 
@@ -149,6 +152,41 @@ def cg_solve(rhs, d, ptr, ends, rows, B, carry, gh, P, rtol, maxit):
 class Ros2Integrator(Integrator):
     """One time step dt of the cells by ROS2 (module docstring); sub-steps by time.tol as rk2."""
 
+    def __init__(self, *args, **kw):
+        super().__init__(*args, **kw)
+        ce = self.scene.cells
+        self.k_c, self.d_c = float(ce.contact), float(ce.contact_distance)
+        self.contact = np.zeros((0, 2), np.int64)  # this step's contact pairs, rows (p, 2)
+
+    def forces(self, cells, bonds, pos, damper, rows):
+        """Return (net force F (n, 3): bonds and contacts, bond tension f (m,)) at a stage."""
+        F, f = super().forces(cells, bonds, pos, damper, rows)
+        if len(self.contact):
+            t0 = time.perf_counter()
+            F += C.contact_forces(pos, self.contact, self.d_c, self.k_c, self.box)
+            self.timers["contact_s"] += time.perf_counter() - t0
+        return F, f
+
+    def carriers(self, cells) -> np.ndarray:
+        """Return the rows whose force enters the flow: bonded cells, and free cells in contact."""
+        car = cells.state == C.BONDED
+        if len(self.contact):
+            c = np.zeros(cells.n, bool)
+            c[self.contact.reshape(-1)] = True
+            car |= c & (cells.state == C.FREE)
+        return np.flatnonzero(car)
+
+    def contact_pairs(self, st: RunState) -> np.ndarray:
+        """Return the step's contact pairs: rows (p, 2) within d_c + CONTACT_MARGIN a, not both wall cells."""
+        if self.k_c <= 0.0:
+            return np.zeros((0, 2), np.int64)
+        t0 = time.perf_counter()
+        p = C.candidate_pairs(st.cells.pos, self.d_c + CONTACT_MARGIN * self.radius, self.box)
+        s = st.cells.state
+        p = p[~((s[p[:, 0]] == C.WALL) & (s[p[:, 1]] == C.WALL))]
+        self.timers["contact_s"] += time.perf_counter() - t0
+        return p
+
     def substeps(self, st: RunState, h: float | None = None, gain=None) -> int:
         """Return 1: no bond sub-steps, the bonds are implicit."""
         return 1
@@ -160,8 +198,13 @@ class Ros2Integrator(Integrator):
         """Return the cells' mobility gain g (n,) in W (cluster_gain at ROS2_MARGIN)."""
         return self.cluster_gain(st, ROS2_MARGIN)
 
-    def _solver(self, st: RunState, rows, mob, h: float, gain: np.ndarray):
-        """Return solve(rx (n, 3), rs (m,)) -> (kx (n, 3), ks (m,)) of W k = r at the step's start."""
+    def _solver(self, st: RunState, rows, mob, h: float, gain: np.ndarray, ahead: np.ndarray):
+        """Return solve(rx (n, 3), rs (m,)) -> (kx (n, 3), ks (m,)) of W k = r at the step's start.
+
+        ahead (n, 3): the positions after an explicit Euler step; a contact is in W when it
+        pushes at the start or there (one that only starts within the step, explicit, would
+        kick the pair apart by h k_c (d_c - r)/(6 pi a) at the second stage).
+        """
         t0 = time.perf_counter()
         cells, bonds, ad = st.cells, st.bonds, self.ad
         n, m = cells.n, bonds.m
@@ -170,38 +213,51 @@ class Ros2Integrator(Integrator):
         keff = ad.k / (1.0 + a)
         g = np.zeros(n)
         g[mob] = self.mobility * gain[mob]
-        carry = np.zeros(n, np.bool_)  # the unknowns of W's solve: mobile cells with a bond
+        Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+        x0 = np.ascontiguousarray(cells.pos)
+        rows = np.ascontiguousarray(rows, np.int64).reshape(-1, 2)
+        B = np.empty((m, 3, 3))
         if m:
-            carry[rows.reshape(-1)] = True
-            carry &= g > 0
-            rows = np.ascontiguousarray(rows, np.int64)
-            ptr, ends = C.incidence(rows, n)
-            Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
-            B = np.empty((m, 3, 3))
-            bond_blocks(np.ascontiguousarray(cells.pos), np.ascontiguousarray(bonds.damper), rows,
+            bond_blocks(x0, np.ascontiguousarray(bonds.damper), rows,
                         np.ascontiguousarray(bonds.rest), float(ad.k), float(keff), Ly, Lz, B)
+            d_, r_ = C.bond_geometry(x0, rows, self.box)
+            e = d_ / np.maximum(r_, 1e-300)[:, None]
+        links = rows
+        if len(self.contact):  # the contacts pushing at the start: k_c e e^T
+            cr = np.ascontiguousarray(self.contact, np.int64)
+            Bc = np.empty((len(cr), 3, 3))
+            bond_blocks(x0, np.zeros(len(cr)), cr, np.full(len(cr), self.d_c), self.k_c,
+                        self.k_c, Ly, Lz, Bc)
+            on = ((C.bond_geometry(x0, cr, self.box)[1] < self.d_c)
+                  | (C.bond_geometry(ahead, cr, self.box)[1] < self.d_c))
+            links, B = np.concatenate([rows, cr[on]]), np.concatenate([B, Bc[on]])
+        carry = np.zeros(n, np.bool_)  # the unknowns of W's solve: mobile cells with a link
+        carry[links.reshape(-1)] = True
+        carry &= g > 0
+        if len(links):
+            ptr, ends = C.incidence(links, n)
             d = np.where(carry, 1.0 / np.where(g > 0, g, 1.0), 1.0)
             P = np.empty((n, 3, 3))
             _block_jacobi(d, ptr, ends, B, carry, gh, P)
-            d_, r_ = C.bond_geometry(cells.pos, rows, self.box)
-            e = d_ / np.maximum(r_, 1e-300)[:, None]
         self.timers["implicit_s"] += time.perf_counter() - t0
 
         def solve(rx, rs):
-            if not m:
+            if not len(links):
                 return rx.copy(), rs.copy()
             t1 = time.perf_counter()
-            w = (gh * keff) * rs  # the dashpots' residual, carried into the positions
-            t = w[:, None] * e
-            rhs = np.zeros((n, 3))
-            for c in range(3):
-                rhs[:, c] = (np.bincount(rows[:, 1], weights=t[:, c], minlength=n)
-                             - np.bincount(rows[:, 0], weights=t[:, c], minlength=n))
-            rhs = np.where(carry[:, None], rhs + rx * d[:, None], 0.0)
-            y, it = cg_solve(rhs, d, ptr, ends, rows, B, carry, gh, P, CG_RTOL, CG_MAXIT)
+            rhs = rx * d[:, None]
+            if m:
+                t = ((gh * keff) * rs)[:, None] * e  # the dashpots' residual, into the positions
+                for c in range(3):
+                    rhs[:, c] += (np.bincount(rows[:, 1], weights=t[:, c], minlength=n)
+                                  - np.bincount(rows[:, 0], weights=t[:, c], minlength=n))
+            rhs = np.where(carry[:, None], rhs, 0.0)
+            y, it = cg_solve(rhs, d, ptr, ends, links, B, carry, gh, P, CG_RTOL, CG_MAXIT)
             kx = np.where(carry[:, None], y, rx)
-            delta = np.einsum("ij,ij->i", e, kx[rows[:, 1]] - kx[rows[:, 0]])
-            ks = (rs + (a * delta)) / (1.0 + a)
+            ks = rs.copy()
+            if m:
+                delta = np.einsum("ij,ij->i", e, kx[rows[:, 1]] - kx[rows[:, 0]])
+                ks = (rs + (a * delta)) / (1.0 + a)
             self.counts["cg_iterations"] += it
             self.timers["implicit_s"] += time.perf_counter() - t1
             return kx, ks
@@ -215,8 +271,9 @@ class Ros2Integrator(Integrator):
         rows = cells.rows(bonds.pairs)
         x0, s0 = cells.pos, bonds.damper
         gain = self._gain(st) if bonds.m else np.ones(cells.n)
-        solve = self._solver(st, rows, mob, h, gain)
+        self.contact = self.contact_pairs(st)
         rx, rs = self._rhs(cells, bonds, x0, s0, rows, mob, h)
+        solve = self._solver(st, rows, mob, h, gain, x0 + rx)
         k1x, k1s = solve(rx, rs)
         xp, sp_ = x0 + k1x, s0 + k1s  # linearly implicit Euler: the first-order stage
         self._push(xp, mob)

@@ -135,6 +135,21 @@ def bond_forces(pos: np.ndarray, rows: np.ndarray, rest: np.ndarray, damper: np.
     return net_forces(len(pos), rows, d, r, f), f, r
 
 
+def contact_tension(r, dist, k):
+    """Return the steric contact's tension min(k (r - d_c), 0) (m,): a push apart closer than d_c.
+
+    The spring law (tension) with rest length d_c that only pushes: [cells] contact = k,
+    contact_distance = d_c (docs/dynamics.md, "Contact").
+    """
+    return np.minimum(tension(r, dist, 0.0, k), 0.0)
+
+
+def contact_forces(pos: np.ndarray, rows: np.ndarray, dist: float, k: float, box) -> np.ndarray:
+    """Return the net contact force (n, 3) of the cell row pairs rows (p, 2) at pos (n, 3)."""
+    d, r = bond_geometry(pos, rows, box)
+    return net_forces(len(pos), rows, d, r, contact_tension(r, dist, k))
+
+
 def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
     """Return all row pairs (p, 2), p[:, 0] < p[:, 1], closer than r_max (y, z periodic)."""
     from scipy.spatial import cKDTree

@@ -24,7 +24,7 @@ class RunState:
     n_entered: int = 0          # influx cells so far; the k-th enters at t = k / influx_rate
     n_detachments: int = 0      # bonds broken beyond r_det, cumulative
     n_shed: int = 0             # cells that lost their connection to the wall, cumulative
-    n_left: int = 0             # cells that left through x = Lx, cumulative
+    n_left: int = 0             # cells that left through x = Lx (or back through x = 0), cumulative
     n_pushed: int = 0           # cell centres moved out of a body, cumulative
     connected: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))  # ids
     # adaptive rk2 (cells.step.Integrator.advance): the next sub-step is dt / 2^level; streak counts the

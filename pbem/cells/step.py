@@ -93,7 +93,7 @@ class Integrator:
 
     def hydro(self, cells: C.CellSet, pos: np.ndarray, F: np.ndarray, mob: np.ndarray) -> np.ndarray:
         """Return the flow velocity (len(mob), 3) at the mobile rows: eq. 2.12 without F/(6 pi a)."""
-        car = np.flatnonzero(cells.state == C.BONDED)
+        car = self.carriers(cells)
         where = np.full(cells.n, -1, np.int64)
         where[car] = np.arange(len(car))
         v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob])
@@ -102,6 +102,10 @@ class Integrator:
             v += rpy_pair_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
             self.flow.timers["cell_cell_s"] += time.perf_counter() - t0
         return v
+
+    def carriers(self, cells: C.CellSet) -> np.ndarray:
+        """Return the rows whose force enters the flow (eq. 2.12): the bonded cells."""
+        return np.flatnonzero(cells.state == C.BONDED)
 
     def rates(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
               rows: np.ndarray, mob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

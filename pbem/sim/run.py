@@ -21,7 +21,7 @@ from pbem.cells.state import RunState, initial_state
 from pbem.errors import BlowUp, InputError, Interrupted
 from pbem.scene import Scene
 from pbem.sim.progress import Progress, StopRequest
-from pbem.sim.series import series_row, snapshot_fields
+from pbem.sim.series import Extremes, series_row, snapshot_fields
 from pbem.sim.wallcells import wall_cells, write_cell_file
 
 RUN_FILE = "run.h5"
@@ -29,12 +29,12 @@ RUN_FILE = "run.h5"
 
 # what a restart may change: the end time, and the step control (a new trajectory from the
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
-RESTART_MAY_CHANGE = ("t_end", "scheme", "tol", "cluster_radius", "locate_events")
+RESTART_MAY_CHANGE = ("t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events")
 
 
-def scene_key(scene: Scene) -> str:
-    """Return the scene as canonical JSON without the [time] keys a restart may change."""
-    raw = json.loads(json.dumps(scene.raw, default=str))
+def scene_key(scene: Scene | dict) -> str:
+    """Return the scene (or its raw TOML dict) as canonical JSON without the [time] keys a restart may change."""
+    raw = json.loads(json.dumps(scene if isinstance(scene, dict) else scene.raw, default=str))
     for k in RESTART_MAY_CHANGE:
         raw.get("time", {}).pop(k, None)
     return json.dumps(raw, sort_keys=True)
@@ -55,11 +55,23 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
         raise InputError("--restart", f"{restart}: file not found")
     root = read_root_attrs(restart)
     arrays, attrs = read_checkpoint(restart)
-    if root.get("scene_key") != scene_key(scene):
+    # the key from the file's scene, not its stored scene_key: files written when fewer
+    # [time] keys could change on a restart hold a key with those keys in it
+    was_key = scene_key(json.loads(root["scene_toml"])) if "scene_toml" in root else root.get("scene_key")
+    if was_key != scene_key(scene):
         keys = ", ".join(f"time.{k}" for k in RESTART_MAY_CHANGE)
         raise InputError("--restart", f"{restart} was written for a different scene (only "
                                       f"{keys} may change on a restart)")
-    t_ck = scene.time.at(int(attrs["step"]))
+    from pbem.scene import parse_scene
+
+    was = parse_scene(json.loads(root["scene_toml"])).time
+    t_ck = was.at(int(attrs["step"]))
+    if scene.time.dt != was.dt:  # the checkpoint's step counted in the new dt
+        k = t_ck / scene.time.dt
+        if abs(k - round(k)) > 1e-6:
+            raise InputError("time.dt", f"{scene.time.dt:g}: the checkpoint at t = {t_ck:g} is "
+                                        "not on its grid (t / dt must be a whole number)")
+        attrs = {**attrs, "step": int(round(k)), "level": 0, "streak": 0, "wait": 1, "grown": 0}
     if t_ck > scene.time.t_end + 1e-9:
         raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "
                                        f"t = {t_ck:g}")
@@ -201,7 +213,10 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
     n_out = scene.output.every_steps(dt)
     n_ck = scene.output.checkpoint_steps(dt)
 
+    ext = Extremes()
+
     def output():
+        ext.row(scene.time.at(st.step), st, scene.cells.radius, scene.box)
         if rf is None:
             return
         rf.append_series(series_row(st, dyn))
@@ -237,6 +252,7 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
                 e.t_checkpoint = scene.time.at(last_ck[0])
                 raise
             st.step += 1
+            ext.step(scene.time.at(st.step), dyn.integrator.last_max_speed)
             dyn.events(st)
             max_cells = max(max_cells, st.cells.n)
             if st.step % n_out == 0:
@@ -258,7 +274,8 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
     bar.close()
     wall_s = time.perf_counter() - t0
     return {"steps": st.step - n0, "loop_s": wall_s, "max_cells": max_cells,
-            "final": series_row(st, dyn)}
+            "final": series_row(st, dyn), "extremes": ext.summary(),
+            "n_pushed": st.n_pushed}
 
 
 def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float, wsrc: str) -> dict:
@@ -287,6 +304,8 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
         "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
         "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
+        # this run's (since its start or restart): speeds over every step, the rest at output rows
+        "extremes": loop["extremes"], "n_pushed": loop["n_pushed"],  # out of the bodies, all time
         "point_sums": flow.sums.describe() if flow.sums else None,
         "node_point_sums": (flow.node_sums.describe()
                             if flow.node_sums is not None and flow.node_sums is not flow.sums else None),

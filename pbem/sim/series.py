@@ -37,3 +37,44 @@ def snapshot_fields(st: RunState, ad, box) -> tuple[dict, dict]:
     F, f, r = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, ad.k, box)
     conn = np.isin(cells.ids, st.connected).astype(np.int8)
     return {"force": F, "connected": conn}, {"tension": f, "length": r}
+
+
+def crowding(st: RunState, radius: float, box) -> tuple[int, float]:
+    """Return (most bonds on a non-wall cell, closest centre distance of two cells within 2 radius, else inf)."""
+    cells = st.cells
+    q = 0
+    if st.bonds.m:
+        cnt = np.bincount(cells.rows(st.bonds.pairs).reshape(-1), minlength=cells.n)
+        cnt[cells.state == C.WALL] = 0
+        q = int(cnt.max())
+    p = C.candidate_pairs(cells.pos, 2.0 * radius, box)
+    d = C.bond_geometry(cells.pos, p, box)[1] if len(p) else np.zeros(0)
+    return q, float(d.min()) if len(d) else float("inf")
+
+
+class Extremes:
+    """The largest cell speed over every step, and at output rows the most bonds on a cell and the
+    closest pair of cells, with their times (summary.json: dynamics.extremes)."""
+
+    def __init__(self):
+        self.v, self.t_v = 0.0, None
+        self.q, self.t_q = 0, None
+        self.d, self.t_d = float("inf"), None
+
+    def step(self, t: float, v: float) -> None:
+        if v > self.v:
+            self.v, self.t_v = v, t
+
+    def row(self, t: float, st: RunState, radius: float, box) -> None:
+        q, d = crowding(st, radius, box)
+        if q > self.q:
+            self.q, self.t_q = q, t
+        if d < self.d:
+            self.d, self.t_d = d, t
+
+    def summary(self) -> dict:
+        return {"max_speed": self.v, "max_speed_t": self.t_v, "max_bonds_on_cell": self.q,
+                "max_bonds_t": self.t_q,
+                "min_pair_distance": self.d if np.isfinite(self.d) else None,
+                "min_pair_t": self.t_d}
+
