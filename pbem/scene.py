@@ -33,7 +33,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs"}
 BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events"}
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "ros2", "euler")
@@ -117,6 +117,8 @@ class TimeSpec:
     tol: float = 0.2  # rk2: largest error indicator per sub-step, a; 0 = fixed steps dt
     cluster_radius: float = 0.0  # rk2: cells within it set the local mobility gain, a; 0 = off
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
+    speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;
+    # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)
 
     @property
     def n_steps(self) -> int:
@@ -336,8 +338,11 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     locate = tm.get("locate_events", TimeSpec.locate_events)
     if not isinstance(locate, bool):
         raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
+    vlim = None
+    if "speed_limit" in tm:
+        vlim = _num(tm["speed_limit"], "time.speed_limit", positive=True)
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
-                         locate_events=locate)
+                         locate_events=locate, speed_limit=vlim)
 
     out = _table(raw.get("output", {}), "output")
     _check_keys(out, _OUTPUT_KEYS, "output.")

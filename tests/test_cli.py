@@ -26,6 +26,19 @@ BAD = {
     "missing_file": ('[[bodies]]\nkind = "mesh"\nfile = "missing.msh"\n', "bodies[0].file"),
     "not_toml": ('[domain\nbox = 1\n', "scene.toml"),
 }
+# the time step's and the contact's keys (issue 19), on a one-cell scene
+_CELL = '[[cells.place]]\nposition = [0.0, 0.0, 0.0]\n[output]\nevery = 1.0\n'
+BAD.update({
+    "negative_tol": (_CELL + '[time]\nt_end = 1.0\ntol = -0.1\n', "time.tol"),
+    "unknown_scheme": (_CELL + '[time]\nt_end = 1.0\nscheme = "rk4"\n', "time.scheme"),
+    "contact_negative": (_CELL.replace("[output]", "[cells]\ncontact = -1.0\n[output]")
+                         + '[time]\nt_end = 1.0\nscheme = "ros2"\n', "cells.contact"),
+    "contact_too_far": (_CELL.replace("[output]", "[cells]\ncontact = 1e3\ncontact_distance = 3.0\n[output]")
+                        + '[time]\nt_end = 1.0\nscheme = "ros2"\n', "cells.contact_distance"),
+    "contact_explicit": (_CELL.replace("[output]", "[cells]\ncontact = 1e3\n[output]")
+                         + '[time]\nt_end = 1.0\n', "cells.contact"),
+    "speed_limit": (_CELL + '[time]\nt_end = 1.0\nspeed_limit = -5\n', "time.speed_limit"),
+})
 
 
 @pytest.mark.parametrize("name", sorted(BAD))
@@ -305,23 +318,30 @@ def blowup_scene() -> str:
     return text
 
 
-def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_written(tmp_path, capsys):
+@pytest.mark.parametrize("limit, said", [
+    ("", "moved at"),  # time.speed_limit's default, 1000 |v_inf|, comes first
+    ("speed_limit = 1e300\n", "cell 1 moved to")])  # then only BLOWUP_BOUND (or NaN) stops it
+def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_written(
+        tmp_path, capsys, limit, said):
     """Forward Euler at lambda dt = 53 on a bond that never breaks grows x52 per step (exact
-    property of the scheme): the run stops at the step that takes a cell past BLOWUP_BOUND,
-    says so in one line, and run.h5 ends at the last finite checkpoint and output row."""
+    property of the scheme): the run stops at the step that takes a cell beyond
+    time.speed_limit, or past BLOWUP_BOUND, says so in one line naming the cell, and run.h5
+    ends at the last finite checkpoint and output row."""
     import h5py
 
     from pbem.cells.step import BLOWUP_BOUND
     from pbem.cli import main
 
     scene = tmp_path / "b.toml"
-    scene.write_text(blowup_scene())
+    scene.write_text(blowup_scene().replace('scheme = "euler"', 'scheme = "euler"\n' + limit))
     out = tmp_path / "o"
     assert main(["run", str(scene), "--out", str(out)]) == 3
     err = capsys.readouterr().err.strip().splitlines()
     assert "Traceback" not in "\n".join(err)
     last = err[-1]
-    assert last.startswith("pbem: blow-up in the step from t = ") and "cell 1 moved to" in last, last
+    assert last.startswith("pbem: blow-up in the step from t = ") and said in last, last
+    if limit == "":
+        assert "cell 1 at [" in last and "beyond time.speed_limit = 1000" in last, last
     t_blow = float(last.split("from t = ")[1].split(":")[0])
     t_ck = float(last.split("keeps the checkpoint at t = ")[1].split(" ")[0])
     assert 0.0 < t_blow < 30.0 and t_blow - 0.5 < t_ck <= t_blow, last

@@ -659,9 +659,11 @@ class TestDenseCluster:
 
     T = 2.0
 
-    def _run(self, dt, tol, cluster_radius=0.0, T=None):
+    def _run(self, dt, tol, cluster_radius=0.0, T=None, scheme="rk2"):
         T = T or self.T
-        dyn, st = make(parse_scene(cluster_raw(dt, tol, T, cluster_radius=cluster_radius)))
+        raw = cluster_raw(dt, tol, T, cluster_radius=cluster_radius)
+        raw["time"]["scheme"] = scheme
+        dyn, st = make(parse_scene(raw))
         run_steps(dyn, st, int(round(T / dt)))
         return st, dyn
 
@@ -677,8 +679,18 @@ class TestDenseCluster:
         return refs[T]
 
     def test_plain_fixed_steps_diverge(self):
-        st, _ = self._run(0.05, 0.0, cluster_radius=0.0)
-        assert np.abs(st.cells.pos - self.reference()).max() > 10.0
+        """Plain multirate rk2 at fixed dt = 0.05 is unstable here: the run stops (time.speed_limit)."""
+        from pbem.errors import BlowUp
+
+        with pytest.raises(BlowUp, match="beyond time.speed_limit = 1000"):
+            self._run(0.05, 0.0, cluster_radius=0.0)
+
+    def test_ros2_fixed_steps_hold(self):
+        """ros2 with the cluster gain holds the dense cluster at fixed dt = 0.05 (rk2 without it diverges)."""
+        st, dyn = self._run(0.05, 0.0, cluster_radius=4.0, scheme="ros2")
+        err = np.abs(st.cells.pos - self.reference()).max()
+        print(f"ros2, gain, fixed dt = 0.05: error {err:.3g} a")
+        assert err < 0.1, err
 
     def test_adaptive_steps_hold(self):
         st, dyn = self._run(0.05, 0.2, cluster_radius=0.0)

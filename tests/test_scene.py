@@ -123,6 +123,8 @@ def dyn(**kw):
     (lambda s: s["time"].update(tol="big"), "time.tol"),
     (lambda s: s["time"].update(cluster_radius=-1.0), "time.cluster_radius"),
     (lambda s: s["time"].update(scheme="implicit"), "time.scheme"),
+    (lambda s: s["time"].update(speed_limit=0.0), "time.speed_limit"),
+    (lambda s: s["time"].update(speed_limit="fast"), "time.speed_limit"),
     (lambda s: s["time"].update(scheme="ros2", tol=-1e-3), "time.tol"),
     (lambda s: s["cells"].update(contact=1e3), "cells.contact"),  # rk2: needs ros2
     (lambda s: (s["time"].update(scheme="ros2"), s["cells"].update(contact=-1.0)), "cells.contact"),

@@ -29,7 +29,9 @@ from __future__ import annotations
 
 import math
 import time
+from contextlib import contextmanager
 
+import numba
 import numpy as np
 from numba import njit, prange
 
@@ -50,6 +52,11 @@ ROS2_MARGIN = 2.0 / (4.0 * GAMMA)
 # [cells] contact: the pairs within contact_distance + this (times a) at a step's start are
 # the step's contact pairs, so a pair that closes faster than this per step is missed for it
 CONTACT_MARGIN = 0.5
+# W's solve runs its compiled loops on one thread below this many links (bonds + contacts):
+# each CG iteration is five parallel regions, and on a loaded 2-core machine a region's
+# threads wait for each other (the single bond: 4.2 ms per step on one thread, 379 ms on
+# two while other runs shared the cores, 2026-12-18)
+PARALLEL_MIN_LINKS = 4096
 CG_RTOL = 1e-10  # W's solve: relative residual (far below any step's error)
 CG_MAXIT = 2000
 
@@ -149,6 +156,18 @@ def cg_solve(rhs, d, ptr, ends, rows, B, carry, gh, P, rtol, maxit):
     return x, it
 
 
+@contextmanager
+def _threads_for(n_links: int):
+    """Run the enclosed compiled loops on one thread when there are few links (PARALLEL_MIN_LINKS)."""
+    nt = numba.get_num_threads()
+    if n_links < PARALLEL_MIN_LINKS and nt > 1:
+        numba.set_num_threads(1)
+    try:
+        yield
+    finally:
+        numba.set_num_threads(nt)
+
+
 class Ros2Integrator(Integrator):
     """One time step dt of the cells by ROS2 (module docstring); sub-steps by time.tol as rk2."""
 
@@ -238,7 +257,8 @@ class Ros2Integrator(Integrator):
             ptr, ends = C.incidence(links, n)
             d = np.where(carry, 1.0 / np.where(g > 0, g, 1.0), 1.0)
             P = np.empty((n, 3, 3))
-            _block_jacobi(d, ptr, ends, B, carry, gh, P)
+            with _threads_for(len(links)):
+                _block_jacobi(d, ptr, ends, B, carry, gh, P)
         self.timers["implicit_s"] += time.perf_counter() - t0
 
         def solve(rx, rs):
@@ -252,7 +272,8 @@ class Ros2Integrator(Integrator):
                     rhs[:, c] += (np.bincount(rows[:, 1], weights=t[:, c], minlength=n)
                                   - np.bincount(rows[:, 0], weights=t[:, c], minlength=n))
             rhs = np.where(carry[:, None], rhs, 0.0)
-            y, it = cg_solve(rhs, d, ptr, ends, links, B, carry, gh, P, CG_RTOL, CG_MAXIT)
+            with _threads_for(len(links)):
+                y, it = cg_solve(rhs, d, ptr, ends, links, B, carry, gh, P, CG_RTOL, CG_MAXIT)
             kx = np.where(carry[:, None], y, rx)
             ks = rs.copy()
             if m:

@@ -42,6 +42,10 @@ MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)st
 # a (positions, dashpot extensions): no run's cells get this far; beyond it the pair searches
 # and point sums overflow. A step that takes a value past it (or to NaN or inf) is a blow-up.
 BLOWUP_BOUND = 1e12
+# time.speed_limit's default, in |domain.flow|: cells go with the flow, at a few |v_inf| in the
+# pillars' gaps (3.8 on the paper scene); the collapsing clusters of an unstable step threw
+# them at 400-650 |v_inf| (issue 19), a dense plug's stressed cells reach ~50
+SPEED_LIMIT_FLOW = 1000.0
 
 
 class Integrator:
@@ -75,6 +79,10 @@ class Integrator:
         self.pending = {"broken": 0, "formed": 0}  # bond events located within the last step
         self.timers: dict[str, float] = defaultdict(float)
         self.tol_warned = self.fast_warned = self.stiff_warned = False
+        vinf = float(np.linalg.norm(scene.flow))
+        lim = scene.time.speed_limit
+        self.speed_limit = float(lim) if lim is not None else (
+            SPEED_LIMIT_FLOW * vinf if vinf > 0 else math.inf)
         self.on_try: list = []
         self.on_commit: list = []
 
@@ -272,6 +280,13 @@ class Integrator:
             hook(st, x1, s1, err, h)
         mob = np.flatnonzero(st.cells.state != C.WALL)
         self._speed(st.cells.pos, x1, mob, st, h)
+        if self.last_max_speed > self.speed_limit:
+            v = np.sqrt(((x1[mob] - st.cells.pos[mob]) ** 2).sum(axis=1)) / h
+            i = int(mob[np.argmax(v)])
+            raise BlowUp(self.scene.time.at(st.step),
+                         f"cell {int(st.cells.ids[i])} at {np.round(st.cells.pos[i], 3).tolist()} "
+                         f"moved at {float(v.max()):.3g} a per unit time, beyond time.speed_limit "
+                         f"= {self.speed_limit:g}")
         st.cells.pos, st.bonds.damper = x1, s1
         self.last_error = err
         self.last_substeps += 1

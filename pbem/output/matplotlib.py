@@ -218,3 +218,37 @@ def plot_convergence(rows, key, ref_name, order, path: Path,
     fig.savefig(tmp, format="png")
     plt.close(fig)
     tmp.replace(path)
+
+
+def plot_work_precision(panels: list[tuple[str, dict[str, list[tuple[float, float, str]]]]],
+                        path: Path) -> None:
+    """Draw error against wall time (log-log), one panel per problem and one line per scheme.
+
+    panels: [(title, {label: [(seconds, error, point label), ...]})].
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, len(panels), figsize=(4.6 * len(panels), 4.0), dpi=110,
+                             squeeze=False)
+    for ax, (title, lines) in zip(axes[0], panels):
+        for label, pts in lines.items():
+            pts = [p for p in pts if p[1] > 0 and np.isfinite(p[1])]
+            if not pts:
+                continue
+            t, e, names = zip(*pts)
+            ax.loglog(t, e, "o-" if "dt" in label else "s--", label=label, ms=4)
+            for ti, ei, ni in pts:
+                ax.annotate(ni, (ti, ei), textcoords="offset points", xytext=(4, 3), fontsize=6)
+        ax.grid(True, which="both", alpha=0.3)
+        ax.set_xlabel("wall time of the stepping (s)")
+        ax.set_ylabel("error (a)")
+        ax.set_title(title, fontsize=9)
+        ax.legend(fontsize=7)
+    fig.tight_layout()
+    tmp = path.with_name("." + path.name)
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    tmp.replace(path)
