@@ -161,9 +161,9 @@ def paper_problem():
 
     def make(scheme, dt, tol):
         s = base
-        for k, v in (("time.scheme", scheme), ("time.dt", dt), ("time.tol", tol),
-                     ("time.t_end", T), ("output.every", 10.0), ("output.checkpoint_every", 10.0),
-                     ("output.average_from", 0.0)):
+        for k, v in (("output.every", 10.0), ("output.checkpoint_every", 10.0),
+                     ("output.average_from", 0.0), ("time.t_end", T), ("time.scheme", scheme),
+                     ("time.dt", dt), ("time.tol", tol)):
             s = override(s, k, v)
         return stepper(s, flow, state(dt))
 
