@@ -998,3 +998,21 @@ def test_cluster_gain_bound_is_the_pair_sum():
         term = np.where(r < 2 * a, 1 - 3 * r / (16 * a), 0.75 * a / r * (2 - 4 * a * a / (3 * r * r)))
     want = np.where((r < rc) & ~np.eye(len(p), dtype=bool), term, 0.0).sum(axis=1)
     assert np.abs(out - want).max() < 1e-12 * want.max() and (r[:40, 40:80] < 2 * a).any()
+
+
+def test_ros2_stiff_limit_stability_bound():
+    """ROS2's amplification R(z, w) for a mode of true rate z = r w under W's rate w (exact
+    property of the scheme, docs/dynamics.md "Implicit bonds"): |R| <= 1 for every w in
+    [-1e6, -1e-3] while r < 4 gamma = 6.83, L-stable (R -> 0) with J exact, unstable past 4 gamma."""
+    from pbem.cells.implicit import GAMMA
+
+    def R(z, w):
+        a = z / (1 - GAMMA * w)
+        b = (z * (1 + a) - 2 * a) / (1 - GAMMA * w)
+        return 1 + 1.5 * a + 0.5 * b
+
+    w = -np.logspace(-3, 6, 2000)
+    for r in (0.5, 1.0, 3.0, 6.0, 6.8):
+        assert np.abs(R(r * w, w)).max() <= 1.0, r
+    assert abs(R(-1e9, -1e9)) < 1e-8  # exact J: L-stable
+    assert np.abs(R(7.0 * w, w)).max() > 1.1

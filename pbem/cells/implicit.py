@@ -20,7 +20,7 @@ stiffness k becomes k/(1 + gamma h k/c)), so W's solve is over the mobile bonded
 (G^-1 + gamma h K) kx = G^-1 r, K the bond network's stiffness (3x3 blocks: k_eff e e^T along
 the bond, max(f, 0)/r across it; symmetric positive semi-definite), solved matrix-free by
 block-Jacobi conjugate gradients (cg_solve; ~40 iterations on the run of record's t* = 1600
-state, where a sparse LU's factor alone cost 6 times the two solves).
+state, where a sparse LU's factor alone cost 6 times the two solves in a one-off check).
 The error indicator is |y1 - (y0 + k1)| (ROS2 against its linearly implicit Euler stage,
 O(h^2)), in a as for rk2, and drives the same sub-steps (Integrator.advance, time.tol).
 """
@@ -54,8 +54,8 @@ ROS2_MARGIN = 2.0 / (4.0 * GAMMA)
 CONTACT_MARGIN = 0.5
 # W's solve runs its compiled loops on one thread below this many links (bonds + contacts):
 # each CG iteration is five parallel regions, and on a loaded 2-core machine a region's
-# threads wait for each other (the single bond: 4.2 ms per step on one thread, 379 ms on
-# two while other runs shared the cores, 2026-12-18)
+# threads wait for each other (a one-off check, not kept: the single bond at 4.2 ms per step
+# on one thread, 379 ms on two while other runs shared the cores, 2026-12-18)
 PARALLEL_MIN_LINKS = 4096
 CG_RTOL = 1e-10  # W's solve: relative residual (far below any step's error)
 CG_MAXIT = 2000
