@@ -53,3 +53,8 @@ class QuadratureParams:
     # 0 is the paper's point coupling, whose mobility is indefinite for cells touching a
     # wall (docs/journal.md, "Dense clusters")
     cell_blob: float = 0.5
+    # a moving cell's near-wall local correction is taken at the centre of the cube of side
+    # cell_reuse (cell radii) that holds it, and kept while the cell stays in that cube
+    # (bem.wallflow.LocalRows): bonded cells in a streamer barely move between steps. 0 =
+    # evaluated at the cell every stage. Measured error and saving: docs/accuracy.md
+    cell_reuse: float = 0.0

@@ -473,7 +473,7 @@ def _parse_quadrature(q: Any) -> QuadratureParams:
             if isinstance(v, bool) or not isinstance(v, int) or not (1 <= v <= 32):
                 raise InputError(key, f"must be a whole number in [1, 32], got {v!r}")
             vals[k] = v
-        elif k == "cell_blob":
+        elif k in ("cell_blob", "cell_reuse"):
             vals[k] = _num(v, key, nonneg=True)
         elif k.endswith("_tol"):
             vals[k] = _num(v, key, positive=True)

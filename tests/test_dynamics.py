@@ -356,13 +356,15 @@ class TestThresholds:
 
 
 def box_scene(t_end=20.0, rate=4.0, dt=0.1, bodies=(), place=(), seed=3, box=(20.0, 10.0, 10.0),
-              locate=False):
+              locate=False, quadrature=None, scheme="rk2"):
     raw = {"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]},
            "ewald": {"tol": 1e-5},
            "cells": {"radius": 1.0, "influx_rate": rate, "seed": seed, "place": list(place)},
            "adhesion": {"k": 10.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
-           "time": {"t_end": t_end, "dt": dt, "locate_events": locate},
+           "time": {"t_end": t_end, "dt": dt, "locate_events": locate, "scheme": scheme},
            "output": {"every": 1.0, "checkpoint_every": 5.0}}
+    if quadrature:
+        raw["quadrature"] = dict(quadrature)
     if bodies:
         raw["bodies"] = list(bodies)
         raw["mesh"] = {"size": 2.0}
@@ -580,12 +582,16 @@ PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5
 
 
 @pytest.mark.slow
-def test_restart_with_walls_is_bit_for_bit(tmp_path, mesh_dir):
-    """Same with a pillar: LU solves every stage, wall flow, cells pushed out of the pillar."""
+@pytest.mark.parametrize("scheme,reuse", [("rk2", 0.0), ("ros2", 0.2)])
+def test_restart_with_walls_is_bit_for_bit(tmp_path, mesh_dir, scheme, reuse):
+    """Same with a pillar: LU solves every stage, wall flow, cells pushed out of the pillar; and
+    with the near-wall correction memoised per cell (quadrature.cell_reuse), which is kept
+    across steps but not in the checkpoint: the memo is a function of the positions alone."""
     place = [{"position": [7.0, 4.0, 2.0], "state": "wall"},
              {"position": [7.0, 6.0, 6.0], "state": "wall"},
              {"position": [5.5, 4.5, 2.5], "state": "free"}]
-    kw = dict(rate=4.0, bodies=[PILLAR], place=place, dt=0.1)
+    kw = dict(rate=4.0, bodies=[PILLAR], place=place, dt=0.1, scheme=scheme,
+              quadrature={"cell_reuse": reuse} if reuse else None)
     full, half = tmp_path / "full", tmp_path / "half"
     run_dynamic(box_scene(t_end=6.0, **kw), full, progress=lambda m: None)
     run_dynamic(box_scene(t_end=3.0, **kw), half, progress=lambda m: None)

@@ -35,6 +35,7 @@ def base(**kw):
     (lambda s: s.update(ewald={"tol": 0.5}), "ewald.tol"),
     (lambda s: s.update(ewald={"xi": 0.0}), "ewald.xi"),
     (lambda s: s.update(quadrature={"cell_blob": -0.5}), "quadrature.cell_blob"),
+    (lambda s: s.update(quadrature={"cell_reuse": -0.1}), "quadrature.cell_reuse"),
     (lambda s: s.update(quadrature={"wall_sum_tol": 0.0}), "quadrature.wall_sum_tol"),
     (lambda s: s.update(quadrature={"response_sum_tol": 1.0}), "quadrature.response_sum_tol"),
     (lambda s: s.update(quadrature={"wall_local_ratio": 1.0}), "quadrature.wall_local_ratio"),

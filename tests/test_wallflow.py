@@ -377,3 +377,45 @@ def test_velocity_with_base_is_velocity_of_the_sum(periodic_case, free_case):
     wfr.set_base(ff)
     assert np.abs(wfr.velocity_with_base(xf, 0.5 * ff) - wfr.velocity(xf, 1.5 * ff)).max() \
         < 1e-12 * np.abs(wfr.velocity(xf, 1.5 * ff)).max()
+
+
+def test_local_rows_are_the_correction_at_the_cube_centre(periodic_case):
+    """LocalRows: at a point the correction equals local_correction at the centre of its cube of side
+    reuse (to rounding, for f0 + fc and for f0 alone); a point that stays in its cube reuses its rows
+    (none rebuilt), one that leaves is rebuilt; forgotten keys are dropped; within a cube the error
+    against the correction at the point itself is below reuse times its largest gradient."""
+    from pbem.bem.wallflow import LocalRows
+    m, g, f0 = periodic_case
+    x = shell_points(m, CENTER, RADIUS, 21, dists=(0.05, 0.3, 1.0))
+    fc = 0.2 * smooth_traction(m, CENTER + 0.4)[:, ::-1].copy()
+    wf = WallFlow(m, g, QUAD, RefSum(g))
+    wf.set_base(f0)
+    reuse = 0.01
+    rows = LocalRows(wf, reuse)
+    keys = np.arange(len(x)) * 7 + 3
+    centres = (np.floor(x / reuse) + 0.5) * reuse
+    ref = wf.local_correction(centres, f0 + fc)
+    scale = np.abs(ref).max()
+    u, _ = rows.correction(keys, x, fc)
+    assert np.abs(u - ref).max() < 1e-12 * scale
+    assert rows.built == len(x) and rows.reused == 0
+    # the same cubes, shuffled order, f0 alone: all reused
+    perm = np.random.default_rng(0).permutation(len(x))
+    y = centres[perm] + 0.3 * reuse * np.sin(np.arange(len(x)))[:, None]
+    u2, _ = rows.correction(keys[perm], y, None)
+    assert rows.built == len(x) and rows.reused == len(x)
+    assert np.abs(u2 - wf.local_correction(centres[perm], f0)).max() < 1e-12 * scale
+    # half the points move by 3 cubes, a third of the keys are forgotten
+    keep = np.arange(len(x))[: 2 * len(x) // 3]
+    z = x[keep].copy()
+    z[::2] += 3 * reuse
+    u3, _ = rows.correction(keys[keep], z, fc)
+    assert rows.built == len(x) + len(keep[::2]) and len(rows.keys) == len(keep)
+    cz = (np.floor(z / reuse) + 0.5) * reuse
+    assert np.abs(u3 - wf.local_correction(cz, f0 + fc)).max() < 1e-12 * scale
+    # against the correction at the point itself: within a cube, |du| <= (sqrt 3 / 2) reuse |grad|
+    exact = wf.local_correction(z, f0 + fc)
+    d = 1e-3
+    grad = max(np.abs(wf.local_correction(z + d * e, f0 + fc) - exact).max() / d for e in np.eye(3))
+    err = np.abs(u3 - exact).max()
+    assert 0 < err < 1.5 * 0.87 * reuse * grad * np.sqrt(3)

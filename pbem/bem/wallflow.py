@@ -86,6 +86,7 @@ drop_stale(__file__, "kernels.py", "greens.py")
 INV8PI = 1.0 / (8.0 * math.pi)
 PREFACTOR = -INV8PI  # velocity = PREFACTOR * point_sum.evaluate(*sources(f), points) + local
 COINCIDENT = 1e-10   # a target this close to a far-rule point (in its element's diameters) is a self pair
+_NO_ROWS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 6)))  # _local_velocity mode 0
 
 
 # --------------------------------------------------------------------------- numba cores
@@ -167,8 +168,13 @@ def _subtract_far(xx, xy, xz, verts, e, bary, w, scale, with_r, vals, h, buf, to
 @njit(parallel=True, cache=True)
 def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts, areas, cents,
                     diam2, periodic, box, vals, h, rcorr, f, gs, gw, grading, mid_b, mid_w, far_b,
-                    far_w, near2, mid2, local2, coinc, u, nused, selfq):
+                    far_w, near2, mid2, local2, coinc, u, nused, selfq, mode, rptr, rnode, racc):
     """Write the local correction (P, 3) to u; nused (P,) receives the local elements per target.
+
+    mode 0: that alone. mode 1: count only (nused; no quadrature, u and selfq untouched).
+    mode 2: also the correction's rows: target p's entries rptr[p]:rptr[p+1] (3 per local
+    element, rptr from mode 1's counts) hold node rnode and the symmetric block racc
+    (xx, yy, zz, xy, xz, yz), so that u_p = -sum racc . f[rnode] (LocalRows).
 
     selfq (P,) receives the source index e * nq + q of a far-rule point within coinc * diam_e
     of the target (a self pair for the point sum), else -1.
@@ -216,6 +222,8 @@ def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts
                         if d2 >= local2 * diam2[e]:
                             continue
                         nu += 1
+                        if mode == 1:
+                            continue
                         acc[:, :] = 0.0
                         scale = areas[e] * INV8PI
                         # what kernels.velocity does with this element (the mid rule also
@@ -234,6 +242,12 @@ def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts
                                             coinc * coinc * diam2[e], acc)
                         if hit >= 0 and sq < 0:
                             sq = e * nq + hit
+                        if mode == 2:
+                            base = rptr[p] + 3 * (nu - 1)
+                            for m in range(3):
+                                rnode[base + m] = tris[e, m]
+                                for k in range(6):
+                                    racc[base + m, k] = acc[m, k]
                         for m in range(3):
                             j = tris[e, m]
                             fx = f[j, 0]
@@ -242,11 +256,33 @@ def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts
                             ux -= acc[m, 0] * fx + acc[m, 3] * fy + acc[m, 4] * fz
                             uy -= acc[m, 3] * fx + acc[m, 1] * fy + acc[m, 5] * fz
                             uz -= acc[m, 4] * fx + acc[m, 5] * fy + acc[m, 2] * fz
-        u[p, 0] = ux
-        u[p, 1] = uy
-        u[p, 2] = uz
         nused[p] = nu
-        selfq[p] = sq
+        if mode != 1:
+            u[p, 0] = ux
+            u[p, 1] = uy
+            u[p, 2] = uz
+            selfq[p] = sq
+
+
+@njit(parallel=True, cache=True)
+def _rows_apply(start, size, rnode, racc, f, u):
+    """Add to u (P, 3) the rows' correction -sum racc . f[rnode] (entries start[p]:start[p] + size[p])."""
+    for p in prange(start.shape[0]):
+        ux = 0.0
+        uy = 0.0
+        uz = 0.0
+        for q in range(start[p], start[p] + size[p]):
+            j = rnode[q]
+            fx = f[j, 0]
+            fy = f[j, 1]
+            fz = f[j, 2]
+            a = racc[q]
+            ux -= a[0] * fx + a[3] * fy + a[4] * fz
+            uy -= a[3] * fx + a[1] * fy + a[5] * fz
+            uz -= a[4] * fx + a[5] * fy + a[2] * fz
+        u[p, 0] += ux
+        u[p, 1] += uy
+        u[p, 2] += uz
 
 
 # --------------------------------------------------------------------------- helpers
@@ -254,6 +290,102 @@ def _wrap(x: np.ndarray, box: np.ndarray) -> np.ndarray:
     """Return x reduced into [0, L) per axis (np.mod can round a tiny negative up to L)."""
     y = np.mod(x, box)
     return np.where(y >= box, y - box, y)
+
+
+class LocalRows:
+    """The local correction at moving points, memoised per point on a grid of spacing `reuse` (a).
+
+    A point's correction is taken at the centre of the cube of side reuse that holds it
+    (so at most sqrt(3)/2 reuse away), where it is a fixed linear map of the nodal traction:
+    its rows (3x3 blocks on the nodes of its local elements) and the base traction's part are
+    kept per key (a cell's id) until the key's point leaves its cube. The correction is then a
+    function of the points alone, so a run restarted from a checkpoint repeats the
+    uninterrupted one bit for bit. Error: the change of the correction over that distance
+    (tools/local_reuse). Cubes are in the unwrapped coordinates the points come in. Rows live
+    in an append-only pool, compacted when over half of it is stale.
+    """
+
+    def __init__(self, wallflow: "WallFlow", reuse: float):
+        if not reuse > 0:
+            raise ValueError(f"reuse must be > 0, got {reuse!r}")
+        self.wf = wallflow
+        self.reuse = float(reuse)
+        self.keys = np.zeros(0, np.int64)  # sorted
+        self.cube = np.zeros((0, 3), np.int64)
+        self.base = np.zeros((0, 3))  # the base traction's correction at each key's cube centre
+        self.selfq = np.zeros(0, np.int64)
+        self.start = np.zeros(0, np.int64)  # each key's rows: pool entries start:start + size
+        self.size = np.zeros(0, np.int64)
+        self.rnode = np.zeros(0, np.int64)  # the pool
+        self.racc = np.zeros((0, 6))
+        self.built = 0  # rows built (cache misses) and reused, over all calls
+        self.reused = 0
+
+    def _build(self, centres: np.ndarray, f0: np.ndarray):
+        """Return (base (P, 3), selfq (P,), rptr (P + 1,), rnode, racc) of the correction at centres."""
+        wf, P = self.wf, len(centres)
+        u = np.zeros((P, 3))
+        nused = np.zeros(P, np.int64)
+        selfq = np.full(P, -1, np.int64)
+        args = (np.ascontiguousarray(centres), *wf._grid, wf._tris, wf._verts, wf._areas,
+                wf._cents, wf._diam2, wf.periodic, wf._box, wf._vals, wf._h,
+                wf.remainder_correction, f0, wf._gs, wf._gw, wf.grading, *wf._mid, *wf._far,
+                wf.quad.near_ratio ** 2, wf.quad.mid_ratio ** 2, wf.local_ratio ** 2, COINCIDENT,
+                u, nused, selfq)
+        if P and wf.mesh.n_elements:
+            _local_velocity(*args, 1, *_NO_ROWS)
+        rptr = np.zeros(P + 1, np.int64)
+        np.cumsum(3 * nused, out=rptr[1:])
+        rnode = np.zeros(rptr[-1], np.int64)
+        racc = np.zeros((rptr[-1], 6))
+        if P and wf.mesh.n_elements:
+            _local_velocity(*args, 2, rptr, rnode, racc)
+        return u, selfq, rptr, rnode, racc
+
+    def correction(self, keys: np.ndarray, points: np.ndarray, fc: np.ndarray | None):
+        """Return (local correction (P, 3) for the traction f0 + fc, self_index or None) at points (P, 3).
+
+        keys (P,): distinct integers naming the points across calls; f0 is the wall flow's
+        base traction (set_base); fc None: f0 alone. Keys not given are forgotten.
+        """
+        f0 = self.wf._base_parts("LocalRows")[0]
+        keys = np.asarray(keys, np.int64)
+        cube = np.floor(points / self.reuse).astype(np.int64)
+        order = np.argsort(keys, kind="stable")
+        k, c = keys[order], cube[order]
+        at = np.minimum(np.searchsorted(self.keys, k), max(len(self.keys) - 1, 0))
+        hit = (np.zeros(len(k), bool) if not len(self.keys)
+               else (self.keys[at] == k) & (self.cube[at] == c).all(axis=1))
+        miss = np.flatnonzero(~hit)
+        nb, ns, nptr, nnode, nacc = self._build((c[miss] + 0.5) * self.reuse, f0)
+        self.built += len(miss)
+        self.reused += len(k) - len(miss)
+        base = np.empty((len(k), 3))
+        selfq = np.empty(len(k), np.int64)
+        start = np.empty(len(k), np.int64)
+        size = np.empty(len(k), np.int64)
+        base[hit], selfq[hit] = self.base[at[hit]], self.selfq[at[hit]]
+        start[hit], size[hit] = self.start[at[hit]], self.size[at[hit]]
+        base[miss], selfq[miss] = nb, ns
+        start[miss], size[miss] = len(self.rnode) + nptr[:-1], np.diff(nptr)
+        if len(miss):
+            self.rnode = np.concatenate([self.rnode, nnode])
+            self.racc = np.concatenate([self.racc, nacc])
+        if 2 * int(size.sum()) < len(self.rnode):  # over half the pool is stale: compact it
+            ptr = np.zeros(len(k) + 1, np.int64)
+            np.cumsum(size, out=ptr[1:])
+            take = np.repeat(start - ptr[:-1], size) + np.arange(ptr[-1])
+            self.rnode, self.racc, start = self.rnode[take], self.racc[take], ptr[:-1].copy()
+        self.keys, self.cube, self.base, self.selfq = k, c, base, selfq
+        self.start, self.size = start, size
+        u = base.copy()
+        if fc is not None:
+            _rows_apply(start, size, self.rnode, self.racc, np.ascontiguousarray(fc), u)
+        out = np.empty_like(u)
+        out[order] = u
+        sq = np.empty(len(k), np.int64)
+        sq[order] = selfq
+        return out, (sq if np.any(sq >= 0) else None)
 
 
 class WallFlow:
@@ -323,6 +455,7 @@ class WallFlow:
         self._radius = self.local_ratio * float(np.sqrt(diam2.max())) if E else 0.0
         self._grid = self._build_grid(cents)
         self._base = None
+        self.rows = None  # LocalRows: the memoised local correction at keyed points (or None)
         self.setup_s = time.perf_counter() - t0
         self.last: dict = {}
 
@@ -362,7 +495,7 @@ class WallFlow:
                             self.remainder_correction, f, self._gs, self._gw, self.grading,
                             *self._mid, *self._far, self.quad.near_ratio ** 2,
                             self.quad.mid_ratio ** 2, self.local_ratio ** 2, COINCIDENT, u, nused,
-                            selfq)
+                            selfq, 0, *_NO_ROWS)
         self.last.update({"points": len(pts), "local_pairs": int(nused.sum()),
                           "coincident": int(np.count_nonzero(selfq >= 0)),
                           "local_s": time.perf_counter() - t0})
@@ -408,32 +541,34 @@ class WallFlow:
         self._base = (f0, F, ps, prep)
         self.last["set_base_s"] = time.perf_counter() - t0
 
-    def velocity_base(self, points: np.ndarray) -> np.ndarray:
+    def velocity_base(self, points: np.ndarray, keys: np.ndarray | None = None) -> np.ndarray:
         """Return velocity(points, f0) for the f0 of set_base (to the point sums' tolerance; equal bits
-        when set_base used this WallFlow's own point sum)."""
+        when set_base used this WallFlow's own point sum). keys (P,): as velocity_with_base."""
         f0 = self._base_parts("velocity_base")[0]
         pts = self._check_points(points)
         t0 = time.perf_counter()
-        loc, s = self.local_correction(pts, f0, return_self_index=True)
+        loc, s = self._local(pts, f0, None, keys)
         t1 = time.perf_counter()
         far = self._far_base(pts, s)
         self.last.update({"sources_s": 0.0, "point_sum_s": time.perf_counter() - t1,
                           "total_s": time.perf_counter() - t0})
         return PREFACTOR * far + loc
 
-    def velocity_with_base(self, points: np.ndarray, fc: np.ndarray, point_sum=None) -> np.ndarray:
+    def velocity_with_base(self, points: np.ndarray, fc: np.ndarray, point_sum=None,
+                           keys: np.ndarray | None = None) -> np.ndarray:
         """Return velocity(points, f0 + fc) (P, 3): f0's far part from set_base's grid, fc's by a point sum.
 
         One local correction for f0 + fc (it is linear in f). The far part of the correction
         traction fc (N, 3) goes through point_sum, else response_sum if set, else this
         WallFlow's point_sum. It may be looser than the base's: fc's flow is a small part of
-        the velocity (docs/performance.md).
+        the velocity (docs/performance.md). keys (P,) (distinct ints naming the points across
+        calls, e.g. cell ids): with self.rows set (LocalRows), the local correction is memoised.
         """
         f0 = self._base_parts("velocity_with_base")[0]
         pts = self._check_points(points)
         fc = self._check_f(fc)
         t0 = time.perf_counter()
-        loc, s = self.local_correction(pts, f0 + fc, return_self_index=True)
+        loc, s = self._local(pts, f0, fc, keys)
         t1 = time.perf_counter()
         far = self._far_base(pts, s)
         t2 = time.perf_counter()
@@ -445,6 +580,17 @@ class WallFlow:
         self.last.update({"sources_s": 0.0, "point_sum_s": t3 - t1, "base_s": t2 - t1,
                           "response_s": t3 - t2, "total_s": t3 - t0})
         return PREFACTOR * far + loc
+
+    def _local(self, pts: np.ndarray, f0: np.ndarray, fc, keys):
+        """Return (local correction for f0 + fc (fc None: f0), self_index): memoised by keys if self.rows."""
+        if keys is None or self.rows is None:
+            return self.local_correction(pts, f0 if fc is None else f0 + fc, return_self_index=True)
+        t0 = time.perf_counter()
+        b0, r0 = self.rows.built, self.rows.reused
+        out = self.rows.correction(keys, pts, fc)
+        self.last.update({"points": len(pts), "rows_built": self.rows.built - b0,
+                          "rows_reused": self.rows.reused - r0, "local_s": time.perf_counter() - t0})
+        return out
 
     def _base_parts(self, caller: str):
         if getattr(self, "_base", None) is None:

@@ -49,11 +49,12 @@ class CoupledFlow:
         self.counts: dict[str, int] = defaultdict(int)
 
     def velocity(self, tgt: np.ndarray, src: np.ndarray, F: np.ndarray,
-                 self_index: np.ndarray | None = None) -> np.ndarray:
+                 self_index: np.ndarray | None = None, keys: np.ndarray | None = None) -> np.ndarray:
         """Return the fluid velocity (P, 3) at tgt (P, 3) with point forces F (M, 3) at src (M, 3).
 
         self_index (P,): row of src that target p is (its own Stokeslet is left out, its
-        periodic images kept), or -1. The self-mobility F/(6 pi a) is the caller's.
+        periodic images kept), or -1. The self-mobility F/(6 pi a) is the caller's. keys (P,):
+        the targets' cell ids, for the memoised near-wall correction (quadrature.cell_reuse).
         """
         P, M = len(tgt), len(src)
         u = np.tile(self.flow, (P, 1))
@@ -79,7 +80,7 @@ class CoupledFlow:
                 # the base flow from its prepared grid; the response to the cells, if any, by
                 # the (looser) response sum
                 wf = self.wallflow
-                u += wf.velocity_with_base(tgt, fc) if M else wf.velocity_base(tgt)
+                u += wf.velocity_with_base(tgt, fc, keys=keys) if M else wf.velocity_base(tgt, keys)
                 t1 = time.perf_counter()
                 if M and self.blobs is not None:
                     # the response to the cells, blob-averaged at the force-carrying targets
@@ -138,6 +139,10 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
         t0 = time.perf_counter()
         wallflow.set_base(solver.traction0, base)
         wallflow.response_sum = response
+        if solver.quad.cell_reuse > 0:
+            from pbem.bem.wallflow import LocalRows
+
+            wallflow.rows = LocalRows(wallflow, solver.quad.cell_reuse * scene.cells.radius)
         progress(f"wall flow at cells: {n_q} far-field sources, base flow prepared in "
                  f"{time.perf_counter() - t0:.1f} s (wall_sum_tol {wtol:g}, response_sum_tol "
                  f"{solver.quad.response_sum_tol:g})")

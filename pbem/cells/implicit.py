@@ -57,7 +57,7 @@ CONTACT_MARGIN = 0.5
 # threads wait for each other (a one-off check, not kept: the single bond at 4.2 ms per step
 # on one thread, 379 ms on two while other runs shared the cores, 2026-12-18)
 PARALLEL_MIN_LINKS = 4096
-CG_RTOL = 1e-10  # W's solve: relative residual (far below any step's error)
+CG_RTOL = 1e-8  # W's solve: relative residual (1e-8 of a step's move: far below its error)
 CG_MAXIT = 2000
 
 

@@ -104,7 +104,10 @@ class Integrator:
         car = self.carriers(cells)
         where = np.full(cells.n, -1, np.int64)
         where[car] = np.arange(len(car))
-        v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob])
+        # the near-wall correction is memoised per cell (quadrature.cell_reuse), but not for
+        # the pre-run's tracers, which leave their cubes every step
+        keys = None if self.wall_adhesion else cells.ids[mob]
+        v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob], keys=keys)
         if len(car) and len(mob):
             t0 = time.perf_counter()
             v += rpy_pair_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)

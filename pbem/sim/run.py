@@ -29,20 +29,27 @@ RUN_FILE = "run.h5"
 
 # what a restart may change: the end time, and the step control (a new trajectory from the
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
-RESTART_MAY_CHANGE = ("t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events")
+# (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
+RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius",
+                      "time.locate_events", "quadrature.cell_reuse")
 
 
 def scene_key(scene: Scene | dict) -> str:
-    """Return the scene (or its raw TOML dict) as canonical JSON without the [time] keys a restart may change."""
+    """Return the scene (or its raw TOML dict) as canonical JSON without the keys a restart may change."""
     raw = json.loads(json.dumps(scene if isinstance(scene, dict) else scene.raw, default=str))
     for k in RESTART_MAY_CHANGE:
-        raw.get("time", {}).pop(k, None)
+        table, key = k.split(".")
+        raw.get(table, {}).pop(key, None)
+        if table in raw and not raw[table]:
+            del raw[table]
     return json.dumps(raw, sort_keys=True)
 
 
 def _time_controls(scene: Scene) -> dict:
-    """Return the step-control values a restart may change (RESTART_MAY_CHANGE but t_end)."""
-    return {k: getattr(scene.time, k) for k in RESTART_MAY_CHANGE if k != "t_end"}
+    """Return the step-control values a restart may change (RESTART_MAY_CHANGE but t_end), by short key."""
+    objs = {"time": scene.time, "quadrature": scene.quad}
+    return {k.split(".")[1]: getattr(objs[k.split(".")[0]], k.split(".")[1])
+            for k in RESTART_MAY_CHANGE if k != "time.t_end"}
 
 
 
@@ -59,7 +66,7 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
     # [time] keys could change on a restart hold a key with those keys in it
     was_key = scene_key(json.loads(root["scene_toml"])) if "scene_toml" in root else root.get("scene_key")
     if was_key != scene_key(scene):
-        keys = ", ".join(f"time.{k}" for k in RESTART_MAY_CHANGE)
+        keys = ", ".join(RESTART_MAY_CHANGE)
         raise InputError("--restart", f"{restart} was written for a different scene (only "
                                       f"{keys} may change on a restart)")
     from pbem.scene import parse_scene

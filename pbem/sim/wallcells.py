@@ -29,6 +29,9 @@ def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
     if not cs.wall_adherent:
         return None, "none"
     key = {k: scene.raw.get(k) for k in ("domain", "ewald", "mesh", "quadrature", "bodies")}
+    # the pre-run's tracers do not memoise the near-wall correction (Integrator.hydro)
+    quad = {k: v for k, v in (key["quadrature"] or {}).items() if k != "cell_reuse"}
+    key["quadrature"] = quad or None
     key["cells"] = {"radius": cs.radius, "influx_rate": cs.influx_rate, "seed": cs.seed,
                     "wall_adherent": cs.wall_adherent}
     key["r_ad_wall"] = scene.adhesion.r_ad_wall
