@@ -1,4 +1,4 @@
-"""Error against wall time of the time step: rk2 (multirate Heun) beside ros2 (implicit bonds).
+"""Error against wall time of the time step: rk2 (multirate Heun) beside ros2, imex2 and rosw3 (implicit bonds).
 
 Usage: NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/work_precision.py
                   [--problems bond,stiff_bond,cluster,paper]
@@ -18,6 +18,9 @@ Problems (issue 19), each run in this one process after a warm-up, timing only t
   error over the cells present in both runs at t* = 810 against ros2 at 1/8 the smallest
   step. Bond events that differ between two runs make the largest error O(a) whatever the
   step; the median is the step's own error. ~30 min.
+- paper_smooth: the same state continued 1 t* with the topology frozen (no bond events, no
+  influx): a smooth problem, so each scheme's observed order is printed (fit of log median
+  error against log dt), against rk2 at dt = 0.05/8. ~10 min.
 Writes OUT.txt (the table), OUT.json and OUT.png (error against wall time, log-log); a problem
 run again replaces its own rows. One numba thread: these problems are small, and on a shared
 2-core machine two threads wait on each other in every parallel loop (docs/journal.md).
@@ -38,8 +41,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def stepper(scene, flow=None, state=None):
-    """Return (run() -> (ids, positions, seconds), dynamics) for a scene from its initial state or `state`."""
+def stepper(scene, flow=None, state=None, events=True):
+    """Return (run() -> (ids, positions, seconds), dynamics) for a scene from its initial state or `state`.
+
+    events False: no bond events, influx or outflow between steps (the topology stays frozen)."""
     import copy
 
     from pbem.cells.dynamics import Dynamics
@@ -54,7 +59,8 @@ def stepper(scene, flow=None, state=None):
         for _ in range(n):
             dyn.integrator.advance(st)
             st.step += 1
-            dyn.events(st)
+            if events:
+                dyn.events(st)
         return st.cells.ids.copy(), st.cells.pos.copy(), time.perf_counter() - t0
 
     return run, dyn
@@ -68,7 +74,7 @@ def unbounded_flow(scene):
     return CoupledFlow(scene, sums=PointSums(build_green(scene), 1e-8))
 
 
-def sweep(make, ref_fn, dts, tols, dt_adapt, schemes=("rk2", "ros2")):
+def sweep(make, ref_fn, dts, tols, dt_adapt, schemes=("rk2", "ros2", "imex2", "rosw3")):
     """Return {label: [(seconds, error, point label, extra)]} over fixed dts and adaptive tols per scheme."""
     lines = {}
     for scheme in schemes:
@@ -108,7 +114,8 @@ def bond_problem(k=10.0, c=20.0, T=3.0, dts=(0.2, 0.1, 0.05, 0.025, 0.0125), dt_
     def err(ids, pos):
         return abs(pos[1, 0] - exact)
 
-    make("ros2", 0.1, 0.0)[0]()  # warm-up
+    for sch in ("ros2", "imex2", "rosw3"):  # warm-up
+        make(sch, 0.1, 0.0)[0]()
     make("rk2", 0.1, 0.0)[0]()
     return sweep(make, err, list(dts), [1e-2, 1e-3, 1e-4, 1e-5], dt_adapt)
 
@@ -124,8 +131,8 @@ def cluster_problem():
         s = parse_scene(raw)
         return stepper(s, unbounded_flow(s))
 
-    make("ros2", 0.05, 0.0)[0]()  # warm-up
-    make("rk2", 0.05, 0.0)[0]()
+    for sch in ("ros2", "imex2", "rosw3", "rk2"):  # warm-up
+        make(sch, 0.05, 0.0)[0]()
     ids_ref, ref, _ = make("ros2", 0.05 / 64, 0.0)[0]()
     _, ref_rk2, _ = make("rk2", 0.05 / 64, 0.0)[0]()
     print(f"  cluster reference: ros2 and rk2 at dt = 0.05/64 differ by {np.abs(ref - ref_rk2).max():.2e} a")
@@ -136,7 +143,7 @@ def cluster_problem():
     return sweep(make, err, [0.2, 0.1, 0.05, 0.025, 0.0125], [0.5, 0.2, 0.05, 0.01], 0.2)
 
 
-def paper_problem():
+def paper_problem(span=10.0, events=True):
     from pbem.cells import model as C
     from pbem.cells.flow import build_flow
     from pbem.cells.state import RunState
@@ -148,7 +155,7 @@ def paper_problem():
     base = scene_of(src)
     snap = read_snapshot(src, nearest_snapshot(src, 800.0))
     L = snap.extra_bonds["length"] - snap.extra_bonds["tension"] / base.adhesion.k
-    t0, T = float(snap.t), float(snap.t) + 10.0
+    t0, T = float(snap.t), float(snap.t) + span
     solver, flow = build_flow(base, progress=lambda m: None)
 
     def state(dt):
@@ -161,18 +168,21 @@ def paper_problem():
 
     def make(scheme, dt, tol):
         s = base
-        for k, v in (("output.every", 10.0), ("output.checkpoint_every", 10.0),
+        for k, v in (("output.every", span), ("output.checkpoint_every", span),
                      ("output.average_from", 0.0), ("time.t_end", T), ("time.scheme", scheme),
                      ("time.dt", dt), ("time.tol", tol)):
             s = override(s, k, v)
-        return stepper(s, flow, state(dt))
+        return stepper(s, flow, state(dt), events)
 
     try:
-        dts = [0.4, 0.2, 0.1, 0.05]
-        w = make("ros2", 0.4, 0.0)  # warm-up (compiles, fills caches)
+        dts = [0.4, 0.2, 0.1, 0.05] if events else [0.2, 0.1, 0.05, 0.025, 0.0125]
+        w = make("ros2", 0.2, 0.0)  # warm-up (compiles, fills caches)
         w[0]()
-        print("  paper reference: ros2 at dt = 0.05/8", flush=True)
-        ref_ids, ref_pos, ref_s = make("ros2", 0.05 / 8, 0.0)[0]()
+        # with events the reference is ros2's (cheaper); without, rk2's, which converges at
+        # order ~1.5 there while ros2 is still ~5e-3 a from it at dt = 0.05/8
+        ref_scheme = "ros2" if events else "rk2"
+        print(f"  paper reference: {ref_scheme} at dt = 0.05/8", flush=True)
+        ref_ids, ref_pos, ref_s = make(ref_scheme, 0.05 / 8, 0.0)[0]()
         print(f"  (reference took {ref_s:.0f} s)", flush=True)
 
         def err(ids, pos):
@@ -182,15 +192,22 @@ def paper_problem():
             return (float(np.median(d)), float(d.max()), position_error(ids, pos, ref_ids, ref_pos, base.box)[1])
 
         lines = {}
-        for scheme, values in (("rk2", [0.05, 0.025]), ("ros2", dts)):
+        rk2_dts = [0.05, 0.025] if events else [0.2, 0.1, 0.05, 0.025]
+        others = [] if events else [("imex2", dts[:3]), ("rosw3", dts[:3])]
+        for scheme, values in [("rk2", rk2_dts), ("ros2", dts)] + others:
             pts = []
             for dt in values:
-                ids, pos, sec = make(scheme, dt, 0.2 if scheme == "rk2" else 0.0)[0]()
+                ids, pos, sec = make(scheme, dt, 0.2 if scheme == "rk2" and events else 0.0)[0]()
                 e = err(ids, pos)
                 pts.append((sec, e[0], f"{dt:g}", {"max": e[1], "unmatched": e[2]}))
                 print(f"  {scheme:5s} dt = {dt:<6g} median error {e[0]:.3e} largest {e[1]:.3e} "
                       f"unmatched {e[2]}  {sec:7.1f} s", flush=True)
-            lines[f"{scheme}, fixed dt" + (" (tol 0.2)" if scheme == "rk2" else "")] = pts
+            lines[f"{scheme}, fixed dt" + (" (tol 0.2)" if scheme == "rk2" and events else "")] = pts
+            if not events:
+                h = np.log([float(p[2]) for p in pts])
+                e = np.log([p[1] for p in pts])
+                print(f"  {scheme}: observed order {np.polyfit(h, e, 1)[0]:.2f} (median error "
+                      "against log dt)", flush=True)
         return lines
     finally:
         if solver is not None:
@@ -207,11 +224,13 @@ def main() -> None:
     titles = {"bond": "single bond, t* 0-3, exact creep",
               "stiff_bond": "stiff bond k* = c* = 1e3, t* 0-0.1, exact",
               "cluster": "40-cell cluster, t* 0-2, ref. dt/64",
-              "paper": "paper run t* 800-810, median error, ref. dt 0.05/8"}
+              "paper": "paper run t* 800-810, median error, ref. dt 0.05/8",
+              "paper_smooth": "paper t* 800-801, no bond events, median error, ref. rk2 dt 0.05/8"}
     funcs = {"bond": bond_problem,
              "stiff_bond": lambda: bond_problem(1000.0, 1000.0, 0.1, (0.05, 0.025, 0.0125, 0.00625,
                                                                       0.003125), 0.05),
-             "cluster": cluster_problem, "paper": paper_problem}
+             "cluster": cluster_problem, "paper": paper_problem,
+             "paper_smooth": lambda: paper_problem(1.0, events=False)}
     stamp = time.strftime("%Y-%m-%dT%H:%MZ", time.gmtime())
     out, panels = {}, []
     for p in args.problems.split(","):

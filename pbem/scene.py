@@ -36,7 +36,7 @@ BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bo
 _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
-SCHEMES = ("rk2", "ros2", "euler")
+SCHEMES = ("rk2", "ros2", "imex2", "rosw3", "euler")
 
 DEFAULT_TOL = EWALD_TOL
 DEFAULT_SIZE = 1.5
@@ -380,9 +380,9 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if d_c > 2.0 * radius * (1.0 + 1e-12):
         raise InputError("cells.contact_distance", f"must be at most 2 cells.radius = "
                                                    f"{2.0 * radius:g} (cells touch there), got {d_c:g}")
-    if contact > 0 and time_spec.scheme != "ros2":
-        raise InputError("cells.contact", f"needs time.scheme = \"ros2\" (the contact is in its "
-                                          f"implicit part), got {time_spec.scheme!r}")
+    if contact > 0 and time_spec.scheme not in ("ros2", "imex2", "rosw3"):
+        raise InputError("cells.contact", f"needs time.scheme = \"ros2\" or \"imex2\" (the contact "
+                                          f"is in their implicit part), got {time_spec.scheme!r}")
     box = scene.box
     if rate > 0 and box is None:
         raise InputError("cells.influx_rate", "needs domain.box (cells enter through the plane "

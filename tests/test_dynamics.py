@@ -116,6 +116,7 @@ class TestRK2Order:
 
     # ros2 from dt = 0.1: at 0.2 its error (gamma = 1.7) is still pre-asymptotic (order 1.7)
     @pytest.mark.parametrize("scheme, expected, dt0", [("rk2", 2.0, 0.2), ("ros2", 2.0, 0.1),
+                                                       ("imex2", 2.0, 0.1), ("rosw3", 3.0, 0.2),
                                                        ("euler", 1.0, 0.2)])
     def test_order(self, scheme, expected, dt0):
         dts = dt0 * np.array([1.0, 0.5, 0.25])
@@ -128,10 +129,11 @@ class TestRK2Order:
 class TestStiffBond:
     """ros2 on a bond far stiffer than its step: k* = 1e4 (lambda dt = 530 at dt = 1), the exact creep."""
 
+    @pytest.mark.parametrize("scheme", ["ros2", "imex2", "rosw3"])
     @pytest.mark.parametrize("c", [20.0, 1e5])
-    def test_creep_at_dt_1(self, c):
+    def test_creep_at_dt_1(self, c, scheme):
         k, r0, dt, T = 1e4, 2.5, 1.0, 10.0
-        dyn, st = make(bond_scene(k, c, r0, dt=dt, t_end=T, scheme="ros2"))
+        dyn, st = make(bond_scene(k, c, r0, dt=dt, t_end=T, scheme=scheme))
         worst = 0.0
         for _ in range(int(T / dt)):
             run_steps(dyn, st, 1)
@@ -144,14 +146,15 @@ class TestStiffBond:
 class TestContact:
     """[cells] contact (ros2): a steric push apart closer than contact_distance, in W's implicit part."""
 
-    def test_free_pair_separates_to_contact_distance(self):
+    @pytest.mark.parametrize("scheme", ["ros2", "imex2", "rosw3"])
+    def test_free_pair_separates_to_contact_distance(self, scheme):
         """Two free cells 1a apart in still fluid: they end at d_c = 2a, their centroid fixed (the
         contact forces are equal and opposite, and both cells carry theirs into the flow)."""
         raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
                "cells": {"radius": 1.0, "contact": 1e3,
                          "place": [{"position": [0.0, 0.0, 0.0]}, {"position": [0.6, 0.8, 0.0]}]},
                "adhesion": {"k": 10.0, "c": 20.0, "r_ad": 0.5, "r_det": 12.0},
-               "time": {"t_end": 5.0, "dt": 0.1, "scheme": "ros2", "tol": 0.0},
+               "time": {"t_end": 5.0, "dt": 0.1, "scheme": scheme, "tol": 0.0},
                "output": {"every": 5.0, "checkpoint_every": 5.0}}
         dyn, st = make(parse_scene(raw))
         c0 = st.cells.pos.mean(axis=0)
@@ -160,12 +163,16 @@ class TestContact:
             run_steps(dyn, st, 1)
             r.append(float(np.linalg.norm(st.cells.pos[1] - st.cells.pos[0])))
         assert st.bonds.m == 0
-        assert abs(r[-1] - 2.0) < 1e-6, r[-5:]
-        assert max(r) < 2.0 + 1e-9, max(r)  # no overshoot past the contact (L-stable)
+        if scheme == "ros2":
+            assert abs(r[-1] - 2.0) < 1e-6, r[-5:]
+            assert max(r) < 2.0 + 1e-9, max(r)  # no overshoot past the contact (L-stable)
+        else:  # the law's kink at d_c inside a step: these stop a little beyond (no force there)
+            assert 2.0 - 1e-9 < r[-1] < 2.05 and r[-1] == r[-2], r[-5:]
         assert np.abs(st.cells.pos.mean(axis=0) - c0).max() < 1e-12
 
+    @pytest.mark.parametrize("scheme", ["ros2", "imex2", "rosw3"])
     @pytest.mark.parametrize("k_c, dt", [(1e3, 0.1), (1e4, 0.5)])
-    def test_cell_held_on_wall_cell(self, k_c, dt):
+    def test_cell_held_on_wall_cell(self, k_c, dt, scheme):
         """A free cell carried onto a wall cell by U = 1 rests where its own mobility times the
         contact force cancels U (the wall cell carries no force into the flow):
         r = d_c - 6 pi a U / k_c, at lambda dt = k_c dt / (6 pi a) up to 265."""
@@ -174,7 +181,7 @@ class TestContact:
                          "place": [{"position": [0.0, 0.0, 0.0], "state": "wall"},
                                    {"position": [4.0, 0.0, 0.0]}]},
                "adhesion": {"k": 10.0, "c": 20.0, "r_ad": 0.5, "r_det": 12.0},
-               "time": {"t_end": 20.0, "dt": dt, "scheme": "ros2", "tol": 0.0},
+               "time": {"t_end": 20.0, "dt": dt, "scheme": scheme, "tol": 0.0},
                "output": {"every": 20.0, "checkpoint_every": 20.0}}
         dyn, st = make(parse_scene(raw))
         run_steps(dyn, st, int(round(20.0 / dt)))
@@ -691,11 +698,13 @@ class TestDenseCluster:
         with pytest.raises(BlowUp, match="beyond time.speed_limit = 1000"):
             self._run(0.05, 0.0, cluster_radius=0.0)
 
-    def test_ros2_fixed_steps_hold(self):
-        """ros2 with the cluster gain holds the dense cluster at fixed dt = 0.05 (rk2 without it diverges)."""
-        st, dyn = self._run(0.05, 0.0, cluster_radius=4.0, scheme="ros2")
+    @pytest.mark.parametrize("scheme", ["ros2", "imex2", "rosw3"])
+    def test_implicit_fixed_steps_hold(self, scheme):
+        """ros2, imex2 and rosw3 with the cluster gain hold the dense cluster at fixed dt = 0.05 (rk2
+        without it diverges)."""
+        st, dyn = self._run(0.05, 0.0, cluster_radius=4.0, scheme=scheme)
         err = np.abs(st.cells.pos - self.reference()).max()
-        print(f"ros2, gain, fixed dt = 0.05: error {err:.3g} a")
+        print(f"{scheme}, gain, fixed dt = 0.05: error {err:.3g} a")
         assert err < 0.1, err
 
     def test_adaptive_steps_hold(self):
@@ -1022,3 +1031,44 @@ def test_ros2_stiff_limit_stability_bound():
         assert np.abs(R(r * w, w)).max() <= 1.0, r
     assert abs(R(-1e9, -1e9)) < 1e-8  # exact J: L-stable
     assert np.abs(R(7.0 * w, w)).max() > 1.1
+
+
+def test_imex2_stiff_limit_stability_bound():
+    """ARS(2,2,2) linearised with W's rate w for a mode of true rate z = r w (exact property of
+    the scheme, cells.implicit.Imex2Integrator._gain): |R| <= 1 for every w in [-1e6, -1e-3]
+    while r <= 1.17, L-stable with J exact, unstable from r = 1.2 (hence its gain at the whole
+    Gershgorin bound, where ros2's is at 0.29 of it)."""
+    from pbem.cells.implicit import ARS_DELTA as d, ARS_GAMMA as g
+
+    def R(z, w):
+        y1 = 1 + g * z / (1 - g * w)
+        return y1 + (1 - y1 + w * y1 + d * (z - w) + (1 - d) * (z - w) * y1) / (1 - g * w)
+
+    w = -np.logspace(-3, 6, 2000)
+    for r in (0.01, 0.5, 0.586, 1.0, 1.17):
+        assert np.abs(R(r * w, w)).max() <= 1.0, r
+    assert abs(R(-1e9, -1e9)) < 1e-7
+    assert np.abs(R(1.2 * w, w)).max() > 1.1
+
+
+def test_rosw3_stiff_limit_stability_bound():
+    """ROS34PW2 with W's rate w for a mode of true rate z = r w (exact property of the tableau in
+    cells.implicit): |R| <= 1 for every w in [-1e6, -1e-3] while r <= 1.5, L-stable with J exact,
+    unstable at r = 2 (hence its gain at the whole Gershgorin bound)."""
+    from pbem.cells.implicit import Rosw3Integrator
+
+    a, c, m, _ = Rosw3Integrator.TABLEAU
+    g = Rosw3Integrator.GAMMA
+
+    def R(z, w):
+        u = []
+        for i in range(len(m)):
+            y = 1 + sum(a[i, j] * u[j] for j in range(i))
+            u.append((g * z * y + g * sum(c[i, j] * u[j] for j in range(i))) / (1 - g * w))
+        return 1 + sum(mi * ui for mi, ui in zip(m, u))
+
+    w = -np.logspace(-3, 6, 2000)
+    for r in (0.01, 0.5, 1.0, 1.5):
+        assert np.abs(R(r * w, w)).max() <= 1.0, r
+    assert abs(R(-1e9, -1e9)) < 1e-7
+    assert np.abs(R(2.0 * w, w)).max() > 1.1

@@ -12,7 +12,7 @@ import dataclasses
 
 from pbem.cells.events import Events
 from pbem.cells.flow import coupled_mobility
-from pbem.cells.implicit import Ros2Integrator
+from pbem.cells.implicit import Imex2Integrator, Ros2Integrator, Rosw3Integrator
 from pbem.cells.state import RunState
 from pbem.cells.step import Integrator
 from pbem.cells.walls import CellBodies
@@ -22,7 +22,8 @@ from pbem.scene import Scene
 # advance(state) (one step dt, topology frozen), take_pending() (bond events located within
 # it), counts / timers, last_max_speed / last_substeps (the series row), and for the
 # stiffness warning substeps(state), check_stiffness(state), warn, stiff_warned.
-INTEGRATORS = {"rk2": Integrator, "ros2": Ros2Integrator, "euler": Integrator}
+INTEGRATORS = {"rk2": Integrator, "ros2": Ros2Integrator, "imex2": Imex2Integrator,
+               "rosw3": Rosw3Integrator, "euler": Integrator}
 
 
 class Dynamics:

@@ -217,8 +217,9 @@ class Ros2Integrator(Integrator):
         """Return the cells' mobility gain g (n,) in W (cluster_gain at ROS2_MARGIN)."""
         return self.cluster_gain(st, ROS2_MARGIN)
 
-    def _solver(self, st: RunState, rows, mob, h: float, gain: np.ndarray, ahead: np.ndarray):
-        """Return solve(rx (n, 3), rs (m,)) -> (kx (n, 3), ks (m,)) of W k = r at the step's start.
+    def _solver(self, st: RunState, rows, mob, h: float, gain: np.ndarray, ahead: np.ndarray,
+                gamma: float = GAMMA):
+        """Return solve(rx (n, 3), rs (m,)) -> (kx (n, 3), ks (m,)) of W k = r, W = I - gamma h J, at the step's start.
 
         ahead (n, 3): the positions after an explicit Euler step; a contact is in W when it
         pushes at the start or there (one that only starts within the step, explicit, would
@@ -227,7 +228,7 @@ class Ros2Integrator(Integrator):
         t0 = time.perf_counter()
         cells, bonds, ad = st.cells, st.bonds, self.ad
         n, m = cells.n, bonds.m
-        gh = GAMMA * h
+        gh = gamma * h
         a = gh * ad.k / ad.c  # the dashpot's implicit factor
         keff = ad.k / (1.0 + a)
         g = np.zeros(n)
@@ -319,3 +320,155 @@ class Ros2Integrator(Integrator):
         from pbem.cells.walls import push_out_rows
         kinds, par, box = self.bodies.table[:3]
         push_out_rows(x, mob.astype(np.int64), kinds, par, box, float(self.radius))
+
+
+ARS_GAMMA = 1.0 - 1.0 / math.sqrt(2.0)  # ARS(2,2,2): L-stable, stiffly accurate
+ARS_DELTA = 1.0 - 1.0 / (2.0 * ARS_GAMMA)
+
+
+class Imex2Integrator(Ros2Integrator):
+    """One time step dt by the IMEX scheme ARS(2,2,2), linearly implicit; sub-steps by time.tol as rk2.
+
+    time.scheme = "imex2". The right-hand side f = f_I + f_E: f_I the local part that W holds
+    (the bond and contact forces at the mobility g/(6 pi a), the dashpots), f_E the rest (the
+    flow of the walls and the other cells, less (g - 1)/(6 pi a) F). Ascher, Ruuth and Spiteri
+    (1997), gamma = 1 - 1/sqrt 2, delta = 1 - 1/(2 gamma), each implicit stage linearised once
+    (W = I - gamma h J, one solve, the same W for both):
+
+        W (Y1 - y0) = gamma h f(y0)
+        W (Y2 - Y1) = y0 - Y1 + h f_I(Y1) + h (delta f_E(y0) + (1 - delta) f_E(Y1)),   y1 = Y2.
+
+    Two flow evaluations per step as ros2. It is stiffly accurate (the result is the last
+    stage): in the stiff limit of the bond modes a cell sits at the force balance of the flow
+    of the step's second stage, where ROS2's result keeps the balance of the step's start
+    and so lags a moving balance by h times its speed (docs/accuracy.md). Error indicator:
+    |Y2 - (y0 + (Y1 - y0)/gamma)| (the first stage, linearly implicit Euler, carried to the
+    step's end), a.
+    """
+
+    def _gain(self, st: RunState) -> np.ndarray:
+        """Return the cells' mobility gain g (n,) in W: cluster_gain at the whole Gershgorin bound.
+
+        In the stiff limit ARS(2,2,2) with W's mobility g/(6 pi a) damps a mode of mobility M
+        for M/(g/(6 pi a)) in [0, 1.17] only (|R| = |(1 - r)(1 - r (1 - delta)/gamma)|, r that
+        ratio), where ROS2 allows up to 6.8: g must bound the collective mobility from above.
+        """
+        return self.cluster_gain(st, 1.0)
+
+    def _local_rate(self, cells, bonds, x, s, rows, mob, gain, h):
+        """Return (h f_I: positions (n, 3), dashpots (m,)) at a stage."""
+        F, f = self.forces(cells, bonds, x, s, rows)
+        ix = np.zeros_like(x)
+        ix[mob] = (h * self.mobility) * gain[mob, None] * F[mob]
+        return ix, h * C.dashpot_rate(f, self.ad.c)
+
+    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (positions (n, 3), dashpots (m,), error indicator, a) after an ARS(2,2,2) step h; st unchanged."""
+        cells, bonds = st.cells, st.bonds
+        mob = np.flatnonzero(cells.state != C.WALL)
+        rows = cells.rows(bonds.pairs)
+        x0, s0 = cells.pos, bonds.damper
+        gain = self._gain(st) if bonds.m else np.ones(cells.n)
+        self.contact = self.contact_pairs(st)
+        g = ARS_GAMMA
+        rx0, rs0 = self._rhs(cells, bonds, x0, s0, rows, mob, h)
+        ix0, _ = self._local_rate(cells, bonds, x0, s0, rows, mob, gain, h)
+        solve = self._solver(st, rows, mob, h, gain, x0 + rx0, gamma=g)
+        k1x, k1s = solve(g * rx0, g * rs0)
+        x1, s1 = x0 + k1x, s0 + k1s
+        self._push(x1, mob)
+        rx1, rs1 = self._rhs(cells, bonds, x1, s1, rows, mob, h)
+        ix1, is1 = self._local_rate(cells, bonds, x1, s1, rows, mob, gain, h)
+        d = ARS_DELTA
+        bx = (x0 - x1) + ix1 + d * (rx0 - ix0) + (1.0 - d) * (rx1 - ix1)
+        bs = (s0 - s1) + is1  # the dashpots are all local: f_E has none
+        dx, ds = solve(bx, bs)
+        x2, s2 = x1 + dx, s1 + ds
+        self._push(x2, mob)
+        xe, se = x0 + (x1 - x0) / g, s0 + (s1 - s0) / g
+        return x2, s2, self._tried(st, h, x2, xe, _difference(x2[mob], xe[mob], s2, se))
+
+
+# ROS34PW2 (Rang and Angermann 2005, BIT 45): a Rosenbrock-W method, 4 stages, order 3 with
+# an embedded order 2, L-stable and stiffly accurate; the tableau (A, Gamma, b, b_embedded)
+# as published, transformed below to the stage form of Hairer and Wanner (IV.7)
+_RA_G = 4.3586652150845900e-01
+_RA_A = np.array([[0.0, 0.0, 0.0, 0.0],
+                  [8.7173304301691801e-01, 0.0, 0.0, 0.0],
+                  [8.4457060015369423e-01, -1.1299064236484185e-01, 0.0, 0.0],
+                  [0.0, 0.0, 1.0, 0.0]])
+_RA_GAMMA = np.array([[_RA_G, 0.0, 0.0, 0.0],
+                      [-8.7173304301691801e-01, _RA_G, 0.0, 0.0],
+                      [-9.0338057013044082e-01, 5.4180672388095326e-02, _RA_G, 0.0],
+                      [2.4212380706095346e-01, -1.2232505839045147e+00, 5.4526025533510214e-01, _RA_G]])
+_RA_B = np.array([2.4212380706095346e-01, -1.2232505839045147e+00, 1.5452602553351020e+00, _RA_G])
+_RA_BHAT = np.array([3.7810903145819369e-01, -9.6042292212423178e-02, 0.5, 2.1793326075422950e-01])
+
+
+def _transformed(A, Gam, b, bhat):
+    """Return (a (s, s), c (s, s), m (s,), m_hat (s,)): the tableau in the stage variables u_i.
+
+    W u_i = gamma h f(y0 + sum_j a_ij u_j) + gamma sum_j c_ij u_j, y1 = y0 + sum m_i u_i,
+    W = I - gamma h J (Hairer and Wanner IV.7.3 multiplied by gamma h).
+    """
+    Gi = np.linalg.inv(Gam)
+    a = np.tril(A @ Gi, -1)
+    c = np.tril(np.diag(1.0 / np.diag(Gam)) - Gi, -1)
+    return a, c, b @ Gi, bhat @ Gi
+
+
+class Rosw3Integrator(Ros2Integrator):
+    """One time step dt by the Rosenbrock-W method ROS34PW2; sub-steps by time.tol as rk2.
+
+    time.scheme = "rosw3". The same W as ros2 (gamma = 0.436) and four flow evaluations per
+    step. Stiffly accurate: in the stiff limit of the bond modes the result is in balance
+    with the flow of its last stage, where ROS2's keeps the balance of the step's start
+    (docs/accuracy.md). Order 3 with W = J, and with it L-stable; with W's mobility g/(6 pi a)
+    under a mode's M the stiff limit is stable only while M < ~1.5 g/(6 pi a)
+    (test_rosw3_stiff_limit_stability_bound), so the cluster gain is taken at the whole
+    Gershgorin bound, as imex2's. Error indicator: |y1 - y1_hat|, the embedded order-2
+    result, a.
+    """
+
+    TABLEAU = _transformed(_RA_A, _RA_GAMMA, _RA_B, _RA_BHAT)
+    GAMMA = _RA_G
+
+    def _gain(self, st: RunState) -> np.ndarray:
+        """Return the cells' mobility gain g (n,) in W: cluster_gain at the whole Gershgorin bound."""
+        return self.cluster_gain(st, 1.0)
+
+    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (positions (n, 3), dashpots (m,), error indicator, a) after a ROS34PW2 step h; st unchanged."""
+        cells, bonds = st.cells, st.bonds
+        mob = np.flatnonzero(cells.state != C.WALL)
+        rows = cells.rows(bonds.pairs)
+        x0, s0 = cells.pos, bonds.damper
+        gain = self._gain(st) if bonds.m else np.ones(cells.n)
+        self.contact = self.contact_pairs(st)
+        a, c, m, mh = self.TABLEAU
+        g = self.GAMMA
+        ux, us = [], []
+        solve = None
+        for i in range(len(m)):
+            if i == 0:
+                xi, si = x0, s0
+            else:
+                xi = x0 + sum(a[i, j] * ux[j] for j in range(i))
+                si = s0 + sum(a[i, j] * us[j] for j in range(i))
+                self._push(xi, mob)
+            rx, rs = self._rhs(cells, bonds, xi, si, rows, mob, h)
+            if solve is None:
+                solve = self._solver(st, rows, mob, h, gain, x0 + rx, gamma=g)
+            bx, bs = g * rx, g * rs
+            for j in range(i):
+                bx = bx + (g * c[i, j]) * ux[j]
+                bs = bs + (g * c[i, j]) * us[j]
+            kx, ks = solve(bx, bs)
+            ux.append(kx)
+            us.append(ks)
+        x1 = x0 + sum(mi * u for mi, u in zip(m, ux))
+        s1 = s0 + sum(mi * u for mi, u in zip(m, us))
+        xe = x0 + sum(mi * u for mi, u in zip(mh, ux))
+        se = s0 + sum(mi * u for mi, u in zip(mh, us))
+        self._push(x1, mob)
+        return x1, s1, self._tried(st, h, x1, xe, _difference(x1[mob], xe[mob], s1, se))
