@@ -1,8 +1,9 @@
-"""Time of one coupled time step (RK2, two stages) against the number of cells, with its breakdown.
+"""Time of one coupled time step (two flow evaluations) against the number of cells, with its breakdown.
 
 Usage: .venv/bin/python benchmarks/dynamics_step.py [--variant full|coarse]
                                                    [--cells 100,250,500,1000,2000]
                                                    [--bonded 0.2] [--steps 3] [--json FILE]
+                                                   [--set time.scheme=ros2 --set time.dt=0.2 ...]
 
 Scene: the paper's pillars (`pbem scene paper --variant ...`) with 100 wall cells on the
 pillar faces (1a from the wall), a fraction --bonded of the cells in streamers grown from
@@ -11,7 +12,8 @@ uniform in the fluid. Per step: wall solves (2 LU solves when any cell carries f
 cell-wall sums (cells' Stokeslets at the wall nodes, wall velocity at the cells), cell-cell
 sums, bonds (forces, formation/breaking, connectivity). The baseline is one LU solve of the
 same factored operator, timed in the same run (the machine is noisy: read the ratio).
-Target (issue 3): per step <= 2x the time of the LU solves alone (2 per RK2 step).
+Target (issues 3, 19): per step <= 2x the time of the LU solves alone (2 per step). --set
+KEY=VALUE overrides the scene (repeatable), e.g. the scheme, its dt, quadrature.cell_reuse.
 """
 
 from __future__ import annotations
@@ -83,13 +85,14 @@ def main() -> None:
     ap.add_argument("--bonded", type=float, default=0.2)
     ap.add_argument("--steps", type=int, default=3)
     ap.add_argument("--json", default=None)
+    ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
 
     from pbem.cells import model as C
     from pbem.cells.dynamics import Dynamics
     from pbem.cells.state import RunState
     from pbem.bem.petsc import init_petsc
-    from pbem.scene import load_scene
+    from pbem.scene import load_scene, override, parse_value
     from pbem.presets import paper_scene_toml
     from pbem.cells.flow import build_flow
 
@@ -97,6 +100,9 @@ def main() -> None:
     tmp = Path("/tmp/pbem_bench_dyn.toml")
     tmp.write_text(paper_scene_toml(variant=args.variant))
     scene = load_scene(tmp)
+    for kv in args.set:
+        k, v = kv.split("=", 1)
+        scene = override(scene, k, parse_value(v))
     t0 = time.perf_counter()
     solver, flow = build_flow(scene, progress=lambda m: None)
     setup = time.perf_counter() - t0
@@ -116,7 +122,8 @@ def main() -> None:
     print(f"# paper scene, variant {args.variant}: {solver.mesh.n_nodes} nodes (n = {n3}); "
           f"set-up (mesh, assembly, LU, sums) {setup:.1f} s; one LU solve {t_lu * 1e3:.1f} ms "
           f"(median of 5)")
-    print(f"# {args.steps} RK2 steps per row after one warm-up step; times per step in ms")
+    print(f"# {args.steps} {scene.time.scheme} steps (dt {scene.time.dt:g}) per row after one warm-up "
+          f"step; times per step in ms{'; ' + ', '.join(args.set) if args.set else ''}")
     hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'(nodes':>6} {'local':>5} {'far)':>5} {'blob':>6} "
            f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'substeps':>8} {'step/2LU':>8}")
     print(hdr)
@@ -132,7 +139,8 @@ def main() -> None:
         dyn = Dynamics(scene, flow)
         dyn.integrator.advance(st)  # warm-up (numba compile on the first row)
         flow.timers.clear()
-        dyn.timers.clear()
+        dyn.integrator.timers.clear()  # (dyn.timers is a merged copy)
+        dyn.step_events.timers.clear()
         ta = time.perf_counter()
         for _ in range(args.steps):
             dyn.integrator.advance(st)
@@ -155,7 +163,7 @@ def main() -> None:
               f"({tm['cell_wall_nodes_s'] * 1e3:5.1f} {tm['cell_wall_local_s'] * 1e3:5.1f} "
               f"{tm['cell_wall_far_s'] * 1e3:5.1f}) "
               f"{tm.get('cell_wall_blob_s', 0) * 1e3:6.1f} "
-              f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {tm.get('bonds_s', 0) * 1e3:7.1f} "
+              f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {(tm.get('bonds_s', 0) + tm.get('implicit_s', 0)) * 1e3:7.1f} "
               f"{other * 1e3:7.1f} {subs:8.1f} {row['ratio_to_2lu']:8.2f}", flush=True)
     solver.destroy()
     if args.json:

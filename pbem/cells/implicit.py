@@ -319,7 +319,8 @@ class Ros2Integrator(Integrator):
             return
         from pbem.cells.walls import push_out_rows
         kinds, par, box = self.bodies.table[:3]
-        push_out_rows(x, mob.astype(np.int64), kinds, par, box, float(self.radius))
+        self.counts["pushed"] += push_out_rows(x, mob.astype(np.int64), kinds, par, box,
+                                               float(self.radius))
 
 
 ARS_GAMMA = 1.0 - 1.0 / math.sqrt(2.0)  # ARS(2,2,2): L-stable, stiffly accurate

@@ -309,6 +309,9 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
         "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
+        # cells moved out of a body at a stage or a step's result, this run (the implicit
+        # schemes; rk2's bond sub-steps push without counting): n_pushed is between steps
+        "stage_pushes": int(dyn.integrator.counts.get("pushed", 0)),
         "solves": int(flow.counts.get("solves", 0)), "stages": int(flow.counts.get("stages", 0)),
         "max_cells": loop["max_cells"], "final": loop["final"], "wall_cells_from": wsrc,
         # this run's (since its start or restart): speeds over every step, the rest at output rows
