@@ -23,6 +23,9 @@ block-Jacobi conjugate gradients (cg_solve; ~40 iterations on the run of record'
 state, where a sparse LU's factor alone cost 6 times the two solves in a one-off check).
 The error indicator is |y1 - (y0 + k1)| (ROS2 against its linearly implicit Euler stage,
 O(h^2)), in a as for rk2, and drives the same sub-steps (Integrator.advance, time.tol).
+
+With the same W: time.scheme = "imex2" (ARS(2,2,2), Imex2Integrator) and "rosw3" (ROS34PW2,
+third order, Rosw3Integrator); docs/dynamics.md says which to use where.
 """
 
 from __future__ import annotations
@@ -339,12 +342,10 @@ class Imex2Integrator(Ros2Integrator):
         W (Y1 - y0) = gamma h f(y0)
         W (Y2 - Y1) = y0 - Y1 + h f_I(Y1) + h (delta f_E(y0) + (1 - delta) f_E(Y1)),   y1 = Y2.
 
-    Two flow evaluations per step as ros2. It is stiffly accurate (the result is the last
-    stage): in the stiff limit of the bond modes a cell sits at the force balance of the flow
-    of the step's second stage, where ROS2's result keeps the balance of the step's start
-    and so lags a moving balance by h times its speed (docs/accuracy.md). Error indicator:
-    |Y2 - (y0 + (Y1 - y0)/gamma)| (the first stage, linearly implicit Euler, carried to the
-    step's end), a.
+    Two flow evaluations per step as ros2. Stiffly accurate (the result is the last stage),
+    but its explicit part enters at mid-step, so a stiff mode tracking a moving balance lags
+    it as under ROS2 (docs/dynamics.md). Error indicator: |Y2 - (y0 + (Y1 - y0)/gamma)| (the
+    first stage, linearly implicit Euler, carried to the step's end), a.
     """
 
     def _gain(self, st: RunState) -> np.ndarray:
