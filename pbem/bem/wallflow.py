@@ -327,11 +327,7 @@ class LocalRows:
         u = np.zeros((P, 3))
         nused = np.zeros(P, np.int64)
         selfq = np.full(P, -1, np.int64)
-        args = (np.ascontiguousarray(centres), *wf._grid, wf._tris, wf._verts, wf._areas,
-                wf._cents, wf._diam2, wf.periodic, wf._box, wf._vals, wf._h,
-                wf.remainder_correction, f0, wf._gs, wf._gw, wf.grading, *wf._mid, *wf._far,
-                wf.quad.near_ratio ** 2, wf.quad.mid_ratio ** 2, wf.local_ratio ** 2, COINCIDENT,
-                u, nused, selfq)
+        args = wf._local_args(np.ascontiguousarray(centres), f0, u, nused, selfq)
         if P and wf.mesh.n_elements:
             _local_velocity(*args, 1, *_NO_ROWS)
         rptr = np.zeros(P + 1, np.int64)
@@ -490,12 +486,7 @@ class WallFlow:
         nused = np.zeros(len(pts), dtype=np.int64)
         selfq = np.full(len(pts), -1, dtype=np.int64)
         if len(pts) and self.mesh.n_elements:
-            _local_velocity(pts, *self._grid, self._tris, self._verts, self._areas, self._cents,
-                            self._diam2, self.periodic, self._box, self._vals, self._h,
-                            self.remainder_correction, f, self._gs, self._gw, self.grading,
-                            *self._mid, *self._far, self.quad.near_ratio ** 2,
-                            self.quad.mid_ratio ** 2, self.local_ratio ** 2, COINCIDENT, u, nused,
-                            selfq, 0, *_NO_ROWS)
+            _local_velocity(*self._local_args(pts, f, u, nused, selfq), 0, *_NO_ROWS)
         self.last.update({"points": len(pts), "local_pairs": int(nused.sum()),
                           "coincident": int(np.count_nonzero(selfq >= 0)),
                           "local_s": time.perf_counter() - t0})
@@ -591,6 +582,14 @@ class WallFlow:
         self.last.update({"points": len(pts), "rows_built": self.rows.built - b0,
                           "rows_reused": self.rows.reused - r0, "local_s": time.perf_counter() - t0})
         return out
+
+    def _local_args(self, pts, f, u, nused, selfq) -> tuple:
+        """Return _local_velocity's arguments up to its mode for targets pts and traction f (outputs u, nused, selfq)."""
+        return (pts, *self._grid, self._tris, self._verts, self._areas, self._cents, self._diam2,
+                self.periodic, self._box, self._vals, self._h, self.remainder_correction, f,
+                self._gs, self._gw, self.grading, *self._mid, *self._far,
+                self.quad.near_ratio ** 2, self.quad.mid_ratio ** 2, self.local_ratio ** 2,
+                COINCIDENT, u, nused, selfq)
 
     def _base_parts(self, caller: str):
         if getattr(self, "_base", None) is None:

@@ -289,14 +289,18 @@ class Ros2Integrator(Integrator):
 
         return solve
 
-    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
-        """Return (positions (n, 3), dashpots (m,), error indicator, a) after a ROS2 step h; st unchanged."""
+    def _begin(self, st: RunState):
+        """Return (cells, bonds, mobile rows, bond rows (m, 2), x0, dashpots s0, gain (n,)); set the step's contacts."""
         cells, bonds = st.cells, st.bonds
         mob = np.flatnonzero(cells.state != C.WALL)
         rows = cells.rows(bonds.pairs)
-        x0, s0 = cells.pos, bonds.damper
         gain = self._gain(st) if bonds.m else np.ones(cells.n)
         self.contact = self.contact_pairs(st)
+        return cells, bonds, mob, rows, cells.pos, bonds.damper, gain
+
+    def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
+        """Return (positions (n, 3), dashpots (m,), error indicator, a) after a ROS2 step h; st unchanged."""
+        cells, bonds, mob, rows, x0, s0, gain = self._begin(st)
         rx, rs = self._rhs(cells, bonds, x0, s0, rows, mob, h)
         solve = self._solver(st, rows, mob, h, gain, x0 + rx)
         k1x, k1s = solve(rx, rs)
@@ -366,12 +370,7 @@ class Imex2Integrator(Ros2Integrator):
 
     def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Return (positions (n, 3), dashpots (m,), error indicator, a) after an ARS(2,2,2) step h; st unchanged."""
-        cells, bonds = st.cells, st.bonds
-        mob = np.flatnonzero(cells.state != C.WALL)
-        rows = cells.rows(bonds.pairs)
-        x0, s0 = cells.pos, bonds.damper
-        gain = self._gain(st) if bonds.m else np.ones(cells.n)
-        self.contact = self.contact_pairs(st)
+        cells, bonds, mob, rows, x0, s0, gain = self._begin(st)
         g = ARS_GAMMA
         rx0, rs0 = self._rhs(cells, bonds, x0, s0, rows, mob, h)
         ix0, _ = self._local_rate(cells, bonds, x0, s0, rows, mob, gain, h)
@@ -441,12 +440,7 @@ class Rosw3Integrator(Ros2Integrator):
 
     def _try(self, st: RunState, h: float) -> tuple[np.ndarray, np.ndarray, float]:
         """Return (positions (n, 3), dashpots (m,), error indicator, a) after a ROS34PW2 step h; st unchanged."""
-        cells, bonds = st.cells, st.bonds
-        mob = np.flatnonzero(cells.state != C.WALL)
-        rows = cells.rows(bonds.pairs)
-        x0, s0 = cells.pos, bonds.damper
-        gain = self._gain(st) if bonds.m else np.ones(cells.n)
-        self.contact = self.contact_pairs(st)
+        cells, bonds, mob, rows, x0, s0, gain = self._begin(st)
         a, c, m, mh = self.TABLEAU
         g = self.GAMMA
         ux, us = [], []
