@@ -74,7 +74,12 @@ def unbounded_flow(scene):
     return CoupledFlow(scene, sums=PointSums(build_green(scene), 1e-8))
 
 
-def sweep(make, ref_fn, dts, tols, dt_adapt, schemes=("rk2", "ros2", "imex2", "rosw3")):
+def time_keys(name: str) -> dict:
+    """Return the [time] keys of a scheme label: "rk2-rkc" is rk2 with its local part by RKC2."""
+    return {"scheme": "rk2", "local": "rkc"} if name == "rk2-rkc" else {"scheme": name}
+
+
+def sweep(make, ref_fn, dts, tols, dt_adapt, schemes=("rk2", "rk2-rkc", "ros2", "imex2", "rosw3")):
     """Return {label: [(seconds, error, point label, extra)]} over fixed dts and adaptive tols per scheme."""
     lines = {}
     for scheme in schemes:
@@ -106,7 +111,7 @@ def bond_problem(k=10.0, c=20.0, T=3.0, dts=(0.2, 0.1, 0.05, 0.025, 0.0125), dt_
                "cells": {"radius": 1.0, "place": [{"position": [0.0, 0.0, 0.0], "state": "wall"},
                                                   {"position": [r0, 0.0, 0.0]}]},
                "adhesion": {"k": k, "c": c, "r_ad": 3.0, "r_det": 12.0},
-               "time": {"t_end": T, "dt": dt, "scheme": scheme, "tol": tol},
+               "time": {"t_end": T, "dt": dt, "tol": tol, **time_keys(scheme)},
                "output": {"every": T, "checkpoint_every": T}}
         s = parse_scene(raw)
         return stepper(s, unbounded_flow(s))
@@ -117,6 +122,7 @@ def bond_problem(k=10.0, c=20.0, T=3.0, dts=(0.2, 0.1, 0.05, 0.025, 0.0125), dt_
     for sch in ("ros2", "imex2", "rosw3"):  # warm-up
         make(sch, 0.1, 0.0)[0]()
     make("rk2", 0.1, 0.0)[0]()
+    make("rk2-rkc", 0.1, 0.0)[0]()
     return sweep(make, err, list(dts), [1e-2, 1e-3, 1e-4, 1e-5], dt_adapt)
 
 
@@ -127,11 +133,11 @@ def cluster_problem():
     def make(scheme, dt, tol):
         raw = cluster_scene_raw(n=40, radius=1.5, k=100.0, dt=dt, tol=tol, t_end=2.0,
                                 cluster_radius=4.0)
-        raw["time"]["scheme"] = scheme
+        raw["time"].update(time_keys(scheme))
         s = parse_scene(raw)
         return stepper(s, unbounded_flow(s))
 
-    for sch in ("ros2", "imex2", "rosw3", "rk2"):  # warm-up
+    for sch in ("ros2", "imex2", "rosw3", "rk2", "rk2-rkc"):  # warm-up
         make(sch, 0.05, 0.0)[0]()
     ids_ref, ref, _ = make("ros2", 0.05 / 64, 0.0)[0]()
     _, ref_rk2, _ = make("rk2", 0.05 / 64, 0.0)[0]()
@@ -143,7 +149,7 @@ def cluster_problem():
     return sweep(make, err, [0.2, 0.1, 0.05, 0.025, 0.0125], [0.5, 0.2, 0.05, 0.01], 0.2)
 
 
-def paper_problem(span=10.0, events=True):
+def paper_problem(span=10.0, events=True, schemes=None):
     from pbem.cells import model as C
     from pbem.cells.flow import build_flow
     from pbem.cells.state import RunState
@@ -169,7 +175,8 @@ def paper_problem(span=10.0, events=True):
     def make(scheme, dt, tol):
         s = base
         for k, v in (("output.every", span), ("output.checkpoint_every", span),
-                     ("output.average_from", 0.0), ("time.t_end", T), ("time.scheme", scheme),
+                     ("output.average_from", 0.0), ("time.t_end", T),
+                     *((f"time.{k}", v) for k, v in time_keys(scheme).items()),
                      ("time.dt", dt), ("time.tol", tol)):
             s = override(s, k, v)
         return stepper(s, flow, state(dt), events)
@@ -194,15 +201,18 @@ def paper_problem(span=10.0, events=True):
         lines = {}
         rk2_dts = [0.05, 0.025] if events else [0.2, 0.1, 0.05, 0.025]
         others = [] if events else [("imex2", dts[:3]), ("rosw3", dts[:3])]
-        for scheme, values in [("rk2", rk2_dts), ("ros2", dts)] + others:
+        only = [x for x in (schemes or "").split(",") if x]
+        todo = [(sch, v) for sch, v in [("rk2", rk2_dts), ("rk2-rkc", rk2_dts), ("ros2", dts)] + others
+                if not only or sch in only]
+        for scheme, values in todo:
             pts = []
             for dt in values:
-                ids, pos, sec = make(scheme, dt, 0.2 if scheme == "rk2" and events else 0.0)[0]()
+                ids, pos, sec = make(scheme, dt, 0.2 if scheme.startswith("rk2") and events else 0.0)[0]()
                 e = err(ids, pos)
                 pts.append((sec, e[0], f"{dt:g}", {"max": e[1], "unmatched": e[2]}))
                 print(f"  {scheme:5s} dt = {dt:<6g} median error {e[0]:.3e} largest {e[1]:.3e} "
                       f"unmatched {e[2]}  {sec:7.1f} s", flush=True)
-            lines[f"{scheme}, fixed dt" + (" (tol 0.2)" if scheme == "rk2" and events else "")] = pts
+            lines[f"{scheme}, fixed dt" + (" (tol 0.2)" if scheme.startswith("rk2") and events else "")] = pts
             if not events:
                 h = np.log([float(p[2]) for p in pts])
                 e = np.log([p[1] for p in pts])
@@ -218,6 +228,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--problems", default="bond,cluster")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "work_precision")
+    ap.add_argument("--schemes", default="", help="paper problems: only these (comma-separated; "
+                    "rk2, rk2-rkc, ros2, imex2, rosw3)")
     args = ap.parse_args()
     from pbem.output.matplotlib import plot_work_precision
 
@@ -229,8 +241,8 @@ def main() -> None:
     funcs = {"bond": bond_problem,
              "stiff_bond": lambda: bond_problem(1000.0, 1000.0, 0.1, (0.05, 0.025, 0.0125, 0.00625,
                                                                       0.003125), 0.05),
-             "cluster": cluster_problem, "paper": paper_problem,
-             "paper_smooth": lambda: paper_problem(1.0, events=False)}
+             "cluster": cluster_problem, "paper": lambda: paper_problem(schemes=args.schemes),
+             "paper_smooth": lambda: paper_problem(1.0, events=False, schemes=args.schemes)}
     stamp = time.strftime("%Y-%m-%dT%H:%MZ", time.gmtime())
     out, panels = {}, []
     for p in args.problems.split(","):

@@ -33,10 +33,13 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs"}
 BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit"}
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit",
+              "local", "local_stages"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "ros2", "imex2", "rosw3", "euler")
+LOCAL_SCHEMES = ("heun", "rkc")  # [time] local: rk2's integrator of its stiff local part
+MAX_LOCAL_STAGES = 200
 
 DEFAULT_TOL = EWALD_TOL
 DEFAULT_SIZE = 1.5
@@ -119,6 +122,8 @@ class TimeSpec:
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
     speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;
     # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)
+    local: str = "heun"  # rk2's local part (bonds, dashpots): Heun sub-steps, or RKC2 steps
+    local_stages: int = 16  # local = "rkc": the most stages per RKC2 step
 
     @property
     def n_steps(self) -> int:
@@ -341,8 +346,15 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     vlim = None
     if "speed_limit" in tm:
         vlim = _num(tm["speed_limit"], "time.speed_limit", positive=True)
+    local = tm.get("local", TimeSpec.local)
+    if local not in LOCAL_SCHEMES:
+        raise InputError("time.local", f"must be one of {', '.join(LOCAL_SCHEMES)}, got {local!r}")
+    stages = tm.get("local_stages", TimeSpec.local_stages)
+    if isinstance(stages, bool) or not isinstance(stages, int) or not 2 <= stages <= MAX_LOCAL_STAGES:
+        raise InputError("time.local_stages", f"must be a whole number in [2, {MAX_LOCAL_STAGES}], "
+                                              f"got {stages!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
-                         locate_events=locate, speed_limit=vlim)
+                         locate_events=locate, speed_limit=vlim, local=local, local_stages=stages)
 
     out = _table(raw.get("output", {}), "output")
     _check_keys(out, _OUTPUT_KEYS, "output.")

@@ -38,6 +38,9 @@ BAD.update({
     "contact_explicit": (_CELL.replace("[output]", "[cells]\ncontact = 1e3\n[output]")
                          + '[time]\nt_end = 1.0\n', "cells.contact"),
     "speed_limit": (_CELL + '[time]\nt_end = 1.0\nspeed_limit = -5\n', "time.speed_limit"),
+    "unknown_local": (_CELL + '[time]\nt_end = 1.0\nlocal = "exact"\n', "time.local"),
+    "local_stages": (_CELL + '[time]\nt_end = 1.0\nlocal = "rkc"\nlocal_stages = 0\n',
+                     "time.local_stages"),
 })
 
 

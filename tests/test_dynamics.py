@@ -12,7 +12,7 @@ from pbem.sim.converge import observed_order
 from pbem.cells.dynamics import Dynamics
 from pbem.cells.flow import CoupledFlow
 from pbem.cells.state import initial_state
-from pbem.scene import parse_scene
+from pbem.scene import override, parse_scene
 from pbem.presets import cluster_scene_raw
 from pbem.bem.pointsums import PointSums
 from pbem.sim.run import run_dynamic
@@ -141,6 +141,28 @@ class TestStiffBond:
         print(f"k* = {k:g}, c* = {c:g}, dt = {dt}: largest |r - r_exact| {worst:.2e} a")
         assert worst < 1e-3, worst
         assert st.bonds.m == 1
+
+
+class TestStiffBondRKC:
+    """rk2 with its local part by RKC2 (time.local = "rkc") on the k* = 1e4 bond at dt = 1: the exact creep."""
+
+    @pytest.mark.parametrize("c", [20.0, 1e5])
+    def test_creep_at_dt_1(self, c):
+        k, r0, dt, T = 1e4, 2.5, 1.0, 10.0
+        sc = override(bond_scene(k, c, r0, dt=dt, t_end=T), "time.local", "rkc")
+        dyn, st = make(sc)
+        worst = 0.0
+        for _ in range(int(T / dt)):
+            run_steps(dyn, st, 1)
+            worst = max(worst, abs(cell_x(st, 1) - single_bond_exact(st.step * dt, k, c, r0)))
+        # Heun's evaluations for the same stretch: two local integrations per try (predictor and
+        # corrector), two evaluations per sub-step
+        heun = 4 * dyn.integrator.timers["substeps"]
+        evals = dyn.integrator.timers["local_evals"]
+        print(f"rkc, c* = {c:g}: largest |r - r_exact| {worst:.2e} a, {evals:g} evaluations "
+              f"against Heun's {heun:g}")
+        assert worst < 1e-3, worst
+        assert evals < heun / 4  # the point of it: ~0.65 s^2 against s
 
 
 class TestContact:
@@ -672,10 +694,10 @@ class TestDenseCluster:
 
     T = 2.0
 
-    def _run(self, dt, tol, cluster_radius=0.0, T=None, scheme="rk2"):
+    def _run(self, dt, tol, cluster_radius=0.0, T=None, scheme="rk2", local="heun"):
         T = T or self.T
         raw = cluster_raw(dt, tol, T, cluster_radius=cluster_radius)
-        raw["time"]["scheme"] = scheme
+        raw["time"].update(scheme=scheme, local=local)
         dyn, st = make(parse_scene(raw))
         run_steps(dyn, st, int(round(T / dt)))
         return st, dyn
@@ -715,9 +737,12 @@ class TestDenseCluster:
         assert err < 0.2, err
         assert dyn.integrator.counts["rejected"] > 0 and dyn.integrator.counts["steps"] > 40
 
-    def test_cluster_gain_holds_fixed_steps(self):
-        st, dyn = self._run(0.05, 0.0, cluster_radius=4.0)
+    @pytest.mark.parametrize("local", ["heun", "rkc"])
+    def test_cluster_gain_holds_fixed_steps(self, local):
+        st, dyn = self._run(0.05, 0.0, cluster_radius=4.0, local=local)
         err = np.abs(st.cells.pos - self.reference()).max()
+        print(f"gain, local part by {local}: error {err:.3g} a, "
+              f"{dyn.integrator.timers['local_evals']:g} local evaluations")
         assert err < 0.1, err
 
     def test_cluster_gain_order(self):

@@ -24,6 +24,7 @@ from numba import njit, prange
 from pbem.cells import model as C
 from pbem.cells.events import bond_events
 from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
+from pbem.cells.rkc import rkc_coefficients, rkc_plan
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
 from pbem.cells.walls import CellBodies, nearest_body, push_out_cell
@@ -377,10 +378,20 @@ class Integrator:
             push[mob] = True
         rows = np.ascontiguousarray(rows, np.int64)
         ptr, ends = incidence(rows, len(x0))
-        x, s = _local_heun(np.ascontiguousarray(x0), np.ascontiguousarray(s0), rows, ptr, ends,
-                           np.ascontiguousarray(bonds.rest), float(self.ad.k),
-                           float(self.ad.c), gm, u0, u1, float(dt), int(n), Ly, Lz, push,
-                           *self.bodies.table, float(self.radius), self.push_margin)
+        args = (np.ascontiguousarray(x0), np.ascontiguousarray(s0), rows, ptr, ends,
+                np.ascontiguousarray(bonds.rest), float(self.ad.k), float(self.ad.c), gm, u0, u1,
+                float(dt))
+        tail = (Ly, Lz, push, *self.bodies.table, float(self.radius), self.push_margin)
+        if self.scene.time.local == "rkc":
+            # n Heun sub-steps keep lambda h <= 1, i.e. the spectral radius (<= 2 lambda, by
+            # Gershgorin over a cell's bonds) within Heun's stretch [-2, 0]: RKC2 covers the
+            # same 2 n with m steps of s stages
+            m, st = rkc_plan(2.0 * n, self.scene.time.local_stages)
+            x, s = _local_rkc(*args, m, *rkc_coefficients(st), *tail)
+            self.timers["local_evals"] += m * st
+        else:
+            x, s = _local_heun(*args, int(n), *tail)
+            self.timers["local_evals"] += 2 * n
         self.timers["bonds_s"] += time.perf_counter() - t0
         return x, s
 
@@ -449,6 +460,88 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, 
                     push_out_cell(x, i, kinds, par, box, clearance)
     return x, s
 
+
+@njit(cache=True, inline="always")
+def _local_rate(x, s, wt, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz, T, f, V, G):
+    """Fill V (N, 3) with u(wt) + gm F(x, s) and G (m,) with the dashpot rates f / c."""
+    bond_terms(x, s, rows, rest, k, Ly, Lz, T, f)
+    for b in prange(s.shape[0]):
+        G[b] = dashpot_rate(f[b], c)
+    for i in prange(x.shape[0]):
+        gather(T, ptr, ends, i, V)
+        for d in range(3):
+            V[i, d] = u0[i, d] + (u1[i, d] - u0[i, d]) * wt + gm[i] * V[i, d]
+
+
+@njit(cache=True, inline="always")
+def _keep_out(x, i, x0, near, far2, kinds, par, box, clearance):
+    """Move cell i of x out of the bodies once it may be near one (see _local_heun)."""
+    if not near[i]:
+        d2 = (x[i, 0] - x0[i, 0]) ** 2 + (x[i, 1] - x0[i, 1]) ** 2 + (x[i, 2] - x0[i, 2]) ** 2
+        near[i] = d2 >= far2
+    if near[i]:
+        push_out_cell(x, i, kinds, par, box, clearance)
+
+
+@njit(cache=True, parallel=True)
+def _local_rkc(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, mu, nu, mut, gt, cc,
+               Ly, Lz, push, kinds, par, box, clearance, margin):
+    """Return (x (N, 3), s (m,)) after n RKC2 steps (cells.rkc) of dX/dt = u(t) + gm F, dx2/dt = f/c.
+
+    The cells with push[i] are moved out of the bodies at every stage: a stage is a step of up
+    to h of a cell whose bonds relax within a fraction of h, and one pulled onto a pillar would
+    otherwise reach its unconstrained balance inside it (~h lambda its own sub-step's depth)
+    before being put back; at every stage a balance on the body's surface stays one.
+    """
+    N, m = x0.shape[0], s0.shape[0]
+    S = mu.shape[0] - 1
+    x, s = x0.copy(), s0.copy()
+    xa, sa = x0.copy(), s0.copy()  # Y_{j-2}
+    xb, sb = x0.copy(), s0.copy()  # Y_{j-1}
+    xc, sc = x0.copy(), s0.copy()  # Y_j
+    V0, G0 = np.zeros((N, 3)), np.zeros(m)
+    V, G = np.zeros((N, 3)), np.zeros(m)
+    T = np.zeros((m, 3))
+    f = np.zeros(m)
+    near = np.zeros(N, np.bool_)
+    for i in prange(N):
+        if push[i]:
+            near[i] = nearest_body(x0[i, 0], x0[i, 1], x0[i, 2], kinds, par, box)[0] < clearance + margin
+    far2 = (0.9 * margin) ** 2
+    h = dt / n
+    for step in range(n):
+        t0 = step / n
+        _local_rate(x, s, t0, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz, T, f, V0, G0)
+        for i in prange(N):
+            for d in range(3):
+                xa[i, d] = x[i, d]
+                xb[i, d] = x[i, d] + mut[1] * h * V0[i, d]
+            if push[i]:
+                _keep_out(xb, i, x0, near, far2, kinds, par, box, clearance)
+        for b in prange(m):
+            sa[b] = s[b]
+            sb[b] = s[b] + mut[1] * h * G0[b]
+        for j in range(2, S + 1):
+            _local_rate(xb, sb, t0 + cc[j - 1] / n, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz,
+                        T, f, V, G)
+            w0, w1, w2 = 1.0 - mu[j] - nu[j], mu[j], nu[j]
+            hv, hg = mut[j] * h, gt[j] * h
+            for i in prange(N):
+                for d in range(3):
+                    xc[i, d] = (w0 * x[i, d] + w1 * xb[i, d] + w2 * xa[i, d] + hv * V[i, d]
+                                + hg * V0[i, d])
+                if push[i]:
+                    _keep_out(xc, i, x0, near, far2, kinds, par, box, clearance)
+            for b in prange(m):
+                sc[b] = w0 * s[b] + w1 * sb[b] + w2 * sa[b] + hv * G[b] + hg * G0[b]
+            xa, xb, xc = xb, xc, xa
+            sa, sb, sc = sb, sc, sa
+        for i in prange(N):
+            for d in range(3):
+                x[i, d] = xb[i, d]
+        for b in prange(m):
+            s[b] = sb[b]
+    return x, s
 
 
 def _runaway(st: RunState, x1: np.ndarray, s1: np.ndarray) -> str:

@@ -31,7 +31,8 @@ RUN_FILE = "run.h5"
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
 # (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
 RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius",
-                      "time.locate_events", "quadrature.cell_reuse")
+                      "time.locate_events", "time.local", "time.local_stages",
+                      "quadrature.cell_reuse")
 
 
 def scene_key(scene: Scene | dict) -> str:
@@ -300,12 +301,15 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
     tm = {k: v for k, v in flow.timers.items()}
     tm.update({k: v for k, v in dyn.timers.items()})
     substeps = tm.pop("substeps", float(steps))
+    local_evals = tm.pop("local_evals", 0.0)
     s["dynamics"] = {
         "scheme": scene.time.scheme, "dt": scene.time.dt, "t_end": scene.time.t_end,
         "steps_this_run": loop["steps"], "loop_s": loop["loop_s"], "setup_s": setup_s,
         "per_step_s": loop["loop_s"] / steps,
         "per_step_breakdown_s": {k: v / steps for k, v in sorted(tm.items())},
         "mean_bond_substeps": substeps / steps,  # > 1: the multirate rk2 step was active
+        # its local part (time.local): rate evaluations per step, 2 per Heun sub-step
+        "local": scene.time.local, "mean_local_evals": local_evals / steps,
         "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
         "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
