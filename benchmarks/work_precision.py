@@ -75,8 +75,12 @@ def unbounded_flow(scene):
 
 
 def time_keys(name: str) -> dict:
-    """Return the [time] keys of a scheme label: "rk2-rkc" is rk2 with its local part by RKC2."""
-    return {"scheme": "rk2", "local": "rkc"} if name == "rk2-rkc" else {"scheme": name}
+    """Return the [time] keys of a scheme label: "rk2-rkc" is rk2 with its local part by RKC2,
+    "rk2-rkcN" the same with at most N stages per RKC2 step (time.local_stages)."""
+    if name.startswith("rk2-rkc"):
+        keys = {"scheme": "rk2", "local": "rkc"}
+        return {**keys, "local_stages": int(name[7:])} if name[7:] else keys
+    return {"scheme": name}
 
 
 def sweep(make, ref_fn, dts, tols, dt_adapt, schemes=("rk2", "rk2-rkc", "ros2", "imex2", "rosw3")):
@@ -204,14 +208,20 @@ def paper_problem(span=10.0, events=True, schemes=None):
         only = [x for x in (schemes or "").split(",") if x]
         todo = [(sch, v) for sch, v in [("rk2", rk2_dts), ("rk2-rkc", rk2_dts), ("ros2", dts)] + others
                 if not only or sch in only]
+        todo += [(sch, rk2_dts[:1]) for sch in only if sch.startswith("rk2-rkc") and sch[7:]]
         for scheme, values in todo:
             pts = []
             for dt in values:
-                ids, pos, sec = make(scheme, dt, 0.2 if scheme.startswith("rk2") and events else 0.0)[0]()
+                run, dyn = make(scheme, dt, 0.2 if scheme.startswith("rk2") and events else 0.0)
+                ids, pos, sec = run()
                 e = err(ids, pos)
-                pts.append((sec, e[0], f"{dt:g}", {"max": e[1], "unmatched": e[2]}))
+                # rate evaluations of rk2's local part per step (2 per Heun sub-step)
+                ev = dyn.integrator.timers.get("local_evals", 0.0) / round(span / dt)
+                pts.append((sec, e[0], f"{dt:g}", {"max": e[1], "unmatched": e[2],
+                                                   "local_evals_per_step": ev}))
                 print(f"  {scheme:5s} dt = {dt:<6g} median error {e[0]:.3e} largest {e[1]:.3e} "
-                      f"unmatched {e[2]}  {sec:7.1f} s", flush=True)
+                      f"unmatched {e[2]} local evaluations per step {ev:.0f}  {sec:7.1f} s",
+                      flush=True)
             lines[f"{scheme}, fixed dt" + (" (tol 0.2)" if scheme.startswith("rk2") and events else "")] = pts
             if not events:
                 h = np.log([float(p[2]) for p in pts])
@@ -229,7 +239,7 @@ def main() -> None:
     ap.add_argument("--problems", default="bond,cluster")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "work_precision")
     ap.add_argument("--schemes", default="", help="paper problems: only these (comma-separated; "
-                    "rk2, rk2-rkc, ros2, imex2, rosw3)")
+                    "rk2, rk2-rkc, ros2, imex2, rosw3; rk2-rkcN: N stages at most, first dt only)")
     args = ap.parse_args()
     from pbem.output.matplotlib import plot_work_precision
 

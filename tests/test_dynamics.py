@@ -385,12 +385,14 @@ class TestThresholds:
 
 
 def box_scene(t_end=20.0, rate=4.0, dt=0.1, bodies=(), place=(), seed=3, box=(20.0, 10.0, 10.0),
-              locate=False, quadrature=None, scheme="rk2"):
+              locate=False, quadrature=None, scheme="rk2", k=10.0):
+    """A periodic box with influx; scheme "rk2-rkc" is rk2 with time.local = "rkc"."""
+    tm = {"scheme": "rk2", "local": "rkc"} if scheme == "rk2-rkc" else {"scheme": scheme}
     raw = {"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]},
            "ewald": {"tol": 1e-5},
            "cells": {"radius": 1.0, "influx_rate": rate, "seed": seed, "place": list(place)},
-           "adhesion": {"k": 10.0, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
-           "time": {"t_end": t_end, "dt": dt, "locate_events": locate, "scheme": scheme},
+           "adhesion": {"k": k, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
+           "time": {"t_end": t_end, "dt": dt, "locate_events": locate, **tm},
            "output": {"every": 1.0, "checkpoint_every": 5.0}}
     if quadrature:
         raw["quadrature"] = dict(quadrature)
@@ -417,12 +419,14 @@ def test_influx_outflow_balance():
 
 
 @pytest.mark.slow
-def test_no_cell_inside_a_pillar(mesh_dir):
-    """Cells pulled toward a pillar by bonds stay outside it (centre at least a from the wall)."""
+@pytest.mark.parametrize("scheme,k", [("rk2", 10.0), ("rk2-rkc", 1000.0)])
+def test_no_cell_inside_a_pillar(mesh_dir, scheme, k):
+    """Cells pulled toward a pillar by bonds stay outside it (centre at least a from the wall);
+    rk2-rkc at k* = 1000 (lambda dt = 5.3: an RKC2 step in the local part, pushed at its stages)."""
     from pbem.cells.walls import nearest_wall
 
     p = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
-    sc = box_scene(t_end=2.0, rate=0.0, bodies=[p], box=(20.0, 10.0, 10.0),
+    sc = box_scene(t_end=2.0, rate=0.0, bodies=[p], box=(20.0, 10.0, 10.0), scheme=scheme, k=k,
                    place=[{"position": [7.0, 5.0, 5.0], "state": "wall"},
                           {"position": [5.0, 5.3, 5.0], "state": "free"}])
     from pbem.cells.flow import build_flow
@@ -435,6 +439,9 @@ def test_no_cell_inside_a_pillar(mesh_dir):
             run_steps(dyn, st, 1)
             d, _ = nearest_wall(dyn.bodies.analytic, st.cells.pos[st.cells.state != C.WALL], sc.box)
             assert (d >= 1.0 - 1e-9).all()
+        assert st.bonds.m == 1
+        if scheme == "rk2-rkc":
+            assert dyn.integrator.substeps(st) > 1  # the local part took RKC2 steps
     finally:
         solver.destroy()
 
@@ -611,15 +618,17 @@ PILLAR = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("scheme,reuse", [("rk2", 0.0), ("ros2", 0.2)])
-def test_restart_with_walls_is_bit_for_bit(tmp_path, mesh_dir, scheme, reuse):
+@pytest.mark.parametrize("scheme,reuse,k", [("rk2", 0.0, 10.0), ("ros2", 0.2, 10.0),
+                                            ("rk2-rkc", 0.2, 300.0)])
+def test_restart_with_walls_is_bit_for_bit(tmp_path, mesh_dir, scheme, reuse, k):
     """Same with a pillar: LU solves every stage, wall flow, cells pushed out of the pillar; and
     with the near-wall correction memoised per cell (quadrature.cell_reuse), which is kept
-    across steps but not in the checkpoint: the memo is a function of the positions alone."""
+    across steps but not in the checkpoint: the memo is a function of the positions alone.
+    rk2-rkc at k* = 300: the bonds are stiff enough for RKC2 steps in the local part."""
     place = [{"position": [7.0, 4.0, 2.0], "state": "wall"},
              {"position": [7.0, 6.0, 6.0], "state": "wall"},
              {"position": [5.5, 4.5, 2.5], "state": "free"}]
-    kw = dict(rate=4.0, bodies=[PILLAR], place=place, dt=0.1, scheme=scheme,
+    kw = dict(rate=4.0, bodies=[PILLAR], place=place, dt=0.1, scheme=scheme, k=k,
               quadrature={"cell_reuse": reuse} if reuse else None)
     full, half = tmp_path / "full", tmp_path / "half"
     run_dynamic(box_scene(t_end=6.0, **kw), full, progress=lambda m: None)
@@ -627,6 +636,11 @@ def test_restart_with_walls_is_bit_for_bit(tmp_path, mesh_dir, scheme, reuse):
     run_dynamic(box_scene(t_end=6.0, **kw), half, restart=half / "run.h5", progress=lambda m: None)
     sa = _assert_same_run(full, half)
     assert sa["n_bonds"].max() > 0
+    if scheme == "rk2-rkc":  # the multirate step was active, so RKC2 steps were taken
+        import json
+
+        d = json.loads((full / "summary.json").read_text())["dynamics"]
+        assert d["local"] == "rkc" and d["mean_bond_substeps"] > 1, d
 
 
 @pytest.mark.slow
