@@ -223,7 +223,7 @@ def paper_problem(span=10.0, events=True, schemes=None):
                       f"unmatched {e[2]} local evaluations per step {ev:.0f}  {sec:7.1f} s",
                       flush=True)
             lines[f"{scheme}, fixed dt" + (" (tol 0.2)" if scheme.startswith("rk2") and events else "")] = pts
-            if not events:
+            if not events and len(pts) > 1:
                 h = np.log([float(p[2]) for p in pts])
                 e = np.log([p[1] for p in pts])
                 print(f"  {scheme}: observed order {np.polyfit(h, e, 1)[0]:.2f} (median error "

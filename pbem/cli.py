@@ -66,6 +66,15 @@ def _parser() -> argparse.ArgumentParser:
                     help="also draw the snapshots nearest these times (Fig. 2: side and top "
                          "view) into DIR/snapshot_t<T>.png")
 
+    rh = sub.add_parser("rheology", help="the streamer's E* and mu_s* from stress-strain fits",
+                        description="Fit the mean stress of DIR/run.h5's streamer cubes against "
+                                    "their mean strain (E*) and strain rate (mu_s*) (Appendix A.2) "
+                                    "and write DIR/rheology.json and DIR/rheology.png.",
+                        allow_abbrev=False)
+    rh.add_argument("dir", metavar="DIR", help="output folder of a cell run")
+    rh.add_argument("--window", default=None, metavar="T0,T1",
+                    help="fit the output rows with t* in [T0, T1] only (default: all)")
+
     k = sub.add_parser("compact", help="a small restartable copy of a cell run's run.h5",
                        description="Copy RUN.h5's series, its latest checkpoint and the "
                                    "snapshots at multiples of --every into OUT.h5 (compressed). "
@@ -133,6 +142,10 @@ def main(argv: list[str] | None = None) -> int:
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
             return commands.plot(args.dir, args.snapshots)
+        if args.cmd == "rheology":
+            if petsc_args:
+                raise InputError(petsc_args[0], "unexpected argument")
+            return commands.rheology(args.dir, args.window)
         if args.cmd == "compact":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

@@ -3,7 +3,10 @@
 from __future__ import annotations
 
 import sys
+import json
 from pathlib import Path
+
+import numpy as np
 
 from pbem.errors import BlowUp, InputError, Interrupted, SolverError
 
@@ -150,6 +153,78 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
         for t in times:
             log(f"wrote {plot_snapshot(d, t)}")
     return 0
+
+
+def rheology(run_dir: str, window: str | None = None) -> int:
+    """Write DIR/rheology.json and DIR/rheology.png: E* and mu_s* of the streamer (Appendix A.2)."""
+    from pbem.bem.solver import log
+
+    d = Path(run_dir)
+    if not (d / "run.h5").is_file():
+        raise InputError("DIR", f"{d / 'run.h5'} not found (not the output folder of a cell run)")
+    win = None
+    if window is not None:
+        try:
+            win = tuple(float(v) for v in window.split(","))
+        except ValueError:
+            win = ()
+        if len(win) != 2 or not win[0] < win[1]:
+            raise InputError("--window", f"must be T0,T1 with T0 < T1, got {window!r}")
+    res = rheology_of(d / "run.h5", win)
+    (d / "rheology.json").write_text(json.dumps(res, indent=1) + "\n")
+    from pbem.output.matplotlib import plot_rheology
+
+    plot_rheology(res, d / "rheology.png")
+    log(f"wrote {d / 'rheology.json'} and {d / 'rheology.png'}")
+    log(f"rheology: E* = {res['E']:.4g} ± {res['E_se']:.2g} ({res['SI']['E_Pa']:.3g} Pa), "
+        f"mu_s* = {res['mu_s']:.4g} ± {res['mu_s_se']:.2g} ({res['SI']['mu_s_Pa_s']:.3g} Pa s), "
+        f"over {res['points']} output rows in t* [{res['window'][0]:g}, {res['window'][1]:g}] "
+        f"({res['source']})")
+    return 0
+
+
+def rheology_of(h5: Path, window=None) -> dict:
+    """Return output.rheology.rheology of a run file: from /series when it has the columns, else
+    from the snapshots (InputError, one line, when there is nothing to fit)."""
+    from pbem.cells.walls import downstream_face
+    from pbem.output.rheology import rheology as fit, snapshot_stress_strain
+    from pbem.output.runfile import read_series, read_snapshot, scene_of, snapshot_times
+
+    ser = read_series(h5)
+    if "stress" in ser:
+        t, sig, eps, cubes = ser["t"], ser["stress"], ser["strain"], ser["streamer_cubes"]
+        source, rest_stored = "the series' columns stress and strain", True
+    else:
+        scene = scene_of(h5)
+        x0 = downstream_face(scene.bodies, scene.box)
+        ks, ts = snapshot_times(h5)
+        if window is not None:
+            sel = (ts >= window[0] - 1e-9) & (ts <= window[1] + 1e-9)
+            ks, ts = ks[sel], ts[sel]
+        rows = []
+        for k in ks:
+            snap = read_snapshot(h5, int(k))
+            face = x0
+            if face is None:
+                wall = snap.states == 2
+                face = float(snap.positions[wall, 0].max()) if wall.any() else 0.0
+            rows.append(snapshot_stress_strain(snap, scene.adhesion.k, face, scene.box))
+        t = ts
+        sig = np.array([r[0] for r in rows])
+        eps = np.array([r[1] for r in rows])
+        cubes = np.array([r[2] for r in rows], np.int64)
+        rest_stored = all(r[3] for r in rows)
+        source = f"{len(ks)} snapshots (a run file without the series' columns)"
+    try:
+        res = fit(t, sig, eps, cubes, window)
+    except ValueError as e:
+        raise InputError("--window" if window is not None else "DIR", f"{h5}: {e}") from None
+    res["source"] = source
+    if not rest_stored:
+        res["readings"]["natural_length"] = ("not stored in this file: r0 + the dashpot's "
+                                             "extension (length - tension / k), so the strain is "
+                                             "the spring's alone and mu_s is not meaningful")
+    return res
 
 
 def compact(src: str, dst: str, every: float) -> int:

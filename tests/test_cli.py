@@ -356,3 +356,23 @@ def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_wri
         pos = f["checkpoint"]["pos"][()]
         assert np.isfinite(pos).all() and np.abs(pos).max() < BLOWUP_BOUND
     assert not (out / "summary.json").exists()
+
+
+def test_rheology_bad_input(tmp_path):
+    """pbem rheology: no run.h5, a malformed window, a window without 3 rows: one line, status 2."""
+    def pbem(*a):
+        p = subprocess.run([sys.executable, "-m", "pbem.cli", "rheology", *a], capture_output=True,
+                           text=True)
+        return p.returncode, p.stderr.strip()
+
+    rc, err = pbem(str(tmp_path))
+    assert rc == 2 and err.count("\n") == 0 and "DIR" in err and "run.h5" in err, err
+    src = Path(__file__).resolve().parent.parent / "run" / "progress" / "streamers-coarse.h5"
+    d = tmp_path / "run"
+    d.mkdir()
+    (d / "run.h5").symlink_to(src)
+    rc, err = pbem(str(d), "--window", "5")
+    assert rc == 2 and "--window" in err and "T0,T1" in err and "Traceback" not in err, err
+    rc, err = pbem(str(d), "--window", "1601,1700")
+    assert rc == 2 and "--window" in err and "need at least 3" in err, err
+    assert not (d / "rheology.json").exists()

@@ -252,3 +252,36 @@ def plot_work_precision(panels: list[tuple[str, dict[str, list[tuple[float, floa
     fig.savefig(tmp, format="png")
     plt.close(fig)
     tmp.replace(path)
+
+
+def plot_rheology(result: dict, path: Path) -> Path:
+    """Draw Fig. 9b: mean stress against mean strain and against strain rate, with the fitted lines."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    d = result["data"]
+    sig = np.asarray(d["sigma"])
+    fig, axes = plt.subplots(1, 2, figsize=(9.5, 4.0), dpi=110)
+    for ax, key, fit, name, label in ((axes[0], "eps", result["fit_strain"], "E*", "strain ε"),
+                                       (axes[1], "eps_rate", result["fit_strain_rate"], "μ_s*",
+                                        "strain rate ε̇ (U/a)")):
+        x = np.asarray(d[key])
+        sc = ax.scatter(x, sig, c=d["t"], s=12, cmap="viridis")
+        xx = np.linspace(x.min(), x.max(), 2)
+        ax.plot(xx, fit["slope"] * xx + fit["intercept"], "k--",
+                label=f"{name} = {fit['slope']:.3g} ± {fit['slope_se']:.2g}, R² = {fit['r2']:.2f}")
+        ax.set_xlabel(label)
+        ax.set_ylabel("stress σ (μU/a)")
+        ax.grid(True, alpha=0.3)
+        ax.legend(fontsize=8)
+    fig.colorbar(sc, ax=axes, label="t*")
+    w = result["window"]
+    fig.suptitle(f"streamer cubes of {result['cube']:g}a downstream, t* in [{w[0]:g}, {w[1]:g}], "
+                 f"{result['points']} output rows", fontsize=9)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    fig.savefig(tmp, format="png")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path

@@ -715,6 +715,16 @@ def scene_of(h5path: Path):
     return parse_scene(json.loads(attrs["scene_toml"]))
 
 
+def snapshot_times(h5path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """Return (indices k, times t) of the complete snapshots, in order of k."""
+    import h5py
+
+    with h5py.File(h5path, "r") as f:
+        ks = sorted(int(k) for k in f["snapshots"] if "t" in f["snapshots"][k].attrs)
+        ts = [float(f["snapshots"][f"{k:06d}"].attrs["t"]) for k in ks]
+    return np.array(ks, np.int64), np.array(ts)
+
+
 def nearest_snapshot(h5path: Path, t: float) -> int:
     """Return the index k of the snapshot whose time is closest to t."""
     import h5py

@@ -54,6 +54,22 @@ def _time_controls(scene: Scene) -> dict:
 
 
 
+def rheology_summary(series: dict, window) -> dict:
+    """Return summary.json's `rheology`: E* and mu_s* over the averaging window (output.rheology),
+    without the per-row data; {"error": why} when the window has fewer than 3 rows to fit."""
+    from pbem.output.rheology import rheology
+
+    if "stress" not in series:
+        return {"error": "the series has no stress column"}
+    try:
+        r = rheology(series["t"], series["stress"], series["strain"], series["streamer_cubes"],
+                     window)
+    except ValueError as e:
+        return {"error": str(e)}
+    r.pop("data")
+    return r
+
+
 # ---------------------------------------------------------------------------- the run
 def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, dict, dict]:
     """Validate a restart request; return (run file to write, in place?, arrays, attrs). Writes nothing."""
@@ -295,8 +311,10 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
     s = summary_dict(solver.solution()) if solver is not None else {
         "pbem_version": __import__("pbem").__version__, "bodies": [], "box": scene.box,
         "flow": list(scene.flow)}
-    s["streamer"] = streamer_summary(read_series(target), scene.output.average_from,
-                                     scene.time.t_end, dyn.bodies.x_face)
+    ser = read_series(target)
+    s["streamer"] = streamer_summary(ser, scene.output.average_from, scene.time.t_end,
+                                     dyn.bodies.x_face)
+    s["rheology"] = rheology_summary(ser, (scene.output.average_from, scene.time.t_end))
     steps = max(loop["steps"], 1)
     tm = {k: v for k, v in flow.timers.items()}
     tm.update({k: v for k, v in dyn.timers.items()})
