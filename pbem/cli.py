@@ -163,7 +163,33 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("pbem: interrupted", file=sys.stderr)
         return 130
+    except Exception as e:  # noqa: BLE001 - pbem's own fault: one line, the traceback to a file
+        print(f"pbem: internal error (a bug in pbem, not in the input): {type(e).__name__}: "
+              f"{_first_line(e)}; the full traceback is in {_write_traceback()}", file=sys.stderr)
+        return 1
     return 1
+
+
+def _first_line(e: BaseException) -> str:
+    """Return the first line of an exception's message, at most 300 characters."""
+    msg = str(e).strip().splitlines()
+    return (msg[0] if msg else "")[:300]
+
+
+def _write_traceback() -> str:
+    """Write the current exception's traceback to a new file in the temporary folder; return its path.
+
+    Not into the run's output folder: an error must leave the existing output as it was."""
+    import os
+    import tempfile
+    import time
+    import traceback
+
+    fd, path = tempfile.mkstemp(prefix=time.strftime("pbem-traceback-%Y%m%dT%H%M%S-"), suffix=".txt")
+    with os.fdopen(fd, "w") as f:
+        f.write(f"pbem {' '.join(sys.argv[1:])}\n\n")
+        traceback.print_exc(file=f)
+    return path
 
 
 if __name__ == "__main__":

@@ -38,6 +38,9 @@ _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events",
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "ros2", "imex2", "rosw3", "euler")
+MAX_STEPS = 1e9  # [time]: t_end / dt, beyond any run
+MAX_CELLS_ENTERING = 1e7  # [cells]: influx_rate * t_end, beyond any run's memory
+MAX_BOND_SUBSTEPS = 1e6  # rk2: bond sub-steps per step for one bond (cells.step.Integrator.substeps)
 LOCAL_SCHEMES = ("heun", "rkc")  # [time] local: rk2's integrator of its stiff local part
 MAX_LOCAL_STAGES = 200
 
@@ -337,6 +340,10 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if scheme not in SCHEMES:
         raise InputError("time.scheme", f"must be one of {', '.join(SCHEMES)}, got {scheme!r}")
     _multiple_of(t_end, dt, "time.t_end")
+    if t_end / dt > MAX_STEPS:
+        raise InputError("time.t_end" if t_end > MAX_STEPS * 0.05 else "time.dt",
+                         f"t_end / dt = {t_end / dt:.3g} steps, more than a run can take "
+                         f"({MAX_STEPS:g}): a larger time.dt or a smaller time.t_end")
     tol = _num(tm.get("tol", TimeSpec.tol), "time.tol", nonneg=True)
     crad = _num(tm.get("cluster_radius", TimeSpec.cluster_radius), "time.cluster_radius",
                 nonneg=True)
@@ -396,6 +403,19 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         raise InputError("cells.contact", f"needs time.scheme = \"ros2\" or \"imex2\" (the contact "
                                           f"is in their implicit part), got {time_spec.scheme!r}")
     box = scene.box
+    if rate * time_spec.t_end > MAX_CELLS_ENTERING:
+        raise InputError("cells.influx_rate", f"{rate:g} per unit time brings "
+                                              f"{rate * time_spec.t_end:.3g} cells in by t_end, more "
+                                              f"than {MAX_CELLS_ENTERING:g}")
+    # one bond of a free cell relaxes at k/(6 pi a) + k/c (docs/dynamics.md, "Stiff bonds"): the
+    # explicit schemes sub-step it, and beyond MAX_BOND_SUBSTEPS per step no run gets anywhere
+    lam = k / (6.0 * math.pi * radius) + k / c
+    if time_spec.scheme in ("rk2", "euler") and lam * time_spec.dt > MAX_BOND_SUBSTEPS:
+        raise InputError("adhesion.k", f"a bond relaxes at {lam:.3g} per unit time (k/(6 pi a) + "
+                                       f"k/c, cells.radius = {radius:g}, adhesion.c = {c:g}): "
+                                       f"{lam * time_spec.dt:.3g} bond sub-steps per step of "
+                                       f"{time_spec.scheme}, more than {MAX_BOND_SUBSTEPS:g}; take "
+                                       "time.scheme = \"ros2\" or a smaller time.dt")
     if rate > 0 and box is None:
         raise InputError("cells.influx_rate", "needs domain.box (cells enter through the plane "
                                               "x = 0 of the periodic box)")

@@ -143,6 +143,18 @@ class TestStiffBond:
         assert st.bonds.m == 1
 
 
+def test_bond_substep_cap_stops_the_run(monkeypatch):
+    """A step that would need more than MAX_BOND_SUBSTEPS bond sub-steps is a blow-up (status 3),
+    not an endless loop: here the cap is lowered to 2 under the k* = 1000 bond (lambda dt = 2.7)."""
+    import pbem.cells.step as S
+    from pbem.errors import BlowUp
+
+    monkeypatch.setattr(S, "MAX_BOND_SUBSTEPS", 2.0)
+    dyn, st = make(bond_scene(1000.0, 1000.0, 2.5, dt=0.05, t_end=1.0, r_det=1e3))
+    with pytest.raises(BlowUp, match=r"1 bonds relaxes at 54\.\d per unit time: 2\.7\d* bond sub-steps"):
+        run_steps(dyn, st, 1)
+
+
 class TestStiffBondRKC:
     """rk2 with its local part by RKC2 (time.local = "rkc") on the k* = 1e4 bond at dt = 1: the exact creep."""
 

@@ -29,7 +29,7 @@ from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
 from pbem.cells.walls import CellBodies, nearest_body, push_out_cell
 from pbem.errors import BlowUp
-from pbem.scene import Scene
+from pbem.scene import MAX_BOND_SUBSTEPS, Scene
 
 from pbem.numba_cache import drop_stale  # noqa: E402
 
@@ -168,7 +168,14 @@ class Integrator:
         """Return the number of bond sub-steps per step h (default dt) that keeps lambda h <= 1."""
         if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
             return 1
-        return max(1, int(math.ceil(self.stiffness(st, gain)[1] * (h or self.dt))))
+        q, lam = self.stiffness(st, gain)
+        n = lam * (h or self.dt)
+        if not n <= MAX_BOND_SUBSTEPS:  # NaN too
+            raise BlowUp(self.scene.time.at(st.step),
+                         f"a cell with {q} bonds relaxes at {lam:.3g} per unit time: {n:.3g} bond "
+                         f"sub-steps per step, more than {MAX_BOND_SUBSTEPS:g}; take time.scheme = "
+                         "\"ros2\" (implicit bonds) or a smaller time.dt")
+        return max(1, int(math.ceil(n)))
 
     def advance(self, st: RunState) -> None:
         """Move positions and dashpots over one step dt with the topology frozen.
