@@ -418,6 +418,16 @@ class Integrator:
                       f"explicit scheme; reduce time.dt below {2.0 / lam:.3g}")
 
 
+@njit(cache=True, inline="always")
+def _keep_out(x, i, x0, near, far2, kinds, par, box, clearance):
+    """Move cell i of x out of the bodies once it may be near one (see _local_heun)."""
+    if not near[i]:
+        d2 = (x[i, 0] - x0[i, 0]) ** 2 + (x[i, 1] - x0[i, 1]) ** 2 + (x[i, 2] - x0[i, 2]) ** 2
+        near[i] = d2 >= far2
+    if near[i]:
+        push_out_cell(x, i, kinds, par, box, clearance)
+
+
 @njit(cache=True, parallel=True)
 def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
                 par, box, clearance, margin):
@@ -459,12 +469,7 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, 
                 vb = u0[i, c] + (u1[i, c] - u0[i, c]) * wb + gm[i] * Fb[i, c]
                 x[i, c] += (0.5 * h) * (va + vb)
             if push[i]:
-                if not near[i]:
-                    d2 = ((x[i, 0] - x0[i, 0]) ** 2 + (x[i, 1] - x0[i, 1]) ** 2
-                          + (x[i, 2] - x0[i, 2]) ** 2)
-                    near[i] = d2 >= far2
-                if near[i]:
-                    push_out_cell(x, i, kinds, par, box, clearance)
+                _keep_out(x, i, x0, near, far2, kinds, par, box, clearance)
     return x, s
 
 
@@ -478,16 +483,6 @@ def _local_rate(x, s, wt, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz, T, f,
         gather(T, ptr, ends, i, V)
         for d in range(3):
             V[i, d] = u0[i, d] + (u1[i, d] - u0[i, d]) * wt + gm[i] * V[i, d]
-
-
-@njit(cache=True, inline="always")
-def _keep_out(x, i, x0, near, far2, kinds, par, box, clearance):
-    """Move cell i of x out of the bodies once it may be near one (see _local_heun)."""
-    if not near[i]:
-        d2 = (x[i, 0] - x0[i, 0]) ** 2 + (x[i, 1] - x0[i, 1]) ** 2 + (x[i, 2] - x0[i, 2]) ** 2
-        near[i] = d2 >= far2
-    if near[i]:
-        push_out_cell(x, i, kinds, par, box, clearance)
 
 
 @njit(cache=True, parallel=True)
