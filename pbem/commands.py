@@ -186,7 +186,9 @@ def rheology(run_dir: str, window: str | None = None) -> int:
 def rheology_of(h5: Path, window=None) -> dict:
     """Return output.rheology.rheology of a run file: from /series when it has the columns, else
     from the snapshots (InputError, one line, when there is nothing to fit)."""
+    from pbem.cells.model import WALL
     from pbem.cells.walls import downstream_face
+    from pbem.output.metrics import reference_face
     from pbem.output.rheology import rheology as fit, snapshot_stress_strain
     from pbem.output.runfile import read_series, read_snapshot, scene_of, snapshot_times
 
@@ -204,10 +206,7 @@ def rheology_of(h5: Path, window=None) -> dict:
         rows = []
         for k in ks:
             snap = read_snapshot(h5, int(k))
-            face = x0
-            if face is None:
-                wall = snap.states == 2
-                face = float(snap.positions[wall, 0].max()) if wall.any() else 0.0
+            face = reference_face(x0, snap.positions, snap.states, WALL)
             rows.append(snapshot_stress_strain(snap, scene.adhesion.k, face, scene.box))
         t = ts
         sig = np.array([r[0] for r in rows])

@@ -27,6 +27,15 @@ class Dissociation:
     shed: int           # cells that lost their connection to the wall in (t_peak, t_low]
 
 
+def reference_face(x_face: float | None, pos: np.ndarray, states: np.ndarray, wall: int) -> float:
+    """Return the x that l_st and the streamer cubes count from: the bodies' downstream face,
+    or without bodies the wall cells' largest x (0 without wall cells); wall: their state code."""
+    if x_face is not None:
+        return float(x_face)
+    w = np.asarray(states) == wall
+    return float(np.asarray(pos)[w, 0].max()) if w.any() else 0.0
+
+
 def _threshold(level: float, drop: float, fraction: float) -> float:
     return max(drop, fraction * abs(level))
 

@@ -6,6 +6,7 @@ import numpy as np
 
 from pbem.cells import model as C
 from pbem.cells.state import RunState
+from pbem.output.metrics import reference_face
 
 
 def series_row(st: RunState, dyn) -> dict:
@@ -16,10 +17,7 @@ def series_row(st: RunState, dyn) -> dict:
     """
     cells = st.cells
     conn = np.isin(cells.ids, st.connected)
-    face = dyn.bodies.x_face
-    if face is None:
-        wall = cells.state == C.WALL
-        face = float(cells.pos[wall, 0].max()) if wall.any() else 0.0
+    face = reference_face(dyn.bodies.x_face, cells.pos, cells.state, C.WALL)
     lst = float(max(0.0, cells.pos[conn, 0].max() - face)) if conn.any() else 0.0
     it = dyn.integrator
     sig, eps, cubes = rheology_row(st, dyn.scene, face)
