@@ -1,8 +1,8 @@
 """Error against wall time of the time step: rk2 (multirate Heun) beside ros2, imex2 and rosw3 (implicit bonds).
 
 Usage: NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/work_precision.py
-                  [--problems bond,stiff_bond,cluster,paper]
-                                                      [--out benchmarks/results/work_precision]
+                  [--problems bond,stiff_bond,cluster,paper] [--schemes rk2,rk2-rkc,...]
+                  [--dts 0.5,0.25] [--out benchmarks/results/work_precision]
 
 Problems (issue 19), each run in this one process after a warm-up, timing only the stepping:
 - bond: the single Maxwell bond of tests/test_dynamics.py (k* = 10, c* = 20, r0 = 2.5a, U = 1,
@@ -153,7 +153,7 @@ def cluster_problem():
     return sweep(make, err, [0.2, 0.1, 0.05, 0.025, 0.0125], [0.5, 0.2, 0.05, 0.01], 0.2)
 
 
-def paper_problem(span=10.0, events=True, schemes=None):
+def paper_problem(span=10.0, events=True, schemes=None, steps=None):
     from pbem.cells import model as C
     from pbem.cells.flow import build_flow
     from pbem.cells.state import RunState
@@ -209,6 +209,8 @@ def paper_problem(span=10.0, events=True, schemes=None):
         todo = [(sch, v) for sch, v in [("rk2", rk2_dts), ("rk2-rkc", rk2_dts), ("ros2", dts)] + others
                 if not only or sch in only]
         todo += [(sch, rk2_dts[:1]) for sch in only if sch.startswith("rk2-rkc") and sch[7:]]
+        if steps:  # --dts: these steps for every scheme run
+            todo = [(sch, list(steps)) for sch, _ in todo]
         for scheme, values in todo:
             pts = []
             for dt in values:
@@ -240,7 +242,10 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "work_precision")
     ap.add_argument("--schemes", default="", help="paper problems: only these (comma-separated; "
                     "rk2, rk2-rkc, ros2, imex2, rosw3; rk2-rkcN: N stages at most, first dt only)")
+    ap.add_argument("--dts", default="", help="paper problems: these fixed steps for every scheme run "
+                    "(comma-separated)")
     args = ap.parse_args()
+    dts = [float(v) for v in args.dts.split(",") if v]
     from pbem.output.matplotlib import plot_work_precision
 
     titles = {"bond": "single bond, t* 0-3, exact creep",
@@ -251,8 +256,9 @@ def main() -> None:
     funcs = {"bond": bond_problem,
              "stiff_bond": lambda: bond_problem(1000.0, 1000.0, 0.1, (0.05, 0.025, 0.0125, 0.00625,
                                                                       0.003125), 0.05),
-             "cluster": cluster_problem, "paper": lambda: paper_problem(schemes=args.schemes),
-             "paper_smooth": lambda: paper_problem(1.0, events=False, schemes=args.schemes)}
+             "cluster": cluster_problem, "paper": lambda: paper_problem(schemes=args.schemes, steps=dts),
+             "paper_smooth": lambda: paper_problem(1.0, events=False, schemes=args.schemes,
+                                                   steps=dts)}
     stamp = time.strftime("%Y-%m-%dT%H:%MZ", time.gmtime())
     out, panels = {}, []
     for p in args.problems.split(","):

@@ -34,7 +34,7 @@ _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs"}
 BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
 _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit",
-              "local", "local_stages"}
+              "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
 SCHEMES = ("rk2", "ros2", "imex2", "rosw3", "euler")
@@ -127,6 +127,8 @@ class TimeSpec:
     # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)
     local: str = "heun"  # rk2's local part (bonds, dashpots): Heun sub-steps, or RKC2 steps
     local_stages: int = 16  # local = "rkc": the most stages per RKC2 step
+    tracer_substeps: bool = True  # rk2, tol > 0: free cells take their own sub-steps in the
+    # step's flow (interpolated in time) when only their error indicator exceeds tol
 
     @property
     def n_steps(self) -> int:
@@ -360,8 +362,12 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if isinstance(stages, bool) or not isinstance(stages, int) or not 2 <= stages <= MAX_LOCAL_STAGES:
         raise InputError("time.local_stages", f"must be a whole number in [2, {MAX_LOCAL_STAGES}], "
                                               f"got {stages!r}")
+    tracers = tm.get("tracer_substeps", TimeSpec.tracer_substeps)
+    if not isinstance(tracers, bool):
+        raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
-                         locate_events=locate, speed_limit=vlim, local=local, local_stages=stages)
+                         locate_events=locate, speed_limit=vlim, local=local, local_stages=stages,
+                         tracer_substeps=tracers)
 
     out = _table(raw.get("output", {}), "output")
     _check_keys(out, _OUTPUT_KEYS, "output.")

@@ -1123,3 +1123,49 @@ def test_rosw3_stiff_limit_stability_bound():
         assert np.abs(R(r * w, w)).max() <= 1.0, r
     assert abs(R(-1e9, -1e9)) < 1e-7
     assert np.abs(R(2.0 * w, w)).max() > 1.1
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("reuse", [0.0, 0.05])
+def test_tracer_substeps(mesh_dir, reuse):
+    """Free cells round a pillar's corner in one step of 0.5 (their indicator above time.tol,
+    the carriers' below): with time.tracer_substeps they take their own sub-steps in the
+    step's flow. Exact: the carriers and dashpots keep their bits (free cells carry no force).
+    Reference: the same step as 64 plain steps of dt/64; the free cells' error must fall by
+    at least 4x, and the indicator returned must meet tol."""
+    import copy
+
+    from pbem.cells.flow import build_flow
+
+    place = [{"position": [7.0, 5.0, 5.0], "state": "wall"},    # on the upstream face x = 8
+             {"position": [5.2, 5.0, 5.0], "state": "free"},    # bonds to it at the start
+             {"position": [6.8, 8.2, 5.0], "state": "free"},    # round the corner (8, 7)
+             {"position": [6.6, 1.7, 3.0], "state": "free"},    # round the corner (8, 3)
+             {"position": [7.2, 8.4, 8.0], "state": "free"}]
+    kw = dict(t_end=4.0, rate=0.0, dt=0.5, bodies=[PILLAR], place=place,
+              quadrature={"cell_reuse": reuse} if reuse else None)
+    sc_on = override(box_scene(**kw), "time.tol", 0.03)
+    sc_off = override(sc_on, "time.tracer_substeps", False)
+    solver, flow = build_flow(sc_on, progress=lambda m: None)
+    try:
+        on, off = Dynamics(sc_on, flow), Dynamics(sc_off, flow)
+        st = initial_state(sc_on, None, on)
+        assert st.bonds.m == 1
+        free = np.flatnonzero(st.cells.state == C.FREE)
+        assert len(free) == 3
+        x_on, s_on, e_on = on.integrator._try(st, 0.5)
+        x_off, s_off, e_off = off.integrator._try(st, 0.5)
+        assert on.integrator.timers["tracer_substeps"] > 1  # the free cells were re-stepped
+        rest = np.flatnonzero(st.cells.state != C.FREE)
+        assert np.array_equal(x_on[rest], x_off[rest]) and np.array_equal(s_on, s_off)
+        ref = copy.deepcopy(st)
+        fine = Dynamics(override(sc_off, "time.tol", 0.0), flow)
+        for _ in range(64):
+            x, s, _ = fine.integrator._try(ref, 0.5 / 64)
+            ref.cells.pos, ref.bonds.damper = x, s
+    finally:
+        solver.destroy()
+    err_on = np.abs(x_on[free] - ref.cells.pos[free]).max()
+    err_off = np.abs(x_off[free] - ref.cells.pos[free]).max()
+    assert e_on <= 0.03 < e_off, (e_on, e_off)
+    assert err_on < err_off / 4, (err_on, err_off)

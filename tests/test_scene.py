@@ -127,6 +127,7 @@ def dyn(**kw):
     (lambda s: s["time"].update(local="rk4"), "time.local"),
     (lambda s: s["time"].update(local_stages=1), "time.local_stages"),
     (lambda s: s["time"].update(local_stages=16.5), "time.local_stages"),
+    (lambda s: s["time"].update(tracer_substeps="yes"), "time.tracer_substeps"),
     (lambda s: s["time"].update(speed_limit=0.0), "time.speed_limit"),
     (lambda s: s["time"].update(speed_limit="fast"), "time.speed_limit"),
     (lambda s: s["time"].update(scheme="ros2", tol=-1e-3), "time.tol"),

@@ -222,6 +222,25 @@ class PointSums:
 
 
 
+class FrozenDirect:
+    """DirectSum.evaluate with its sources and forces fixed (the PreparedSum of a direct sum)."""
+
+    def __init__(self, owner: DirectSum, src: np.ndarray, F: np.ndarray):
+        self.owner, self.src, self.F = owner, np.array(src, float), np.array(F, float)
+
+    def evaluate(self, tgt, self_index=None) -> np.ndarray:
+        """Return owner.evaluate(src, F, tgt, self_index) (P, 3)."""
+        return self.owner.evaluate(self.src, self.F, tgt, self_index)
+
+
+def freeze(ps, src: np.ndarray, F: np.ndarray):
+    """Return ps with sources src (M, 3) and forces F (M, 3) fixed: .evaluate(tgt, self_index) (P, 3).
+
+    An EwaldMeshSum spreads and transforms F once (prepare): later targets cost the real-space
+    sum and the gather, with the bits of ps.evaluate(src, F, tgt, self_index)."""
+    return ps.prepare(src, F) if hasattr(ps, "prepare") else FrozenDirect(ps, src, F)
+
+
 def make_point_sum(green: greens.Green, tol: float, n_src_hint: int, n_tgt_hint: int):
     """Return DirectSum or EwaldMeshSum, whichever is faster for n_src_hint x n_tgt_hint pairs (PointSums)."""
     return PointSums(green, tol)(n_src_hint, n_tgt_hint)

@@ -77,6 +77,7 @@ from numba import njit, prange
 from pbem.bem import kernels as _k
 from pbem.bem import quadrature as qd
 from pbem.bem.greens import remainder_eval
+from pbem.bem.pointsums import freeze
 
 
 from pbem.numba_cache import drop_stale  # noqa: E402
@@ -546,7 +547,7 @@ class WallFlow:
         return PREFACTOR * far + loc
 
     def velocity_with_base(self, points: np.ndarray, fc: np.ndarray, point_sum=None,
-                           keys: np.ndarray | None = None) -> np.ndarray:
+                           keys: np.ndarray | None = None, keep: dict | None = None) -> np.ndarray:
         """Return velocity(points, f0 + fc) (P, 3): f0's far part from set_base's grid, fc's by a point sum.
 
         One local correction for f0 + fc (it is linear in f). The far part of the correction
@@ -554,6 +555,8 @@ class WallFlow:
         WallFlow's point_sum. It may be looser than the base's: fc's flow is a small part of
         the velocity (docs/performance.md). keys (P,) (distinct ints naming the points across
         calls, e.g. cell ids): with self.rows set (LocalRows), the local correction is memoised.
+        keep: a dict that gets fc's far part with its sources fixed ("response",
+        pointsums.freeze), for velocity_tracers at other points (same bits).
         """
         f0 = self._base_parts("velocity_with_base")[0]
         pts = self._check_points(points)
@@ -565,11 +568,40 @@ class WallFlow:
         t2 = time.perf_counter()
         ps = point_sum if point_sum is not None else self.response_sum
         ps = ps if ps is not None else self.point_sum
-        far = far + np.asarray(ps.evaluate(self._src, self._W @ fc, pts, self_index=s),
-                               dtype=np.float64).reshape(-1, 3)
+        if keep is not None:
+            keep["fc"] = fc
+            keep["response"] = freeze(ps, self._src, self._W @ fc)
+            part = keep["response"].evaluate(pts, s)
+        else:
+            part = ps.evaluate(self._src, self._W @ fc, pts, self_index=s)
+        far = far + np.asarray(part, dtype=np.float64).reshape(-1, 3)
         t3 = time.perf_counter()
         self.last.update({"sources_s": 0.0, "point_sum_s": t3 - t1, "base_s": t2 - t1,
                           "response_s": t3 - t2, "total_s": t3 - t0})
+        return PREFACTOR * far + loc
+
+    def velocity_tracers(self, points: np.ndarray, kept: list, weights, keys=None,
+                         rows: "LocalRows | None" = None) -> np.ndarray:
+        """Return velocity(points, f0 + sum_i w_i fc_i) (P, 3) for kept stages of velocity_with_base.
+
+        kept: their `keep` dicts (fc and its frozen far part, or None for a stage with no
+        cell forces: fc = 0); weights: w_i, summing to 1 (the stages' flows interpolated in
+        time). rows: a LocalRows for these points' keys (the stage's own would forget its keys).
+        """
+        f0 = self._base_parts("velocity_tracers")[0]
+        pts = self._check_points(points)
+        fc = None
+        for kp, w in zip(kept, weights):
+            if kp is not None and w != 0.0:
+                fc = w * kp["fc"] if fc is None else fc + w * kp["fc"]
+        if keys is not None and rows is not None:
+            loc, s = rows.correction(keys, pts, fc)
+        else:
+            loc, s = self.local_correction(pts, f0 if fc is None else f0 + fc, return_self_index=True)
+        far = self._far_base(pts, s)
+        for kp, w in zip(kept, weights):
+            if kp is not None and w != 0.0:
+                far = far + w * np.asarray(kp["response"].evaluate(pts, s), np.float64).reshape(-1, 3)
         return PREFACTOR * far + loc
 
     def _local(self, pts: np.ndarray, f0: np.ndarray, fc, keys):

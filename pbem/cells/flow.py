@@ -18,7 +18,7 @@ from typing import Callable
 
 import numpy as np
 
-from pbem.bem.pointsums import PointSums, point_sum_tol
+from pbem.bem.pointsums import PointSums, freeze, point_sum_tol
 from pbem.cells.rpy import rpy_pair_correction
 from pbem.scene import Scene
 
@@ -49,12 +49,15 @@ class CoupledFlow:
         self.counts: dict[str, int] = defaultdict(int)
 
     def velocity(self, tgt: np.ndarray, src: np.ndarray, F: np.ndarray,
-                 self_index: np.ndarray | None = None, keys: np.ndarray | None = None) -> np.ndarray:
+                 self_index: np.ndarray | None = None, keys: np.ndarray | None = None,
+                 keep: dict | None = None) -> np.ndarray:
         """Return the fluid velocity (P, 3) at tgt (P, 3) with point forces F (M, 3) at src (M, 3).
 
         self_index (P,): row of src that target p is (its own Stokeslet is left out, its
         periodic images kept), or -1. The self-mobility F/(6 pi a) is the caller's. keys (P,):
         the targets' cell ids, for the memoised near-wall correction (quadrature.cell_reuse).
+        keep: a dict that gets this stage's sources, forces, response traction and frozen sums,
+        for tracer_velocity at other targets (the same bits as this call's at the same points).
         """
         P, M = len(tgt), len(src)
         u = np.tile(self.flow, (P, 1))
@@ -80,7 +83,13 @@ class CoupledFlow:
                 # the base flow from its prepared grid; the response to the cells, if any, by
                 # the (looser) response sum
                 wf = self.wallflow
-                u += wf.velocity_with_base(tgt, fc, keys=keys) if M else wf.velocity_base(tgt, keys)
+                if M:
+                    wall = {} if keep is not None else None
+                    u += wf.velocity_with_base(tgt, fc, keys=keys, keep=wall)
+                    if keep is not None:
+                        keep["wall"] = wall
+                else:
+                    u += wf.velocity_base(tgt, keys)
                 t1 = time.perf_counter()
                 if M and self.blobs is not None:
                     # the response to the cells, blob-averaged at the force-carrying targets
@@ -94,11 +103,40 @@ class CoupledFlow:
                 self.timers["cell_wall_local_s"] += last.get("local_s", 0.0)
                 self.timers["cell_wall_far_s"] += last.get("point_sum_s", 0.0)
                 self.timers["cell_wall_blob_s"] += t2 - t1
+        if keep is not None:
+            keep.setdefault("wall", None)
+            keep["src"], keep["F"] = np.array(src, float), np.array(F, float)
         if M and P:
             t0 = time.perf_counter()
-            u += INV8PI * self.sums(M, P).evaluate(src, F, tgt, self_index)
+            if keep is not None:
+                keep["cells"] = freeze(self.sums(M, P), src, F)
+                u += INV8PI * keep["cells"].evaluate(tgt, self_index)
+            else:
+                u += INV8PI * self.sums(M, P).evaluate(src, F, tgt, self_index)
             self.timers["cell_cell_s"] += time.perf_counter() - t0
         self.counts["stages"] += 1
+        return u
+
+    def tracer_velocity(self, tgt: np.ndarray, kept: list, weights, keys=None,
+                        rows=None) -> np.ndarray:
+        """Return the velocity (P, 3) at tracers tgt (P, 3) in sum_i w_i (flow of kept stage i).
+
+        kept: velocity's `keep` dicts; weights: w_i summing to 1. Tracers carry no force: no
+        solve, and the stages' sums are evaluated with their sources and forces fixed. keys,
+        rows: the tracers' ids and their own wallflow.LocalRows. The RPY pair correction is
+        the caller's, as in velocity.
+        """
+        t0 = time.perf_counter()
+        P = len(tgt)
+        u = np.tile(self.flow, (P, 1))
+        if P == 0:
+            return u
+        if self.solver is not None:
+            u += self.wallflow.velocity_tracers(tgt, [k["wall"] for k in kept], weights, keys, rows)
+        for k, w in zip(kept, weights):
+            if w != 0.0 and k.get("cells") is not None:
+                u += (w * INV8PI) * k["cells"].evaluate(tgt, None)
+        self.timers["tracers_s"] += time.perf_counter() - t0
         return u
 
 

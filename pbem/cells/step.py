@@ -27,7 +27,7 @@ from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
 from pbem.cells.rkc import rkc_coefficients, rkc_plan
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
-from pbem.cells.walls import CellBodies, nearest_body, push_out_cell
+from pbem.cells.walls import CellBodies, nearest_body, push_out_cell, push_out_rows
 from pbem.errors import BlowUp
 from pbem.scene import MAX_BOND_SUBSTEPS, Scene
 
@@ -86,6 +86,7 @@ class Integrator:
             SPEED_LIMIT_FLOW * vinf if vinf > 0 else math.inf)
         self.on_try: list = []
         self.on_commit: list = []
+        self._tracer_rows = None  # the free cells' own memo of the near-wall correction
 
     def take_pending(self) -> dict:
         """Return the counts of the bond events located within the last step, and reset them."""
@@ -100,15 +101,18 @@ class Integrator:
         self.timers["bonds_s"] += time.perf_counter() - t0
         return F, f
 
-    def hydro(self, cells: C.CellSet, pos: np.ndarray, F: np.ndarray, mob: np.ndarray) -> np.ndarray:
-        """Return the flow velocity (len(mob), 3) at the mobile rows: eq. 2.12 without F/(6 pi a)."""
+    def hydro(self, cells: C.CellSet, pos: np.ndarray, F: np.ndarray, mob: np.ndarray,
+              keep: dict | None = None) -> np.ndarray:
+        """Return the flow velocity (len(mob), 3) at the mobile rows: eq. 2.12 without F/(6 pi a).
+
+        keep: a dict that gets the stage's flow for tracer sub-steps (CoupledFlow.velocity)."""
         car = self.carriers(cells)
         where = np.full(cells.n, -1, np.int64)
         where[car] = np.arange(len(car))
         # the near-wall correction is memoised per cell (quadrature.cell_reuse), but not for
         # the pre-run's tracers, which leave their cubes every step
         keys = None if self.wall_adhesion else cells.ids[mob]
-        v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob], keys=keys)
+        v = self.flow.velocity(pos[mob], pos[car], F[car], where[mob], keys=keys, keep=keep)
         if len(car) and len(mob):
             t0 = time.perf_counter()
             v += rpy_pair_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
@@ -120,10 +124,11 @@ class Integrator:
         return np.flatnonzero(cells.state == C.BONDED)
 
     def rates(self, cells: C.CellSet, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray,
-              rows: np.ndarray, mob: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+              rows: np.ndarray, mob: np.ndarray, keep: dict | None = None
+              ) -> tuple[np.ndarray, np.ndarray]:
         """Return (velocity (len(mob), 3) of the mobile rows, dashpot rates (m,)) at a stage."""
         F, f = self.forces(cells, bonds, pos, damper, rows)
-        v = self.hydro(cells, pos, F, mob)
+        v = self.hydro(cells, pos, F, mob, keep)
         v += self.mobility * F[mob]
         return v, C.dashpot_rate(f, self.ad.c)
 
@@ -321,31 +326,97 @@ class Integrator:
         gain = self.cluster_gain(st) if bonds.m and self.multirate else None
         n_sub = self.substeps(st, h, gain)
         self.timers["substeps"] += n_sub
+        kept = [{}, {}] if self._tracing(st) else [None, None]
         if n_sub == 1:
-            v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob)
+            v0, g0 = self.rates(cells, bonds, x0, s0, rows, mob, kept[0])
             x1 = x0.copy()
             x1[mob] += h * v0
             s1 = s0 + h * g0
             if self.scene.time.scheme != "rk2":
                 return x1, s1, 0.0
             xe, se = x1, s1
-            v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob)  # Heun: the trapezoid
+            v1, g1 = self.rates(cells, bonds, x1, s1, rows, mob, kept[1])  # Heun: the trapezoid
             x1 = x0.copy()
             x1[mob] += (0.5 * h) * (v0 + v1)
             s1 = s0 + (0.5 * h) * (g0 + g1)
-            return x1, s1, self._tried(st, h, x1, xe, _difference(x1[mob], xe[mob], s1, se))
+            x1, err = self._retrace(st, h, x1, xe, s1, se, mob, kept)
+            return x1, s1, self._tried(st, h, x1, xe, err)
         gm = np.zeros(cells.n)  # the local part's mobility per cell; 0: wall cells stay put
         gm[mob] = self.mobility * gain[mob]
         back = (gm - self.mobility)[mob, None]  # what the explicit part takes back, per force
         F0, _ = self.forces(cells, bonds, x0, s0, rows)
         u0 = np.zeros_like(x0)
-        u0[mob] = self.hydro(cells, x0, F0, mob) - back * F0[mob]
+        u0[mob] = self.hydro(cells, x0, F0, mob, kept[0]) - back * F0[mob]
         xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h, mob)  # predictor
         Fp, _ = self.forces(cells, bonds, xp, sp, rows)
         u1 = np.zeros_like(x0)
-        u1[mob] = self.hydro(cells, xp, Fp, mob) - back * Fp[mob]
+        u1[mob] = self.hydro(cells, xp, Fp, mob, kept[1]) - back * Fp[mob]
         x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h, mob)
-        return x1, s1, self._tried(st, h, x1, xp, _difference(x1[mob], xp[mob], s1, sp))
+        x1, err = self._retrace(st, h, x1, xp, s1, sp, mob, kept)
+        return x1, s1, self._tried(st, h, x1, xp, err)
+
+    def _tracing(self, st: RunState) -> bool:
+        """Return whether this step keeps its stages' flow for tracer sub-steps (time.tracer_substeps)."""
+        tm = self.scene.time
+        return (tm.tracer_substeps and tm.tol > 0 and tm.scheme == "rk2" and self.flow is not None
+                and not self.wall_adhesion and bool(np.any(st.cells.state == C.FREE)))
+
+    def _retrace(self, st: RunState, h: float, x1, xp, s1, sp, mob, kept):
+        """Return (positions (n, 3), error indicator, a) with the free cells re-stepped if only they miss tol.
+
+        Free cells carry no force, so nothing else depends on their path within the step: when
+        their indicator alone exceeds time.tol they take k Heun sub-steps of h / k in the flow
+        of the step's two stages, linear in time between them (the carriers' Stokeslets, the
+        walls' response, the RPY pairs; the base flow as it is), k from their indicator's h^2
+        scaling. The step itself stays. Else (or kept is None) x1 and the plain indicator.
+        """
+        if kept[0] is None:
+            return x1, _difference(x1[mob], xp[mob], s1, sp)
+        state = st.cells.state[mob]
+        free, other = mob[state == C.FREE], mob[state != C.FREE]
+        e_free = float(np.sqrt(((x1[free] - xp[free]) ** 2).sum(axis=1)).max()) if len(free) else 0.0
+        e_other = _difference(x1[other], xp[other], s1, sp)
+        tol = self.scene.time.tol
+        if e_free <= tol or e_other > tol:
+            return x1, max(e_free, e_other)
+        k = min(1 << MAX_LEVEL, int(math.ceil(math.sqrt(2.0 * e_free / tol))))
+        t0 = time.perf_counter()
+        x = st.cells.pos[free].copy()
+        keys = st.cells.ids[free]
+        hs, err = h / k, 0.0
+        for j in range(k):
+            va = self._tracer_velocity(x, kept, j / k, keys)
+            xe = x + hs * va
+            self._keep_tracers_out(xe)
+            vb = self._tracer_velocity(xe, kept, (j + 1) / k, keys)
+            xn = x + (0.5 * hs) * (va + vb)
+            self._keep_tracers_out(xn)
+            err = max(err, float(np.sqrt(((xn - xe) ** 2).sum(axis=1)).max()))
+            x = xn
+        x1 = x1.copy()
+        x1[free] = x
+        self.timers["tracer_substeps"] += k
+        self.timers["tracers_s"] += time.perf_counter() - t0
+        return x1, max(err, e_other)
+
+    def _tracer_velocity(self, x: np.ndarray, kept: list, theta: float, keys) -> np.ndarray:
+        """Return the velocity (P, 3) of free cells at x (P, 3), a fraction theta into the step."""
+        if self._tracer_rows is None and getattr(self.flow.wallflow, "rows", None) is not None:
+            from pbem.bem.wallflow import LocalRows
+
+            self._tracer_rows = LocalRows(self.flow.wallflow, self.flow.wallflow.rows.reuse)
+        w = (1.0 - theta, theta)
+        u = self.flow.tracer_velocity(x, kept, w, keys, self._tracer_rows)
+        none = np.full(len(x), -1, np.int64)
+        for k, wk in zip(kept, w):
+            if wk != 0.0 and len(k["src"]):
+                u += wk * rpy_pair_correction(x, k["src"], k["F"], none, self.radius, self.box)
+        return u
+
+    def _keep_tracers_out(self, x: np.ndarray) -> None:
+        """Move the tracers x (P, 3) out of the analytic bodies (in place), as the local part does."""
+        if self.bodies.analytic and len(x):
+            push_out_rows(x, np.arange(len(x), dtype=np.int64), *self.bodies.table, float(self.radius))
 
     def _tried(self, st: RunState, h: float, x1, xp, err: float) -> float:
         """Call the on_try hooks with a tried step's result and predictor; return err."""

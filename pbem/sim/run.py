@@ -32,6 +32,7 @@ RUN_FILE = "run.h5"
 # (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
 RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius",
                       "time.locate_events", "time.local", "time.local_stages",
+                      "time.tracer_substeps",
                       "quadrature.cell_reuse")
 
 
@@ -320,6 +321,7 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
     tm.update({k: v for k, v in dyn.timers.items()})
     substeps = tm.pop("substeps", float(steps))
     local_evals = tm.pop("local_evals", 0.0)
+    tracer_substeps = tm.pop("tracer_substeps", 0.0)
     s["dynamics"] = {
         "scheme": scene.time.scheme, "dt": scene.time.dt, "t_end": scene.time.t_end,
         "steps_this_run": loop["steps"], "loop_s": loop["loop_s"], "setup_s": setup_s,
@@ -331,6 +333,8 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
         "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
+        # free cells' own sub-steps (time.tracer_substeps), summed over the tries that took them
+        "tracer_substeps": scene.time.tracer_substeps, "tracer_substeps_taken": int(tracer_substeps),
         # cells moved out of a body at a stage or a step's result, this run (the implicit
         # schemes; rk2's bond sub-steps push without counting): n_pushed is between steps
         "stage_pushes": int(dyn.integrator.counts.get("pushed", 0)),
