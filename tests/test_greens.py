@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from pbem.bem.ewald import EwaldParams, choose_ewald, default_xi, g_scale, paper_ewald
-from pbem.bem.greens import (FreeSpace, Periodic, RemainderTable, ewald_direct, make_green,
-                             minimum_image, remainder_direct, remainder_eval, stokeslet,
+from pbem.bem.greens import (FreeSpace, Periodic, RemainderTable, TableTooLarge, ewald_direct,
+                             make_green, minimum_image, remainder_direct, remainder_eval, stokeslet,
                              stokeslet_eval)
 
 PAPER_BOX = (175.0, 50.0, 50.0)
@@ -194,6 +194,113 @@ def test_remainder_eval_exact_for_cubics_and_matches_eval():
     for r, Rr in zip(pts, R):
         remainder_eval(table.vals, table.h, r[0], r[1], r[2], out)
         assert np.array_equal(out, [Rr[0, 0], Rr[1, 1], Rr[2, 2], Rr[0, 1], Rr[0, 2], Rr[1, 2]])
+
+
+# ---------------------------------------------------------------- high-order tables, direct sum (issue 23)
+LONG_BOX = (17.5, 5.0, 5.0)  # a sphere in it at ewald.tol 1e-9 needed 2.5e8 tricubic nodes
+
+
+@pytest.mark.parametrize("order", [6, 8])
+def test_lagrange_table_exact_for_polynomials(order):
+    """The p-point stencil reproduces polynomials of degree p - 1 per axis exactly, with the reflection signs."""
+    table = RemainderTable(choose_ewald(CUBE, 1e-3), 1e-3, order=order)
+    X = np.meshgrid(*[table.lo[k] + table.h[k] * np.arange(table.shape[k]) for k in range(3)],
+                    indexing="ij")
+    q = order - 1
+
+    def poly(x, y, z):
+        return [1 + x ** q - 2 * y ** q + x * y * z, x ** 3 - z ** q, y ** 3 * x, x * y * z ** 2 + 3,
+                z ** q - x * x * y, 0.5 * (x * y * z) ** q]
+
+    u = table.upper  # coordinates scaled to O(1), so that degree p - 1 loses no digits
+    vals = np.ascontiguousarray(np.stack(poly(*[X[k] / u[k] for k in range(3)]), axis=-1))
+    _, h = table.kernel_arrays()
+    out = np.empty(6)
+    for r in np.random.default_rng(8).uniform(-1, 1, (100, 3)) * u:
+        remainder_eval(vals, h, r[0], r[1], r[2], out)
+        a, s = np.abs(r) / u, np.sign(r)
+        want = np.array(poly(*a)) * [1, 1, 1, s[0] * s[1], s[0] * s[2], s[1] * s[2]]
+        assert np.abs(out - want).max() < 1e-11
+
+
+@pytest.mark.parametrize("box,tol,order", [(LONG_BOX, 1e-8, 6), (LONG_BOX, 1e-9, 8), (CUBE, 1e-9, 6),
+                                           (PAPER_BOX, 1e-7, 8), (LONG_BOX, 1e-6, 0), (CUBE, 1e-8, 0)])
+def test_high_order_and_direct_remainder_match_direct_sum(box, tol, order):
+    """6- and 8-point tables and the direct mode (order 0) vs remainder_direct below tol, faces included."""
+    table = RemainderTable(choose_ewald(box, tol), tol, order=order)
+    assert table.summary()["order"] == order and table.max_error_estimate < tol
+    r = _table_points(table, 2000, 11)
+    ref = remainder_direct(r, choose_ewald(box, max(1e-3 * tol, 1e-13)))
+    assert np.abs(table.eval(r) - ref).max() / g_scale(box) < tol
+
+
+def test_interpolation_falls_back_by_size(monkeypatch):
+    """Tricubic where it fits _MAX_NODES, else the 6-point, else the 8-point table, else the direct sum."""
+    p = choose_ewald(LONG_BOX, 1e-9)
+    first = RemainderTable(p, 1e-9, n_check=20)
+    s = first.summary()
+    # the tricubic rule's grid (the ValueError of issue 23) would have 2.5e8 nodes
+    assert s["interpolation"] == "lagrange6" and s["nodes"] <= RemainderTable._MAX_NODES
+    for cap, name in ((s["nodes"] - 1, "lagrange8"), (1e4, "direct")):
+        monkeypatch.setattr(RemainderTable, "_MAX_NODES", cap)
+        t = RemainderTable(p, 1e-9, n_check=20)
+        assert t.summary()["interpolation"] == name and t.max_error_estimate < 1e-9
+    # a forced order that does not fit is a ValueError with one line, not a silent switch
+    with pytest.raises(TableTooLarge, match="exceed") as e:
+        RemainderTable(p, 1e-9, order=6)
+    assert isinstance(e.value, ValueError) and "\n" not in str(e.value)
+    monkeypatch.setattr(RemainderTable, "_MAX_NODES", 5e7)
+    assert RemainderTable(choose_ewald(LONG_BOX, 1e-6), 1e-6).summary()["interpolation"] == "tricubic"
+
+
+_SPHERE_LONG_BOX = """[domain]
+box = [17.5, 5.0, 5.0]
+flow = [1.0, 0.0, 0.0]
+[ewald]
+tol = {tol}
+[mesh]
+size = {size}
+[[bodies]]
+kind = "sphere"
+center = [8.75, 2.5, 2.5]
+radius = 1.0
+"""
+
+
+def _drag_in_long_box(tmp_path, tol: str, size: float = 0.6) -> tuple[np.ndarray, dict]:
+    """Run `pbem run` on a unit sphere in LONG_BOX; return (force on it (3,), summary.json's ewald.table)."""
+    from pbem.cli import main
+
+    scene = tmp_path / f"s{tol}_{size}.toml"
+    scene.write_text(_SPHERE_LONG_BOX.format(tol=tol, size=size))
+    out = tmp_path / f"o{tol}_{size}"
+    assert main(["run", str(scene), "--out", str(out)]) == 0
+    s = json.loads((out / "summary.json").read_text())
+    return np.array(s["bodies"][0]["force"]), s["ewald"]["table"]
+
+
+def test_scene_with_no_table_that_fits_runs_on_the_direct_sum(tmp_path, monkeypatch):
+    """With every table over the cap, pbem run uses the direct sum (summary.json says so); same drag to 1e-6."""
+    F_table, t_table = _drag_in_long_box(tmp_path, "1e-6", 1.25)
+    monkeypatch.setattr(RemainderTable, "_MAX_NODES", 1e3)
+    F_direct, t_direct = _drag_in_long_box(tmp_path, "1e-6", 1.25)
+    # (the margin of 1.25 element diameters leaves d = 0.73: the tricubic grid would have 1e8 nodes)
+    assert t_table["interpolation"] != "direct" and t_direct["interpolation"] == "direct"
+    assert t_direct["nodes"] == 0 and t_direct["images"] > 0 and t_direct["wave_vectors"] > 0
+    assert np.linalg.norm(F_direct - F_table) < 1e-6 * np.linalg.norm(F_table)
+
+
+@pytest.mark.slow
+def test_sphere_drag_in_long_box_at_tight_tolerances(tmp_path):
+    """Issue 23: the drag at ewald.tol 1e-9 and 1e-10 (reference) agrees to 1e-8, and the default 1e-6's to 1e-6."""
+    F10, t10 = _drag_in_long_box(tmp_path, "1e-10")
+    F9, t9 = _drag_in_long_box(tmp_path, "1e-9")
+    F6, t6 = _drag_in_long_box(tmp_path, "1e-6")
+    assert t6["interpolation"] == "tricubic"
+    assert t9["interpolation"] != "tricubic" and t10["interpolation"] != "tricubic"
+    scale = np.linalg.norm(F10)
+    assert np.linalg.norm(F9 - F10) < 1e-8 * scale
+    assert np.linalg.norm(F6 - F10) < 1e-6 * scale
 
 
 # ---------------------------------------------------------------- Green objects

@@ -242,6 +242,23 @@ def test_periodic_quadrature_modes_equal_brute_force(periodic_green, periodic_br
     assert ferr < 2e-6
 
 
+@pytest.mark.parametrize("order", [6, 8, 0])
+def test_periodic_rows_with_high_order_or_direct_remainder_equal_brute_force(periodic_brute, order):
+    """The compiled assembly reads 6-, 8-point tables and the direct sum (order 0) like the tricubic: brute force to 1e-7."""
+    from pbem.bem.ewald import choose_ewald
+    from pbem.bem.greens import Periodic, RemainderTable
+
+    m, rows, ref = periodic_brute
+    p = choose_ewald(BOX, 1e-6)
+    green = Periodic(p, RemainderTable(p, 1e-6, order=order))
+    assert green.describe()["table"]["order"] == order
+    A = np.vstack([kernels.assemble_rows(m, green, OVERKILL, i, i + 1, remainder="quadrature")
+                   for i in rows])
+    err = np.abs(A - ref).max() / np.abs(ref).max()
+    print(f"order {order}, quadrature rows vs brute force: max rel entry error {err:.2e}")
+    assert err < 1e-7
+
+
 def test_periodic_edges_mode_is_lattice_invariant(periodic_green):
     # elements moved by random lattice vectors: edges are shared across seams (nonzero midpoint
     # offsets) and the midpoint images differ from the elements'; J^E is periodic, so the

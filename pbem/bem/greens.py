@@ -107,57 +107,62 @@ def _self_coeffs(r, xi):
     return (-erf + e * (2 * x * x - 3)) / r, (-erf + e * (1 - 2 * x * x)) / (r * r * r)
 
 
-@njit(parallel=True, cache=True, error_model="numpy")
-def _ewald_kernel(pts, images, rc2, xi, kvec, kcoef, subtract_self, out):
-    """Fill out (N,6) with the Ewald sum at pts (N,3): images (M,3) within rc2, wave vectors kvec (P,3).
+@njit(cache=True, inline="always", error_model="numpy")
+def _ewald_point(x, y, z, images, rc2, xi, kvec, kcoef, subtract_self):
+    """Return the packed Ewald sum (6-tuple, 1/length) at (x, y, z): images (M,3+) within rc2, waves kvec (P,3+).
 
     kcoef (P,6) already holds (8 pi/V) g(k)/k^2 (I - k k/k^2) times 2 for the omitted -k.
     With subtract_self the image b = 0 contributes J^I - S (finite at r = 0) instead of J^I.
     """
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    a4 = 0.0
+    a5 = 0.0
+    for m in range(images.shape[0]):
+        bx = images[m, 0]
+        by = images[m, 1]
+        bz = images[m, 2]
+        dx = x - bx
+        dy = y - by
+        dz = z - bz
+        d2 = dx * dx + dy * dy + dz * dz
+        is_self = subtract_self and bx == 0.0 and by == 0.0 and bz == 0.0
+        if d2 >= rc2 and not is_self:      # -S of the own image is never truncated
+            continue
+        d = math.sqrt(d2)
+        if is_self:
+            A, B = _self_coeffs(d, xi)
+        else:
+            u = xi * d
+            e = _TWO_OVER_SQRTPI * u * math.exp(-u * u)
+            ec = math.erfc(u)
+            A = (ec + e * (2 * u * u - 3)) / d
+            B = (ec + e * (1 - 2 * u * u)) / (d2 * d)
+        a0 += A + B * dx * dx
+        a1 += A + B * dy * dy
+        a2 += A + B * dz * dz
+        a3 += B * dx * dy
+        a4 += B * dx * dz
+        a5 += B * dy * dz
+    for q in range(kvec.shape[0]):
+        c = math.cos(kvec[q, 0] * x + kvec[q, 1] * y + kvec[q, 2] * z)
+        a0 += kcoef[q, 0] * c
+        a1 += kcoef[q, 1] * c
+        a2 += kcoef[q, 2] * c
+        a3 += kcoef[q, 3] * c
+        a4 += kcoef[q, 4] * c
+        a5 += kcoef[q, 5] * c
+    return a0, a1, a2, a3, a4, a5
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _ewald_kernel(pts, images, rc2, xi, kvec, kcoef, subtract_self, out):
+    """Fill out (N,6) with the Ewald sum (_ewald_point) at pts (N,3): images (M,3) within rc2, waves kvec (P,3)."""
     for p in prange(pts.shape[0]):
-        x = pts[p, 0]
-        y = pts[p, 1]
-        z = pts[p, 2]
-        a0 = 0.0
-        a1 = 0.0
-        a2 = 0.0
-        a3 = 0.0
-        a4 = 0.0
-        a5 = 0.0
-        for m in range(images.shape[0]):
-            bx = images[m, 0]
-            by = images[m, 1]
-            bz = images[m, 2]
-            dx = x - bx
-            dy = y - by
-            dz = z - bz
-            d2 = dx * dx + dy * dy + dz * dz
-            is_self = subtract_self and bx == 0.0 and by == 0.0 and bz == 0.0
-            if d2 >= rc2 and not is_self:      # -S of the own image is never truncated
-                continue
-            d = math.sqrt(d2)
-            if is_self:
-                A, B = _self_coeffs(d, xi)
-            else:
-                u = xi * d
-                e = _TWO_OVER_SQRTPI * u * math.exp(-u * u)
-                ec = math.erfc(u)
-                A = (ec + e * (2 * u * u - 3)) / d
-                B = (ec + e * (1 - 2 * u * u)) / (d2 * d)
-            a0 += A + B * dx * dx
-            a1 += A + B * dy * dy
-            a2 += A + B * dz * dz
-            a3 += B * dx * dy
-            a4 += B * dx * dz
-            a5 += B * dy * dz
-        for q in range(kvec.shape[0]):
-            c = math.cos(kvec[q, 0] * x + kvec[q, 1] * y + kvec[q, 2] * z)
-            a0 += kcoef[q, 0] * c
-            a1 += kcoef[q, 1] * c
-            a2 += kcoef[q, 2] * c
-            a3 += kcoef[q, 3] * c
-            a4 += kcoef[q, 4] * c
-            a5 += kcoef[q, 5] * c
+        a0, a1, a2, a3, a4, a5 = _ewald_point(pts[p, 0], pts[p, 1], pts[p, 2], images, rc2, xi,
+                                              kvec, kcoef, subtract_self)
         out[p, 0] = a0
         out[p, 1] = a1
         out[p, 2] = a2
@@ -288,7 +293,7 @@ def _plane(v, i, j, k, wy, wz):
 
 
 @njit(cache=True, fastmath={"contract"}, error_model="numpy")
-def remainder_eval(vals, h, rx, ry, rz, out):
+def _tricubic_eval(vals, h, rx, ry, rz, out):
     """Fill out[0:6] with R (xx,yy,zz,xy,xz,yz) at r by tricubic interpolation of the octant table.
 
     vals (nx,ny,nz,6) holds R at nodes ((i-1) h0, (j-1) h1, (k-1) h2); valid for
@@ -317,6 +322,118 @@ def remainder_eval(vals, h, rx, ry, rz, out):
     out[3] = sx * sy * s[3]
     out[4] = sx * sz * s[4]
     out[5] = sy * sz * s[5]
+
+
+@njit(cache=True, inline="always")
+def _lagrange_weight(t, j, p):
+    """Return the weight of node j of the p-point Lagrange stencil (nodes at offsets j + 1 - p/2) at offset t."""
+    g = p // 2 - 1
+    w = 1.0
+    for k in range(p):
+        if k != j:
+            w *= (t - (k - g)) / (j - k)
+    return w
+
+
+@njit(cache=True, inline="always")
+def _weights8(t, p):
+    """Return the p-point (p = 6 or 8) Lagrange weights at offset t in [0, 1) as an 8-tuple, zeros beyond p."""
+    return (_lagrange_weight(t, 0, p), _lagrange_weight(t, 1, p), _lagrange_weight(t, 2, p),
+            _lagrange_weight(t, 3, p), _lagrange_weight(t, 4, p), _lagrange_weight(t, 5, p),
+            _lagrange_weight(t, 6, p) if p > 6 else 0.0, _lagrange_weight(t, 7, p) if p > 7 else 0.0)
+
+
+@njit(cache=True, inline="always", fastmath={"contract"}, error_model="numpy")
+def _lagrange_eval(vals, h, p, rx, ry, rz, out):
+    """Fill out[0:6] with R at r by p-point (p = 6 or 8) Lagrange interpolation per axis of the octant table.
+
+    vals (nx,ny,nz,6) holds R at nodes ((i-g) h0, (j-g) h1, (k-g) h2), g = p/2 - 1 ghost
+    layers; the stencil of u in [i, i+1) is i-g .. i+p/2. Signs as in _tricubic_eval.
+    Inlined where p is a constant, so that the stencil loops unroll.
+    """
+    m = p // 2
+    g = m - 1
+    ux = abs(rx) / h[0] + g
+    uy = abs(ry) / h[1] + g
+    uz = abs(rz) / h[2] + g
+    ix = min(max(int(ux), g), vals.shape[0] - 1 - m)
+    iy = min(max(int(uy), g), vals.shape[1] - 1 - m)
+    iz = min(max(int(uz), g), vals.shape[2] - 1 - m)
+    wx = _weights8(ux - ix, p)
+    wy = _weights8(uy - iy, p)
+    wz = _weights8(uz - iz, p)
+    i0 = ix - g
+    j0 = iy - g
+    k0 = iz - g
+    s0 = s1 = s2 = s3 = s4 = s5 = 0.0
+    for a in range(p):
+        q0 = q1 = q2 = q3 = q4 = q5 = 0.0
+        for b in range(p):
+            l0 = l1 = l2 = l3 = l4 = l5 = 0.0
+            for c in range(p):
+                w = wz[c]
+                l0 += w * vals[i0 + a, j0 + b, k0 + c, 0]
+                l1 += w * vals[i0 + a, j0 + b, k0 + c, 1]
+                l2 += w * vals[i0 + a, j0 + b, k0 + c, 2]
+                l3 += w * vals[i0 + a, j0 + b, k0 + c, 3]
+                l4 += w * vals[i0 + a, j0 + b, k0 + c, 4]
+                l5 += w * vals[i0 + a, j0 + b, k0 + c, 5]
+            w = wy[b]
+            q0 += w * l0
+            q1 += w * l1
+            q2 += w * l2
+            q3 += w * l3
+            q4 += w * l4
+            q5 += w * l5
+        w = wx[a]
+        s0 += w * q0
+        s1 += w * q1
+        s2 += w * q2
+        s3 += w * q3
+        s4 += w * q4
+        s5 += w * q5
+    sx = 1.0 if rx >= 0.0 else -1.0
+    sy = 1.0 if ry >= 0.0 else -1.0
+    sz = 1.0 if rz >= 0.0 else -1.0
+    out[0] = s0
+    out[1] = s1
+    out[2] = s2
+    out[3] = sx * sy * s3
+    out[4] = sx * sz * s4
+    out[5] = sy * sz * s5
+
+
+@njit(cache=True, error_model="numpy")
+def _direct_eval(vals, h, rx, ry, rz, out):
+    """Fill out[0:6] with R at r by the Ewald sum packed in (vals, h) (RemainderTable's direct mode).
+
+    h = (0, 0, 0, 0, xi, rc^2, M, P); vals (M + 2P, 1, 1, 6): rows 0..M-1 the images (first 3),
+    then P rows of wave coefficients, then P rows of wave vectors (first 3).
+    """
+    nm = int(h[6])
+    nk = int(h[7])
+    a = _ewald_point(rx, ry, rz, vals[:nm, 0, 0, :], h[5], h[4], vals[nm + nk:, 0, 0, :],
+                     vals[nm:nm + nk, 0, 0, :], True)
+    for c in range(6):
+        out[c] = a[c]
+
+
+@njit(cache=True, error_model="numpy")
+def remainder_eval(vals, h, rx, ry, rz, out):
+    """Fill out[0:6] with R (xx,yy,zz,xy,xz,yz) at r from a table's kernel arrays (vals, h).
+
+    h (3,): tricubic table of spacing h (_tricubic_eval); h (4,) = (h0, h1, h2, p), p = 6 or 8:
+    p-point Lagrange table (_lagrange_eval); h (8,) with h[3] = 0: the direct Ewald sum (_direct_eval).
+    Valid for |r_k| <= L_k/2 + margin_k of the table.
+    """
+    if h.shape[0] == 3:
+        _tricubic_eval(vals, h, rx, ry, rz, out)
+    elif h[3] == 6.0:
+        _lagrange_eval(vals, h, 6, rx, ry, rz, out)
+    elif h[3] == 8.0:
+        _lagrange_eval(vals, h, 8, rx, ry, rz, out)
+    else:
+        _direct_eval(vals, h, rx, ry, rz, out)
 
 
 @njit(parallel=True, cache=True)
@@ -357,25 +474,41 @@ def _wave_on_grid(axes, p: EwaldParams, kc: float | None, out: np.ndarray) -> No
         out[..., c] += sign * t.reshape(out.shape[:3])
 
 
-class RemainderTable:
-    """Tabulated periodic remainder R = J^E - S on one octant [0, L_k/2 + margin_k], tricubic interpolation.
+class TableTooLarge(ValueError):
+    """A remainder table of the requested order and spacing would exceed RemainderTable._MAX_NODES."""
 
-    Node (i, j, k) of `vals` (nx,ny,nz,6) sits at lo + (i, j, k) h with lo = -h; the ghost
-    layer at -h keeps the 4-point stencil centred at 0. The error target is tol * g_scale(box).
+
+INTERPOLATIONS = {4: "tricubic", 6: "lagrange6", 8: "lagrange8", 0: "direct"}  # order -> name
+
+
+class RemainderTable:
+    """Periodic remainder R = J^E - S on one octant [0, L_k/2 + margin_k]: tabulated, or summed directly.
+
+    order 4 (tricubic), 6 or 8: node (i, j, k) of `vals` (nx,ny,nz,6) sits at lo + (i, j, k) h
+    with lo = -(order/2 - 1) h; the ghost layers below 0 keep the stencil centred at 0.
+    order 0 (direct): no table, R by the Ewald sum of params at every evaluation.
+    By default the tricubic table is used where it fits in _MAX_NODES, else the 6-point, else
+    the 8-point one, else the direct sum. The error target is tol * g_scale(box).
     """
 
     # Measured for the 4-point Lagrange stencil (benchmarks/greens_table.py, 3 box shapes):
     # max abs error = K (h/d)^4 / d with K = 1.0-3.0, d = distance from the valid region to the
     # nearest singular image (worst at face centres); the build-time check covers the rest.
     _H_CONST = 3.5
+    # The same law err = K (h/d)^p / d for the 6- and 8-point stencils, measured the same way
+    # (benchmarks/greens_table.py, 4 box shapes, h/d <= 1/p): K = 3.4-10.3 (p = 6), 75-170
+    # (p = 8); the constants keep the margin of p = 4's (3.5 over 1.0-3.0).
+    _H_CONST_HIGH = {6: 15.0, 8: 250.0}
     _MAX_NODES = 5e7               # 2.4 GB of float64 values
 
     def __init__(self, params: EwaldParams, tol: float, margin: float | None = None,
-                 h: float | None = None, n_check: int = 200, seed: int = 20240611):
+                 h: float | None = None, n_check: int = 200, seed: int = 20240611,
+                 order: int | None = None):
         """Build the table for params.box to error tol * g_scale (h chosen from tol unless given).
 
         With automatic h the measured error is checked on n_check random points and the grid
-        is refined (at most twice) if it exceeds tol.
+        is refined (at most twice) if it exceeds tol. order None chooses the interpolation
+        (class docstring); 4, 6, 8 or 0 (direct) forces one; a given h alone means order 4.
         """
         t0 = time.perf_counter()
         self.params = params
@@ -388,35 +521,96 @@ class RemainderTable:
         d = float(np.min(L - self.upper))     # nearest singular image to the valid region
         if m < 0 or d <= 0:
             raise ValueError(f"margin {m} must be in [0, min(L)/2 = {L.min() / 2})")
+        if order is not None and order not in INTERPOLATIONS:
+            raise ValueError(f"RemainderTable: order must be one of {sorted(INTERPOLATIONS)}, got {order!r}")
         self.gscale = g_scale(L)
         auto = h is None
-        if auto:
-            h = min(d * (self.tol * self.gscale * d / self._H_CONST) ** 0.25, d / 4)
+        if order is not None:
+            orders = [order]
+        else:
+            orders = [4] if not auto else [4, *self._H_CONST_HIGH, 0]
+        for p in orders:
+            try:
+                self._build_order(p, h, d, auto, n_check, seed)
+                break
+            except TableTooLarge:
+                if p == orders[-1]:
+                    raise
+        self.build_time = time.perf_counter() - t0
+
+    def _build_order(self, p: int, h: float | None, d: float, auto: bool, n_check: int,
+                     seed: int) -> None:
+        """Build with stencil order p (0: direct), spacing h or the order's rule, refined as in __init__."""
+        self.order = p
         self.refinements = 0
+        if p == 0:
+            self._build_direct()
+            self.max_error_estimate = self._check(n_check, seed)
+            return
+        if auto:
+            if p == 4:
+                h = min(d * (self.tol * self.gscale * d / self._H_CONST) ** 0.25, d / 4)
+            else:
+                h = min(d * (self.tol * self.gscale * d / self._H_CONST_HIGH[p]) ** (1.0 / p), d / p)
         while True:
             self._build(float(h))
-            self.build_time = time.perf_counter() - t0
             self.max_error_estimate = self._check(n_check, seed)
             # refine only for a modest miss of the error model; a gross miss is a bug, not h
             miss = self.max_error_estimate / self.tol
             if not (auto and 1.0 < miss < 16.0 and self.refinements < 2):
                 break
-            h *= 0.9 * miss ** -0.25
+            h *= 0.9 * miss ** (-1.0 / p)
             self.refinements += 1
 
     def _build(self, h: float) -> None:
-        """Lay out the grid of spacing h (length) and fill it."""
+        """Lay out the grid of spacing h (length) for stencil order self.order and fill it."""
+        p = self.order
         self.h = np.full(3, h)
-        self.lo = -self.h.copy()
-        n = (np.floor(self.upper / self.h) + 4).astype(int)
+        self.lo = -(p // 2 - 1) * self.h
+        n = (np.floor(self.upper / self.h) + p).astype(int)
         if np.prod(n.astype(float)) > self._MAX_NODES:
-            raise ValueError(f"RemainderTable: {n.tolist()} nodes for h = {h:.3g} exceed "
-                             f"{self._MAX_NODES:.0e}; loosen tol or reduce the margin")
+            raise TableTooLarge(f"RemainderTable: {n.tolist()} nodes for h = {h:.3g} exceed "
+                                f"{self._MAX_NODES:.0e}; loosen tol or reduce the margin")
         axes = [self.lo[k] + self.h[k] * np.arange(n[k]) for k in range(3)]
         self.shape = tuple(int(v) for v in n)
         self.build_params, self.build_rc = self._build_params(axes)
-        self.vals = None                       # free the previous grid before refilling
+        self.vals = self._kernel = None        # free the previous grid before refilling
         self.vals = self._tabulate(axes)
+        self._kernel = (self.vals, self.h if p == 4 else np.array([h, h, h, float(p)]))
+
+    def _build_direct(self) -> None:
+        """Pack an Ewald sum (images reaching the valid region, wave vectors) for _direct_eval.
+
+        The paper's own truncation in paper mode; else choose_ewald at 0.1 tol, since its
+        continuum error estimate is not a bound (at tol itself the sum misses tol by ~1.3x).
+        """
+        p = self.params
+        L = self.box
+        if p.mode != "paper":
+            p = choose_ewald(L, 0.1 * self.tol)
+        if p.mode == "paper":
+            images, rc2 = _lattice(L, None, p.images), math.inf
+        else:
+            images = _lattice(L, p.rc + float(np.linalg.norm(self.upper)))
+            # only images within rc of some point |r_k| <= upper_k (few across a long box)
+            images = np.ascontiguousarray(images[np.all(np.abs(images) < p.rc + self.upper, axis=1)])
+            rc2 = p.rc ** 2
+        kvec, kcoef = _wave_half(p)
+        nm, nk = len(images), len(kvec)
+        packed = np.zeros((nm + 2 * nk, 1, 1, 6))
+        packed[:nm, 0, 0, :3] = images
+        packed[nm:nm + nk, 0, 0, :] = kcoef
+        packed[nm + nk:, 0, 0, :3] = kvec
+        self.h = None
+        self.lo = None
+        self.shape = None
+        self.vals = None
+        self.build_params, self.build_rc = p, p.rc
+        self._kernel = (packed, np.array([0.0, 0.0, 0.0, 0.0, p.xi, rc2, float(nm), float(nk)]))
+
+    def kernel_arrays(self) -> tuple[np.ndarray, np.ndarray]:
+        """Return (vals, h) as the compiled remainder_eval reads them (its docstring: shapes by order)."""
+        return self._kernel
 
     # The table's own Ewald split: R is xi-independent, so xi is raised until only the
     # b = 0 image is within rc of any node and the wave sum (separable on the grid) is cheap.
@@ -482,7 +676,7 @@ class RemainderTable:
         if np.any(np.abs(pts) > self.upper * (1 + 1e-12)):
             raise ValueError("RemainderTable.eval: point outside |r_k| <= L_k/2 + margin_k")
         out = np.empty((len(pts), 6))
-        _remainder_eval_many(self.vals, self.h, pts, out)
+        _remainder_eval_many(*self._kernel, pts, out)
         return out.reshape(r.shape[:-1] + (6,))
 
     def eval(self, r: np.ndarray) -> np.ndarray:
@@ -490,11 +684,17 @@ class RemainderTable:
         return _unpack6(self.eval6(r))
 
     def summary(self) -> dict:
-        """Return a JSON-ready description (grid, spacing, build time, measured error)."""
-        return {"shape": list(self.shape), "h": self.h.tolist(), "margin": self.margin.tolist(),
+        """Return a JSON-ready description (interpolation, grid, spacing, build time, measured error)."""
+        direct = self.order == 0
+        kv, kh = self._kernel
+        return {"interpolation": INTERPOLATIONS[self.order], "order": self.order,
+                "nodes": 0 if direct else int(np.prod(self.shape)), "bytes": int(kv.nbytes),
+                "shape": None if direct else list(self.shape),
+                "h": None if direct else self.h.tolist(), "margin": self.margin.tolist(),
                 "tol": self.tol, "build_time_s": self.build_time,
                 "max_error_estimate": self.max_error_estimate, "refinements": self.refinements,
-                "build_xi": self.build_params.xi, "build_kc": self.build_params.kc}
+                "build_xi": self.build_params.xi, "build_kc": self.build_params.kc,
+                **({"images": int(kh[6]), "wave_vectors": int(kh[7])} if direct else {})}
 
 
 # --------------------------------------------------------------------------------------
@@ -541,6 +741,10 @@ class Periodic(Green):
     def direct(self, r: np.ndarray) -> np.ndarray:
         """Return J^E(r) by the direct Ewald sum (slow reference), shape (...,3) -> (...,3,3)."""
         return ewald_direct(r, self.params)
+
+    def describe(self) -> dict:
+        """Return a JSON-ready description for summary.json: the Ewald parameters and the table's summary."""
+        return {**self.params.to_dict(), "table": self.table.summary()}
 
 
 def make_green(box=None, tol: float | None = None, xi: float | None = None,

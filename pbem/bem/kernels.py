@@ -595,11 +595,12 @@ def _edge_arrays(mesh, box, lam, build: bool):
 
 
 def _green_arrays(green):
-    """Return (periodic, box (3,), table vals (nx,ny,nz,6), table h (3,)) for a Green object."""
+    """Return (periodic, box (3,), vals, h) for a Green object: the table's arrays as remainder_eval reads them."""
     if getattr(green, "periodic", False):
         box = np.asarray(green.box, dtype=np.float64).reshape(3)
-        return (True, box, np.ascontiguousarray(green.table.vals, dtype=np.float64),
-                np.asarray(green.table.h, dtype=np.float64).reshape(3))
+        vals, h = green.table.kernel_arrays()
+        return (True, box, np.ascontiguousarray(vals, dtype=np.float64),
+                np.ascontiguousarray(h, dtype=np.float64))
     return False, np.ones(3), np.zeros((1, 1, 1, 6)), np.ones(3)
 
 

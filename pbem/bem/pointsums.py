@@ -140,8 +140,9 @@ class DirectSum:
         self.periodic = bool(green.periodic)
         if self.periodic:
             self.box = np.asarray(green.box, dtype=np.float64).copy()
-            self._vals = green.table.vals
-            self._h = np.ascontiguousarray(green.table.h, dtype=np.float64)
+            vals, h = green.table.kernel_arrays()
+            self._vals = vals
+            self._h = np.ascontiguousarray(h, dtype=np.float64)
             r0 = np.empty(6)
             remainder_eval(self._vals, self._h, 0.0, 0.0, 0.0, r0)
             self.r0 = r0                      # packed R(0) (1/length)
