@@ -496,8 +496,8 @@ class RemainderTable:
     # nearest singular image (worst at face centres); the build-time check covers the rest.
     _H_CONST = 3.5
     # The same law err = K (h/d)^p / d for the 6- and 8-point stencils, measured the same way
-    # (benchmarks/greens_table.py, 4 box shapes, h/d <= 1/p): K = 3.4-10.3 (p = 6), 75-170
-    # (p = 8); the constants keep the margin of p = 4's (3.5 over 1.0-3.0).
+    # (benchmarks/greens_table.py, 4 box shapes, h/d <= 1/p; benchmarks/results/greens_table.txt):
+    # K = 4.1-9.4 (p = 6), 59-154 (p = 8); the constants keep a margin like p = 4's (3.5 over 1.0-3.0).
     _H_CONST_HIGH = {6: 15.0, 8: 250.0}
     _MAX_NODES = 5e7               # 2.4 GB of float64 values
 
