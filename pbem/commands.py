@@ -195,7 +195,9 @@ def rheology_of(h5: Path, window=None) -> dict:
     ser = read_series(h5)
     if "stress" in ser:
         t, sig, eps, cubes = ser["t"], ser["stress"], ser["strain"], ser["streamer_cubes"]
-        source, rest_stored = "the series' columns stress and strain", True
+        rate = ser.get("strain_rate")
+        source = "the series' columns stress, strain" + (" and strain_rate" if rate is not None else "")
+        rest_stored = True
     else:
         scene = scene_of(h5)
         x0 = downstream_face(scene.bodies, scene.box)
@@ -213,9 +215,10 @@ def rheology_of(h5: Path, window=None) -> dict:
         eps = np.array([r[1] for r in rows])
         cubes = np.array([r[2] for r in rows], np.int64)
         rest_stored = all(r[3] for r in rows)
+        rate = None
         source = f"{len(ks)} snapshots (a run file without the series' columns)"
     try:
-        res = fit(t, sig, eps, cubes, window)
+        res = fit(t, sig, eps, cubes, window, rate)
     except ValueError as e:
         raise InputError("--window" if window is not None else "DIR", f"{h5}: {e}") from None
     res["source"] = source

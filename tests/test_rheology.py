@@ -94,20 +94,26 @@ class Lattice:
         p[:, 0] += shift[layer]
         return p
 
-    def measure(self, k, f, damper):
-        """(mean sigma, mean eps) with the bond forces from the library's bond law."""
+    def measure(self, k, f, damper, ext_rate=None):
+        """(mean sigma, mean eps) with the bond forces from the library's bond law; with the x bonds'
+        extension rates ext_rate (N,) also the mean strain rate from the layers' velocities."""
         T = self.tensions(f)
         ext = np.array([f * (self.N - l + 1) / k for l in range(1, self.N + 1)])
         ext += np.array([damper[self.kind == l][0] for l in range(1, self.N + 1)])
         pos = self.state(ext)
+        vel = None
+        if ext_rate is not None:  # layer l moves at the sum of the rates of the x bonds below it
+            layer = np.rint((self.base[:, 0] - self.x0) / self.s + 0.5).astype(int)
+            vel = np.zeros_like(pos)
+            vel[:, 0] = np.concatenate([[0.0], np.cumsum(ext_rate)])[layer]
         rest = np.full(len(self.rows), self.s)
         F, tens, _ = C.bond_forces(pos, self.rows, rest, damper, k, self.box)
         assert np.allclose(tens, T, atol=1e-9)
         assert np.allclose(F[self.states != C.WALL, 0], -f, atol=1e-9)  # in balance with the load
-        s_, e_, nc = state_stress_strain(pos, self.states, np.ones(len(pos), bool), self.rows, rest,
-                                         F[:, 0], self.x0, self.box)
-        assert nc == self.N * self.n * self.n  # one cell per cube
-        return s_, e_
+        got = state_stress_strain(pos, self.states, np.ones(len(pos), bool), self.rows, rest,
+                                  F[:, 0], self.x0, self.box, velocity=vel)
+        assert got[2] == self.N * self.n * self.n  # one cell per cube
+        return got[:2] if vel is None else (got[0], got[1], got[3])
 
     def constant(self):
         """C with mean eps = C T_unit / (k s): interior cells average 2 x bonds over 6, the last layer 1 over 5."""
@@ -147,6 +153,49 @@ def test_lattice_elongational_viscosity(c):
     want = c * lat.s / (CUBE**2 * lat.constant())
     assert out["mu_s"] == pytest.approx(want, rel=1e-6)
     assert out["relaxation_time"] == pytest.approx(out["mu_s"] / out["E"])
+
+
+@pytest.mark.parametrize("c", [100.0, 1000.0, 1e4])
+def test_lattice_elongational_viscosity_from_velocities(c):
+    """The same load ramp with the strain rate from the cells' velocities (bond_strain_rate, as
+    the series' strain_rate): the layers move at the summed extension rates of the x bonds
+    below them, f (N - l + 1) (1/c) plus the elastic f0 (N - l + 1) / k; mu_s = c s / (A C)."""
+    lat, k, f0 = Lattice(), 1e6, 1.0
+    t = np.linspace(0.0, 4.0, 9)
+    unit = np.where(lat.kind > 0, lat.N - lat.kind + 1, 0.0)
+    u_l = np.array([lat.N - l + 1 for l in range(1, lat.N + 1)], float)
+    rows = []
+    for tt in t:
+        f = f0 * (1.0 + tt)
+        damper = unit * f0 * (tt + 0.5 * tt * tt) / c
+        rows.append(lat.measure(k, f, damper, ext_rate=u_l * (f / c + f0 / k)))
+    sig, eps, rate = np.array(rows).T
+    # each x bond's rate is its extension rate over r0 = s; transverse bonds have none
+    cells_rate = [(u_l[l - 1] * (f0 * (1 + t[-1]) / c + f0 / k)) / lat.s for l in range(1, lat.N + 1)]
+    assert rate[-1] > 0 and rate[-1] < max(cells_rate)
+    out = rheology(t, sig, eps, np.ones(len(t)), rate=rate)
+    want = c * lat.s / (CUBE**2 * lat.constant())
+    assert out["mu_s"] == pytest.approx(want, rel=1e-6)
+    assert "velocities" in out["readings"]["strain_rate"]
+
+
+def test_bond_strain_rate_is_the_derivative_of_bond_strain():
+    """d eps^j/dt of random bonds (any orientation, stretched or compressed) against a central
+    difference of bond_strain along the relative velocity (error O(h^2) ~ 1e-10)."""
+    from pbem.output.rheology import bond_strain_rate
+
+    rng = np.random.default_rng(3)
+    d = rng.normal(size=(50, 3)) * 3.0
+    dv = rng.normal(size=(50, 3))
+    rest = rng.uniform(2.0, 4.0, 50)
+
+    def eps(x):
+        return bond_strain(x, np.linalg.norm(x, axis=1), rest)
+
+    h = 1e-5
+    fd = (eps(d + h * dv) - eps(d - h * dv)) / (2 * h)
+    got = bond_strain_rate(d, np.linalg.norm(d, axis=1), rest, dv)
+    assert np.allclose(got, fd, rtol=1e-7, atol=1e-9)
 
 
 def test_rheology_needs_three_rows():
@@ -192,3 +241,10 @@ def test_run_records_stress_and_strain(tmp_path):
     # the bond loads while the cell slows down: sigma rises with eps (E > 0) while the strain
     # rate falls (mu_s < 0 over this transient: not the viscous limit, see the lattice tests)
     assert rh["E"] > 0 and math.isfinite(rh["mu_s"]) and "readings" in rh and "data" not in rh
+    # the strain rate: the cell's mean velocity over the step before the row, over r0 (the bond
+    # lies along x and the wall cell is fixed), as the snapshot's velocity field has it
+    for k, rate in zip(ks, ser["strain_rate"]):
+        snap = read_snapshot(tmp_path / "run.h5", int(k))
+        v = snap.extra_cells["velocity"][snap.states != C.WALL, 0][0]
+        assert rate == pytest.approx(v / snap.extra_bonds["rest"][0], rel=1e-9, abs=1e-15)
+

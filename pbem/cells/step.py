@@ -87,6 +87,9 @@ class Integrator:
         self.on_try: list = []
         self.on_commit: list = []
         self._tracer_rows = None  # the free cells' own memo of the near-wall correction
+        # (ids, mean velocity over the last step dt, a per unit time): the strain rate of the
+        # series (output.rheology); not in the checkpoint, so a restart's first step sets it
+        self.last_velocity = (np.zeros(0, np.int64), np.zeros((0, 3)))
 
     def take_pending(self) -> dict:
         """Return the counts of the bond events located within the last step, and reset them."""
@@ -183,6 +186,24 @@ class Integrator:
         return max(1, int(math.ceil(n)))
 
     def advance(self, st: RunState) -> None:
+        """Move positions and dashpots over one step dt with the topology frozen (_advance); keep
+        each cell's mean velocity over the step (last_velocity: ids (n,), velocities (n, 3))."""
+        ids, x0 = st.cells.ids.copy(), st.cells.pos.copy()
+        self._advance(st)
+        self.last_velocity = (ids, (st.cells.pos - x0) / self.dt)
+
+    def velocity_of(self, ids: np.ndarray) -> np.ndarray:
+        """Return the last step's mean velocity (len(ids), 3) of the cells ids, 0 for a cell it did not move."""
+        out = np.zeros((len(ids), 3))
+        have, v = self.last_velocity
+        if len(have) and len(ids):
+            order = np.argsort(have, kind="stable")
+            at = np.minimum(np.searchsorted(have[order], ids), len(have) - 1)
+            hit = have[order][at] == ids
+            out[hit] = v[order][at[hit]]
+        return out
+
+    def _advance(self, st: RunState) -> None:
         """Move positions and dashpots over one step dt with the topology frozen.
 
         With time.tol > 0 (rk2) the step is taken as 2^l equal sub-steps, l = st.level:

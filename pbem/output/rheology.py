@@ -35,9 +35,12 @@ READINGS = {
     "natural_length": "r0 = the bond's rest length, the distance at formation (the dashpot's "
                       "extension is part of the strain)",
     "fit": "least-squares line with an intercept; E and mu_s are its slopes",
-    "strain_rate": "d(mean eps)/dt by second-order differences between output rows (np.gradient), "
-                   "over the rows with streamer cubes",
+    "strain_rate": "each bond's d eps^j/dt from its two cells' velocities over the last step "
+                   "(bond_strain_rate), averaged as eps is (the series column strain_rate)",
 }
+# the strain rate of files written before the series had its strain_rate column
+RATE_FROM_ROWS = ("d(mean eps)/dt by second-order differences between output rows (np.gradient), "
+                  "over the rows with streamer cubes: this file has no strain_rate column")
 
 # the paper's conversion (a = 1 um, mu = 1 mPa s, U = 4.5 mm/s)
 A_M, MU_PA_S, U_M_S = 1e-6, 1e-3, 4.5e-3
@@ -47,6 +50,18 @@ def bond_strain(d: np.ndarray, r: np.ndarray, rest: np.ndarray) -> np.ndarray:
     """Return eps^j (m,): ((r - r0)/r0) |d_x|/r of bonds with vectors d (m, 3), lengths r and r0 (m,)."""
     r = np.asarray(r, float)
     return (r - rest) / rest * np.abs(np.asarray(d, float)[:, 0]) / np.maximum(r, 1e-300)
+
+
+def bond_strain_rate(d: np.ndarray, r: np.ndarray, rest: np.ndarray, dv: np.ndarray) -> np.ndarray:
+    """Return d eps^j/dt (m,) of bonds with vectors d (m, 3), lengths r and r0 (m,) and their
+    cells' relative velocity dv = v_b - v_a (m, 3): the time derivative of bond_strain."""
+    d, dv = np.asarray(d, float), np.asarray(dv, float)
+    r = np.maximum(np.asarray(r, float), 1e-300)
+    rest = np.asarray(rest, float)
+    rdot = (d * dv).sum(axis=1) / r                       # d|r|/dt
+    ax = np.abs(d[:, 0]) / r                              # |r . e_x| / |r|
+    axdot = np.sign(d[:, 0]) * dv[:, 0] / r - ax * rdot / r
+    return rdot / rest * ax + (r - rest) / rest * axdot
 
 
 def cell_strain(n: int, rows: np.ndarray, eps: np.ndarray) -> np.ndarray:
@@ -69,34 +84,41 @@ def cube_keys(pos: np.ndarray, x0: float, box, dx: float = CUBE) -> np.ndarray:
     return np.column_stack([np.floor((p[:, 0] - x0) / dx), np.floor(yz / dx)]).astype(np.int64)
 
 
-def streamer_cubes(pos, force_x, eps_cell, member, x0: float, box, dx: float = CUBE):
-    """Return (sigma (k,), eps (k,), cells (k,)) of the streamer cubes, mu U / a and 1.
+def streamer_cubes(pos, force_x, eps_cell, member, x0: float, box, dx: float = CUBE,
+                   rate_cell=None):
+    """Return (sigma (k,), eps (k,), cells (k,)) of the streamer cubes, mu U / a and 1, and with
+    rate_cell (n,) given also the cubes' strain rates (k,) (1 per unit time) last.
 
     member (n,): the cells that count (READINGS["cells_counted"]); force_x (n,) the x component
-    of each cell's net bond force; eps_cell (n,) from cell_strain. A cube's eps is the mean over
-    its counted cells with bonds.
+    of each cell's net bond force; eps_cell (n,) from cell_strain, rate_cell the same of
+    bond_strain_rate. A cube's eps is the mean over its counted cells with bonds.
     """
     pos = np.asarray(pos, float).reshape(-1, 3)
     i = np.flatnonzero(np.asarray(member, bool) & (pos[:, 0] >= x0))
     if len(i) == 0:
-        return np.zeros(0), np.zeros(0), np.zeros(0, np.int64)
+        empty = (np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
+        return empty if rate_cell is None else (*empty, np.zeros(0))
     _, inv = np.unique(cube_keys(pos[i], x0, box, dx), axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     k = int(inv.max()) + 1
     sigma = -np.bincount(inv, np.asarray(force_x, float)[i], k) / (dx * dx)
-    e = np.asarray(eps_cell, float)[i]
-    ok = np.isfinite(e)
-    cnt = np.bincount(inv[ok], minlength=k)
-    eps = np.bincount(inv[ok], e[ok], k) / np.maximum(cnt, 1)
-    return sigma, eps, np.bincount(inv, minlength=k)
+
+    def mean(v):
+        e = np.asarray(v, float)[i]
+        ok = np.isfinite(e)
+        return np.bincount(inv[ok], e[ok], k) / np.maximum(np.bincount(inv[ok], minlength=k), 1)
+
+    out = (sigma, mean(eps_cell), np.bincount(inv, minlength=k))
+    return out if rate_cell is None else (*out, mean(rate_cell))
 
 
 def state_stress_strain(pos, states, connected, rows, rest, force_x, x0: float, box,
-                        dx: float = CUBE) -> tuple[float, float, int]:
+                        dx: float = CUBE, velocity=None) -> tuple:
     """Return (mean sigma, mean eps, streamer cubes) of one state: pos (n, 3), states (n,),
-    connected (n,) bool, bond rows (m, 2) with natural lengths rest (m,), force_x (n,).
+    connected (n,) bool, bond rows (m, 2) with natural lengths rest (m,), force_x (n,); with
+    the cells' velocities (n, 3) also the mean strain rate, last.
 
-    (0, 0, 0) when there is no streamer cube: run.h5 holds no NaN, and the count tells.
+    Zeros when there is no streamer cube: run.h5 holds no NaN, and the count tells.
     """
     pos = np.asarray(pos, float).reshape(-1, 3)
     rows = np.asarray(rows, np.int64).reshape(-1, 2)
@@ -105,12 +127,20 @@ def state_stress_strain(pos, states, connected, rows, rest, force_x, x0: float, 
         L = np.asarray(box[1:], float)
         d[:, 1:] -= L * np.round(d[:, 1:] / L)
     r = np.sqrt((d * d).sum(axis=1))
-    eps_c = cell_strain(len(pos), rows, bond_strain(d, r, np.asarray(rest, float)))
+    rest = np.asarray(rest, float)
+    eps_c = cell_strain(len(pos), rows, bond_strain(d, r, rest))
+    rate_c = None
+    if velocity is not None:
+        v = np.asarray(velocity, float).reshape(-1, 3)
+        rate_c = cell_strain(len(pos), rows,
+                             bond_strain_rate(d, r, rest, v[rows[:, 1]] - v[rows[:, 0]]))
     member = np.asarray(connected, bool) & (np.asarray(states) != WALL)
-    s, e, _ = streamer_cubes(pos, force_x, eps_c, member, x0, box, dx)
+    got = streamer_cubes(pos, force_x, eps_c, member, x0, box, dx, rate_c)
+    s, e = got[0], got[1]
     if len(s) == 0:
-        return 0.0, 0.0, 0
-    return float(s.mean()), float(e.mean()), len(s)
+        return (0.0, 0.0, 0) if velocity is None else (0.0, 0.0, 0, 0.0)
+    out = (float(s.mean()), float(e.mean()), len(s))
+    return out if velocity is None else (*out, float(got[3].mean()))
 
 
 def fit_line(x, y) -> dict:
@@ -132,22 +162,30 @@ def fit_line(x, y) -> dict:
             "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"), "n": n}
 
 
-def rheology(t, sigma, eps, cubes, window=None) -> dict:
+def rheology(t, sigma, eps, cubes, window=None, rate=None) -> dict:
     """Return E*, mu_s* and their fits from the mean sigma and eps (arrays over output rows, t*).
 
-    Rows without streamer cubes (cubes == 0) are left out; window (t0, t1) selects the rows.
-    Raises ValueError naming what is missing when fewer than 3 rows remain.
+    rate: the rows' mean strain rates (the series' strain_rate); None: d eps/dt between rows
+    (RATE_FROM_ROWS). Rows without streamer cubes (cubes == 0) are left out; window (t0, t1)
+    selects the rows. Raises ValueError naming what is missing when fewer than 3 rows remain.
     """
     t, sigma, eps = (np.asarray(v, float) for v in (t, sigma, eps))
-    ok = (np.asarray(cubes) > 0) & np.isfinite(sigma) & np.isfinite(eps)
+    given = rate is not None
+    rate = np.asarray(rate, float) if given else np.zeros_like(t)
+    # a restarted older file has NaN in the rows before its strain_rate column existed
+    ok = (np.asarray(cubes) > 0) & np.isfinite(sigma) & np.isfinite(eps) & np.isfinite(rate)
     if window is not None:
         ok &= (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
     if ok.sum() < 3:
         raise ValueError(f"{int(ok.sum())} output row(s) with streamer cubes"
                          f"{' in the window' if window is not None else ''}: need at least 3")
-    t, sigma, eps = t[ok], sigma[ok], eps[ok]
-    rate = np.gradient(eps, t, edge_order=2)
+    t, sigma, eps, rate = t[ok], sigma[ok], eps[ok], rate[ok]
+    if not given:
+        rate = np.gradient(eps, t, edge_order=2)
     fe, fm = fit_line(eps, sigma), fit_line(rate, sigma)
+    readings = dict(READINGS)
+    if not given:
+        readings["strain_rate"] = RATE_FROM_ROWS
     E, mu = fe["slope"], fm["slope"]
     return {
         "E": E, "E_se": fe["slope_se"], "mu_s": mu, "mu_s_se": fm["slope_se"],
@@ -158,7 +196,7 @@ def rheology(t, sigma, eps, cubes, window=None) -> dict:
                "relaxation_time_s": (mu / E) * A_M / U_M_S if E != 0 else float("nan"),
                "conversion": "a = 1 um, mu = 1 mPa s, U = 4.5 mm/s (the paper's)"},
         "units": "E* = E a / (mu U), mu_s* = mu_s / mu, relaxation time in a / U",
-        "readings": dict(READINGS), "cube": CUBE,
+        "readings": readings, "cube": CUBE,
         "data": {"t": t.tolist(), "sigma": sigma.tolist(), "eps": eps.tolist(),
                  "eps_rate": rate.tolist()},
     }

@@ -64,7 +64,7 @@ def rheology_summary(series: dict, window) -> dict:
         return {"error": "the series has no stress column"}
     try:
         r = rheology(series["t"], series["stress"], series["strain"], series["streamer_cubes"],
-                     window)
+                     window, series.get("strain_rate"))
     except ValueError as e:
         return {"error": str(e)}
     r.pop("data")
@@ -245,7 +245,8 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
         if rf is None:
             return
         rf.append_series(series_row(st, dyn))
-        ec, eb = snapshot_fields(st, scene.adhesion, scene.box)
+        ec, eb = snapshot_fields(st, scene.adhesion, scene.box,
+                                 dyn.integrator.velocity_of(st.cells.ids))
         rf.write_snapshot(scene.time.at(st.step), st.cells.ids, st.cells.pos, st.cells.state,
                           st.bonds.pairs, extra_cells=ec, extra_bonds=eb)
 

@@ -20,7 +20,7 @@ def series_row(st: RunState, dyn) -> dict:
     face = reference_face(dyn.bodies.x_face, cells.pos, cells.state, C.WALL)
     lst = float(max(0.0, cells.pos[conn, 0].max() - face)) if conn.any() else 0.0
     it = dyn.integrator
-    sig, eps, cubes = rheology_row(st, dyn.scene, face)
+    sig, eps, cubes, rate = rheology_row(st, dyn.scene, face, it.velocity_of(cells.ids))
     return {"t": dyn.scene.time.at(st.step), "streamer_length": lst,
             "n_adherent": int(conn.sum()), "n_cells": cells.n, "n_bonds": st.bonds.m,
             "n_detachments": st.n_detachments, "n_shed": st.n_shed,
@@ -28,11 +28,12 @@ def series_row(st: RunState, dyn) -> dict:
             "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left,
             "max_speed": it.last_max_speed, "substeps": it.last_substeps,
             # Appendix A.2 (output.rheology): means over the streamer cubes downstream of face
-            "stress": sig, "strain": eps, "streamer_cubes": cubes}
+            "stress": sig, "strain": eps, "strain_rate": rate, "streamer_cubes": cubes}
 
 
-def rheology_row(st: RunState, scene, face: float) -> tuple[float, float, int]:
-    """Return (mean sigma (mu U / a), mean eps, streamer cubes) of the state (output.rheology)."""
+def rheology_row(st: RunState, scene, face: float, velocity: np.ndarray) -> tuple:
+    """Return (mean sigma (mu U / a), mean eps, streamer cubes, mean strain rate) of the state
+    with the cells' velocities (n, 3) (output.rheology)."""
     from pbem.output.rheology import state_stress_strain
 
     cells, bonds = st.cells, st.bonds
@@ -40,17 +41,18 @@ def rheology_row(st: RunState, scene, face: float) -> tuple[float, float, int]:
     F, _, _ = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, scene.adhesion.k, scene.box)
     conn = np.isin(cells.ids, st.connected)
     return state_stress_strain(cells.pos, cells.state, conn, rows, bonds.rest, F[:, 0], face,
-                               scene.box)
+                               scene.box, velocity=velocity)
 
 
-def snapshot_fields(st: RunState, ad, box) -> tuple[dict, dict]:
-    """Return per-cell (force (n, 3), connected (n,)) and per-bond (tension, length, rest length
-    r0 at formation, dashpot extension (m,)) fields."""
+def snapshot_fields(st: RunState, ad, box, velocity: np.ndarray) -> tuple[dict, dict]:
+    """Return per-cell (force (n, 3), connected (n,), velocity (n, 3): the mean over the last step,
+    0 for a cell that entered after it) and per-bond (tension, length, rest length r0 at
+    formation, dashpot extension (m,)) fields."""
     cells, bonds = st.cells, st.bonds
     rows = cells.rows(bonds.pairs)
     F, f, r = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, ad.k, box)
     conn = np.isin(cells.ids, st.connected).astype(np.int8)
-    return ({"force": F, "connected": conn},
+    return ({"force": F, "connected": conn, "velocity": velocity},
             {"tension": f, "length": r, "rest": bonds.rest, "dashpot": bonds.damper})
 
 
