@@ -100,6 +100,22 @@ def _parser() -> argparse.ArgumentParser:
     c.add_argument("--out", required=True, metavar="DIR")
     c.add_argument("--reference", choices=["auto", "finest"], default="auto",
                    help="auto: the analytic reference when the scene has one, else the finest run")
+
+    sw = sub.add_parser("sweep", help="a campaign of cell runs on Dask (docs/sweeps.md)",
+                        description="Run every case x seed of SWEEP.toml into DIR/runs/<name>/ on "
+                                    "Dask (a local cluster by default) and write DIR/results.csv "
+                                    "and DIR/summary.csv. Again on the same DIR: finished runs are "
+                                    "skipped, unfinished ones continue from their checkpoints.",
+                        allow_abbrev=False)
+    sw.add_argument("sweep", metavar="SWEEP.toml")
+    sw.add_argument("--out", required=True, metavar="DIR")
+    sw.add_argument("--dry-run", action="store_true",
+                    help="print the runs and their estimated cost; run nothing, write nothing")
+    sw.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                    help="use the Dask cluster of this scheduler (e.g. tcp://host:8786) instead "
+                         "of starting one")
+    sw.add_argument("--workers", type=int, default=None, metavar="N",
+                    help="worker processes of the local cluster (default: one per core)")
     return p
 
 
@@ -154,6 +170,11 @@ def main(argv: list[str] | None = None) -> int:
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
             return commands.mesh(args.scene, args.out)
+        if args.cmd == "sweep":
+            if petsc_args:
+                raise InputError(petsc_args[0], "unexpected argument")
+            return commands.sweep(args.sweep, args.out, dry_run=args.dry_run,
+                                  scheduler=args.scheduler, workers=args.workers)
         if args.cmd == "converge":
             return commands.converge(args.scene, args.vary, args.out, petsc_args,
                                      reference=args.reference)

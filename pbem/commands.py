@@ -370,6 +370,32 @@ def converge(scene_path: str, vary: str, out: str, petsc_args: list[str],
     return run_convergence(scenes, key, values, outp, reference=reference)
 
 
+def sweep(sweep_path: str, out: str, dry_run: bool = False, scheduler: str | None = None,
+          workers: int | None = None) -> int:
+    """Run a sweep (or print its runs and cost); return 0 when every run is ok, 1 when one failed."""
+    from pbem.bem.solver import log
+    from pbem.sim.cluster import local_cores
+    from pbem.sim.sweep import dry_run_text, load_sweep, run_sweep
+
+    if workers is not None and workers < 1:
+        raise InputError("--workers", f"must be >= 1, got {workers}")
+    sw = load_sweep(sweep_path)
+    outp = Path(out)
+    if dry_run:
+        n = workers or sw.cluster.get("workers") or (
+            local_cores() if sw.cluster["kind"] == "local" and scheduler is None
+            else sw.cluster.get("jobs", 1) * sw.cluster.get("processes", sw.cluster.get("cores", 1)))
+        print(dry_run_text(sw, outp, n))
+        return 0
+    res = run_sweep(sw, outp, scheduler=scheduler, workers=workers)
+    bad = [n for n, r in res.items() if r.get("status") != "ok"]
+    if bad:
+        log(f"sweep: {len(bad)} of {len(sw.runs)} run(s) failed: {', '.join(bad[:5])}"
+            + (", ..." if len(bad) > 5 else "") + f" (status in {outp / 'results.csv'})")
+        return 1
+    return 0
+
+
 def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
     """Write summary.json and fields.h5/.xdmf (rank 0 only)."""
     from pbem.bem.solver import on_root, summary_dict

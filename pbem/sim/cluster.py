@@ -1,0 +1,182 @@
+"""The Dask layer of `pbem sweep`: a LocalCluster, an existing scheduler or a batch-system
+cluster (dask-jobqueue), and the runs submitted to it. The only module that imports
+distributed and dask_jobqueue; Dask does all the scheduling, retries and rescheduling.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import sys
+import uuid
+from typing import Any, Callable, Iterator
+
+from pbem.errors import InputError
+
+# one thread per worker process, set before it starts (numba reads NUMBA_NUM_THREADS at import)
+THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
+              "MKL_NUM_THREADS": "1"}
+RETRIES = 1          # a task that raised is run once more (it continues from its checkpoint)
+CONNECT_TIMEOUT = "10s"
+
+
+def local_cores() -> int:
+    """Return the number of cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        return os.cpu_count() or 1
+
+
+def _env_config() -> dict[str, Any]:
+    """Return the dask config that gives every spawned worker process THREAD_ENV."""
+    import dask
+
+    pre = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
+    return {"distributed.nanny.pre-spawn-environ": {**pre, **THREAD_ENV}}
+
+
+def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], None] = print):
+    """Return a LocalCluster of `workers` single-threaded worker processes (THREAD_ENV set in each)."""
+    import dask
+    from distributed import LocalCluster
+
+    with dask.config.set(_env_config()):
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                            env=dict(THREAD_ENV), memory_limit=memory or "auto",
+                            dashboard_address=":8787", silence_logs=40)
+
+
+def batch_cluster(spec: dict[str, Any]):
+    """Return a dask-jobqueue SLURMCluster or PBSCluster for [cluster] (no job submitted yet).
+
+    Each job holds `processes` (default `cores`) single-threaded worker processes; the job
+    script exports THREAD_ENV, then runs the `prologue` lines (e.g. activating pbem's venv).
+    """
+    import dask_jobqueue
+
+    cls = {"slurm": dask_jobqueue.SLURMCluster, "pbs": dask_jobqueue.PBSCluster}[spec["kind"]]
+    kw = {"cores": spec["cores"], "processes": spec.get("processes", spec["cores"]),
+          "memory": spec["memory"], "job_name": "pbem-sweep",
+          "job_script_prologue": [f"export {k}={v}" for k, v in THREAD_ENV.items()]
+                                 + list(spec.get("prologue", [])),
+          "python": sys.executable}
+    for k in ("walltime", "queue", "account", "interface"):
+        if k in spec:
+            kw[k] = spec[k]
+    try:
+        return cls(**kw)
+    except ValueError as e:
+        raise InputError("cluster", f"{spec['kind']}: {e}") from None
+
+
+def job_script(spec: dict[str, Any]) -> str:
+    """Return the batch job script a [cluster] of kind slurm or pbs submits (nothing submitted)."""
+    c = batch_cluster(spec)
+    try:
+        return c.job_script()
+    finally:
+        c.close()
+
+
+def _dashboard(client) -> str:
+    """Return the dashboard's address, or why there is none."""
+    import importlib.util
+
+    info = client.scheduler_info()
+    if "dashboard" not in info.get("services", {}):
+        return "none"
+    if importlib.util.find_spec("bokeh") is None:  # the scheduler's pages need it
+        return f"{client.dashboard_link} (its pages need bokeh: pip install 'bokeh>=3.1')"
+    return client.dashboard_link
+
+
+@contextlib.contextmanager
+def connect(spec: dict[str, Any], *, scheduler: str | None, workers: int | None, n_runs: int,
+            log: Callable[[str], None]) -> Iterator[Any]:
+    """Yield a distributed.Client: to `scheduler`, else to a new cluster of kind spec["kind"]
+    (local: `workers` or one per core, at most n_runs; slurm/pbs: spec["jobs"] jobs, default
+    enough for n_runs); the cluster is closed afterwards."""
+    from distributed import Client
+
+    cluster = None
+    if scheduler is not None:
+        if workers is not None:
+            raise InputError("--workers", "only with a cluster of this machine (not with --scheduler)")
+        try:
+            client = Client(scheduler, timeout=CONNECT_TIMEOUT)
+        except (OSError, TimeoutError, ValueError) as e:
+            raise InputError("--scheduler", f"cannot reach {scheduler}: {_first(e)}") from None
+        info = client.scheduler_info()
+        ws = info.get("workers", {})
+        threads = sorted({w.get("nthreads", 1) for w in ws.values()})
+        log(f"sweep: scheduler {scheduler}, {len(ws)} worker(s); dashboard {_dashboard(client)}")
+        if threads and threads[-1] > 1:
+            log(f"sweep: warning: workers with {threads[-1]} threads run several runs in one "
+                "process; start them with --nthreads 1 (and NUMBA_NUM_THREADS=1)")
+    elif spec["kind"] == "local":
+        n = workers if workers is not None else spec.get("workers", min(local_cores(), n_runs))
+        if n < 1:
+            raise InputError("--workers", f"must be >= 1, got {n}")
+        cluster = local_cluster(n, spec.get("memory"), log)
+        client = Client(cluster)
+        log(f"sweep: local cluster of {n} single-threaded worker process(es) "
+            f"({local_cores()} cores); dashboard {_dashboard(client)}")
+    else:
+        if workers is not None:
+            raise InputError("--workers", f"not with [cluster] kind = {spec['kind']!r} "
+                                          "(cluster.jobs sets the jobs)")
+        cluster = batch_cluster(spec)
+        per_job = spec.get("processes", spec["cores"])
+        jobs = spec.get("jobs", max(1, math.ceil(n_runs / per_job)))
+        cluster.scale(jobs=jobs)
+        client = Client(cluster)
+        log(f"sweep: {spec['kind']} cluster, {jobs} job(s) of {per_job} worker(s) submitted; "
+            f"dashboard {_dashboard(client)}")
+    try:
+        yield client
+    finally:
+        client.close()
+        if cluster is not None:
+            cluster.close()
+
+
+def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, float]],
+              on_done: Callable[[str, dict | None, BaseException | None], None]) -> None:
+    """Submit fn(payload) for each (name, payload, cost) (costliest first, RETRIES retries each)
+    and call on_done(name, result, None) or on_done(name, None, error) as each one ends."""
+    from distributed import as_completed
+
+    futures = []
+    tag = uuid.uuid4().hex[:8]  # keys unique on a shared scheduler
+    names = {}
+    for name, payload, cost in tasks:
+        f = client.submit(fn, payload, key=f"pbem-run-{name}-{tag}", pure=False,
+                          retries=RETRIES, priority=int(min(cost, 1e9)))
+        names[f.key] = name
+        futures.append(f)
+    for f in as_completed(futures):
+        name = names[f.key]
+        if f.status == "finished":
+            on_done(name, f.result(), None)
+        else:
+            on_done(name, None, f.exception())
+        f.release()
+
+
+def describe_error(err: BaseException | None) -> str:
+    """Return a task's error as one line (a worker that kept dying: KilledWorker)."""
+    from distributed import KilledWorker
+
+    if isinstance(err, KilledWorker):
+        return ("its worker died each time it ran it (KilledWorker); its run.h5 keeps the last "
+                "checkpoint and a new pbem sweep continues it")
+    if err is None:
+        return "unknown error"
+    return f"{type(err).__name__}: {_first(err)}"
+
+
+def _first(e: BaseException) -> str:
+    msg = str(e).strip().splitlines()
+    return (msg[0] if msg else type(e).__name__)[:300]
