@@ -167,7 +167,14 @@ class WallSolver:
         if green.periodic:
             self.info["ewald"] = (green.describe() if hasattr(green, "describe")
                                   else green.params.to_dict())
-            progress(f"Ewald: {self.info['ewald']} ({time.perf_counter() - tg:.1f} s)")
+            e = self.info["ewald"]
+            tab = e.get("table") or {}
+            what = (f"remainder {tab.get('interpolation')} {tab.get('shape') or ''} "
+                    f"({tab.get('bytes', 0) / 2**20:.0f} MiB, error {tab.get('max_error_estimate', 0):.1e})"
+                    if tab else f"xi {e.get('xi')}")
+            head = (f"images {e.get('images')}" if e.get("mode") == "paper" else f"tol {e.get('tol')}")
+            progress(f"Ewald: {head}, xi {e.get('xi', 0):.3g}, {what} "
+                     f"({time.perf_counter() - tg:.1f} s; all of it in summary.json's ewald)")
         timings["green_s"] = time.perf_counter() - tg
 
         from pbem.bem.kernels import assemble_rows
