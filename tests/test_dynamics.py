@@ -467,6 +467,8 @@ def _snapshots(path):
             g = h["snapshots"][k]
             out[k] = (float(g.attrs["t"]), {n: g[n][()] for n in g})
         ser = {n: h["series"][n][()] for n in h["series"]}
+        if "breakoffs" in h:  # compared with the series (issue 22)
+            ser.update({f"breakoffs/{n}": h["breakoffs"][n][()] for n in h["breakoffs"]})
     return out, ser
 
 

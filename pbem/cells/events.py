@@ -3,7 +3,8 @@
 Bonds break beyond r_det and form within r_ad (§2.3), cells are kept out of the bodies,
 wrap in y and z, leave through x = Lx and enter at x = 0 at the influx rate; in the
 Appendix A.1 pre-run free cells stick to the walls instead of bonding. The wall-connected
-set (for l_st, N and the shed count) is updated last.
+set (for l_st, N and the shed count) is updated last, and the cells that lost their wall
+connection in the step are recorded as break-offs (break_offs).
 """
 
 from __future__ import annotations
@@ -48,6 +49,41 @@ def bond_events(st: RunState, brk: np.ndarray, form: np.ndarray, ad, box) -> tup
         formed = len(pairs)
     C.update_states(cells, bonds)
     return broken, formed
+
+
+def break_offs(t: float, was_connected: np.ndarray, now_connected: np.ndarray, ids: np.ndarray,
+               pos: np.ndarray, pairs: np.ndarray) -> list[dict]:
+    """Return the pieces that lost their wall connection at time t: [{t, cells, bonds, x_min, x_max (a)}].
+
+    was_connected (k,), now_connected (k',): ids of the wall-connected cells before and after
+    the step's events; ids (n,), pos (n, 3) a, pairs (m, 2) ids: the cells and bonds after them.
+    The lost cells still in the box are split into pieces by the bonds among themselves
+    (connected components); a piece's bonds are those with both cells in it. Cells that left
+    the box are not lost. Pieces are ordered by their smallest id.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    lost = np.setdiff1d(np.asarray(was_connected, np.int64), np.asarray(now_connected, np.int64))
+    lost = lost[np.isin(lost, ids)]
+    if len(lost) == 0:
+        return []
+    n = len(lost)  # lost is sorted: a lost cell's index in it is its node
+    pairs = np.asarray(pairs, np.int64).reshape(-1, 2)
+    inner = pairs[np.isin(pairs, lost).all(axis=1)]
+    e = np.searchsorted(lost, inner)
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(n, n))
+    k, lab = connected_components(g, directed=False)  # labels in order of first node
+    order = np.argsort(ids, kind="stable")
+    x = np.asarray(pos, float)[order[np.searchsorted(ids[order], lost)], 0]
+    cells = np.bincount(lab, minlength=k)
+    bonds = np.bincount(lab[e[:, 0]], minlength=k) if len(e) else np.zeros(k, np.int64)
+    x_min = np.full(k, np.inf)
+    x_max = np.full(k, -np.inf)
+    np.minimum.at(x_min, lab, x)
+    np.maximum.at(x_max, lab, x)
+    return [{"t": float(t), "cells": int(cells[j]), "bonds": int(bonds[j]),
+             "x_min": float(x_min[j]), "x_max": float(x_max[j])} for j in range(k)]
 
 
 class Events:
@@ -129,6 +165,8 @@ class Events:
         lost = np.setdiff1d(st.connected, now, assume_unique=True)
         # a cell that left through the outlet while connected was not shed from the wall
         st.n_shed += int(np.isin(lost, cells.ids).sum())
+        ev["breakoffs"] = (break_offs(self.scene.time.at(st.step), st.connected, now, cells.ids,
+                                      cells.pos, bonds.pairs) if len(lost) else [])
         st.connected = now
         self.timers["bonds_s"] += time.perf_counter() - t0
         return ev

@@ -12,10 +12,12 @@ from pathlib import Path
 
 import numpy as np
 
-from pbem.output.runfile import nearest_snapshot, read_series, read_snapshot, scene_of
+from pbem.output.runfile import (nearest_snapshot, read_breakoffs, read_series, read_snapshot,
+                                  scene_of)
 
 COLOURS = {0: "#9e9e9e", 1: "#2e7d32", 2: "#c62828"}  # free grey, bonded green, wall red
 SHADE_MIN_FRACTION = 0.006  # of the time axis: the narrowest dissociation band drawn (~4 px)
+TICK_BASE, TICK_PER_DECADE = 0.03, 0.04  # a break-off's tick height (axes fraction): 1 cell, x10 cells
 
 
 def plot_snapshot(run_dir: str | Path, t: float) -> Path:
@@ -82,11 +84,11 @@ def plot_snapshot(run_dir: str | Path, t: float) -> Path:
 
 
 def plot_run(out: str | Path) -> Path:
-    """Draw DIR/streamer.png: l_st*(t*) and the number of adherent cells N(t*) from run.h5."""
+    """Draw DIR/streamer.png: l_st*(t*) with the break-offs, and the number of adherent cells N(t*) from run.h5."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
 
     out = Path(out)
-    fig = series_figure(read_series(out / "run.h5"))
+    fig = series_figure(read_series(out / "run.h5"), read_breakoffs(out / "run.h5"))
     FigureCanvasAgg(fig)
     png = out / "streamer.png"
     tmp = png.with_name(f".{png.name}.tmp{os.getpid()}")
@@ -95,8 +97,18 @@ def plot_run(out: str | Path) -> Path:
     return png
 
 
-def series_figure(series: dict[str, np.ndarray]):
-    """Return the streamer figure (two panels sharing t*) for a series dict."""
+def tick_heights(cells) -> np.ndarray:
+    """Return the tick heights (k,) in axes fraction of break-offs of cells (k,): TICK_BASE + TICK_PER_DECADE log10(cells)."""
+    return TICK_BASE + TICK_PER_DECADE * np.log10(np.maximum(np.asarray(cells, float), 1.0))
+
+
+def series_figure(series: dict[str, np.ndarray], breakoffs: list[dict] | None = None):
+    """Return the streamer figure (two panels sharing t*) for a series dict and break-offs [{t, cells, ...}].
+
+    The l_st panel has the second-longest strand's l_st (series streamer_length_2nd) when
+    there is one, and a tick at each break-off's t rising from the bottom axis, taller for
+    more cells (tick_heights).
+    """
     from matplotlib.figure import Figure
 
     t = np.asarray(series.get("t", []), dtype=float)
@@ -106,6 +118,14 @@ def series_figure(series: dict[str, np.ndarray]):
     ax1, ax2 = fig.subplots(2, 1, sharex=True)
     few = len(t) <= 30
     ax1.plot(t, lst, "-", color="C0", marker="o" if few else None, ms=4)
+    l2 = np.asarray(series.get("streamer_length_2nd", []), dtype=float)
+    if len(l2) == len(t) and np.nanmax(l2, initial=0.0) > 0:
+        ax1.plot(t, l2, "-", color="C0", alpha=0.4, lw=0.8, label="second-longest strand")
+    if breakoffs:
+        tb = np.array([b["t"] for b in breakoffs], float)
+        h = tick_heights([b["cells"] for b in breakoffs])
+        ax1.vlines(tb, 0.0, h, transform=ax1.get_xaxis_transform(), color="C2", lw=1.0,
+                   label=f"break-off ({len(tb)}; tick +{TICK_PER_DECADE:g} per x10 cells)")
     ax2.plot(t, nad, "-", color="C1", marker="o" if few else None, ms=4,
              drawstyle="steps-post")
     ax1.set_ylabel(r"$l_{st}^* = l_{st}/a$")
@@ -137,7 +157,7 @@ def series_figure(series: dict[str, np.ndarray]):
         for ax in (ax1, ax2):
             ax.axvspan(a, b, color="C3", alpha=0.25, lw=0,
                        label="dissociation (pbem.output.metrics)" if k == 0 and ax is ax1 else None)
-    if events:
+    if events or breakoffs or ax1.get_legend_handles_labels()[0]:
         ax1.legend(loc="upper left", fontsize=8, frameon=False)
     for ax in (ax1, ax2):
         ax.grid(True, alpha=0.3)

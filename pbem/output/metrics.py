@@ -1,6 +1,7 @@
-"""Quantities read off a run's time series: time averages (Figs 4-5) and dissociation events (Fig. 3b).
+"""Quantities read off a run's time series: time averages (Figs 4-5), dissociation events and break-offs (Fig. 3b).
 
-Plain numpy on the arrays of /series (pbem.output.runfile.read_series); no PETSc, no files.
+Plain numpy on the arrays of /series and the rows of /breakoffs (pbem.output.runfile.read_series,
+read_breakoffs); no PETSc, no files.
 """
 
 from __future__ import annotations
@@ -11,6 +12,8 @@ import numpy as np
 
 DROP_A = 10.0      # a: the smallest fall of l_st that counts as a dissociation
 DROP_FRACTION = 0.3  # ... and at least this fraction of the peak it falls from
+OUTLET_FRACTION = 0.9  # l_st has reached the outlet at this fraction of Lx - face (81a of 90a)
+SIZE_BINS = (1, 2, 5, 10, 20, 50, 100, 200, 500, 1000)  # lower edges of the break-off size bins (cells)
 
 
 @dataclass
@@ -107,10 +110,50 @@ def dissociation_summary(series: dict, drop: float = DROP_A,
     }
 
 
-def streamer_summary(series: dict, t_from: float, t_to: float, x_face: float | None) -> dict:
-    """Return summary.json's `streamer`: means of l_st (a) and N over the rows with t in [t_from, t_to].
+def size_histogram(sizes) -> list[int]:
+    """Return the count of break-offs (sizes (k,) cells) in each SIZE_BINS bin [edge, next edge)."""
+    edges = np.append(np.asarray(SIZE_BINS, float), np.inf)
+    return [int(c) for c in np.histogram(np.asarray(sizes, float), bins=edges)[0]]
 
-    series: /series of run.h5 as a dict of arrays; x_face: the downstream face l_st counts from.
+
+def breakoff_summary(breakoffs: list[dict], t, l_st, l_outlet: float | None,
+                     t_from: float | None = 0.0) -> dict:
+    """Return summary.json's streamer.breakoff_stats: counts and sizes of break-offs
+    [{t, cells, ...}], in all and from the first row of t (R,), l_st (R,) a with
+    l_st >= OUTLET_FRACTION l_outlet (a: Lx - the face l_st counts from) on; t_from: the
+    time recording began (None: the file records none)."""
+    t = np.asarray(t, float)
+    y = np.asarray(l_st, float)
+    sizes = np.array([b["cells"] for b in breakoffs], np.int64)
+    tb = np.array([b["t"] for b in breakoffs], float)
+    reach = None
+    if l_outlet is not None and len(t):
+        hit = np.flatnonzero(y >= OUTLET_FRACTION * l_outlet)
+        reach = float(t[hit[0]]) if len(hit) else None
+    after = tb >= reach if reach is not None else np.zeros(len(tb), bool)
+    return {
+        "count": len(breakoffs), "cells": int(sizes.sum()),
+        "max_cells": int(sizes.max()) if len(sizes) else 0,
+        "recorded_from": t_from,
+        "outlet_length": l_outlet, "t_outlet": reach,
+        "count_after_outlet": int(after.sum()), "cells_after_outlet": int(sizes[after].sum()),
+        "size_bins": list(SIZE_BINS), "sizes_after_outlet": size_histogram(sizes[after]),
+        "sizes": size_histogram(sizes),
+        "definition": ("a break-off is a piece (connected through its own bonds) of the cells "
+                       "that lost their wall connection in one step and are still in the box; "
+                       f"t_outlet: the first row with l_st >= {OUTLET_FRACTION:g} (Lx - face); "
+                       "sizes: counts of break-offs with cells in [size_bins[i], size_bins[i+1])"),
+    }
+
+
+def streamer_summary(series: dict, t_from: float, t_to: float, x_face: float | None,
+                     breakoffs: list[dict] | None = None, l_outlet: float | None = None,
+                     breakoffs_from: float | None = 0.0) -> dict:
+    """Return summary.json's `streamer`: means of l_st (a) and N over the rows with t in [t_from, t_to],
+    dissociations, and break-offs.
+
+    series: /series of run.h5 as a dict of arrays; x_face: the downstream face l_st counts from;
+    breakoffs: /breakoffs rows (read_breakoffs); l_outlet: Lx - face (a), None without a box.
     """
     t = np.asarray(series.get("t", []), float)
     sel = (t >= t_from - 1e-9) & (t <= t_to + 1e-9)
@@ -125,4 +168,7 @@ def streamer_summary(series: dict, t_from: float, t_to: float, x_face: float | N
         "units": "length a; N = cells joined to a wall cell through bonds",
         "downstream_face_x": x_face,
         "dissociations": dissociation_summary(series),  # Fig. 3b's falls of l_st
+        "breakoffs": list(breakoffs or []),  # every piece that lost its wall connection
+        "breakoff_stats": breakoff_summary(breakoffs or [], t, series.get("streamer_length", []),
+                                           l_outlet, breakoffs_from),
     }

@@ -13,6 +13,10 @@ Layout of run.h5:
                            vertex_index (n,) int64 (0..n-1, the XDMF Polyvertex connectivity),
                            plus the caller's extra per-cell (n,...) / per-bond (m,...) datasets,
                            named by the JSON lists in attrs extra_cells / extra_bonds
+    /breakoffs/<column>    1-D resizable, one row per break-off (pbem.cells.events.break_offs):
+                           t, x_min, x_max float64, cells, bonds int64; attr t_from, the time
+                           from which break-offs are recorded (0; a restart's checkpoint time
+                           for a file made before break-offs were recorded); may be absent
     /checkpoint            the latest restart state: one dataset per array, scalar attrs,
                            _pbem_manifest (JSON name -> [dtype, shape]), _pbem_complete (last)
 
@@ -38,6 +42,10 @@ from pbem.output.xdmf import step_xml, xdmf_text
 STATE_NAMES = {0: "free", 1: "bonded", 2: "wall"}
 SERIES_REQUIRED = ("t", "streamer_length", "n_adherent", "n_cells", "n_bonds", "n_detachments")
 SNAPSHOT_CORE = ("id", "position", "state", "bonds", "bond_index", "vertex_index")
+# /breakoffs: one row per piece that lost its wall connection (pbem.cells.events.break_offs)
+BREAKOFF_COLUMNS = {"t": np.float64, "cells": np.int64, "bonds": np.int64, "x_min": np.float64,
+                    "x_max": np.float64}
+_BREAKOFFS = "breakoffs"
 
 _CKPT = "checkpoint"
 _CKPT_NEW = "checkpoint_new"
@@ -73,9 +81,11 @@ class RunFile:
         self._columns: dict[str, np.dtype] | None = None
         self._nrows = 0
         self._pending: list[dict[str, Any]] = []  # series rows not yet in the file
+        self._pending_breakoffs: list[dict[str, Any]] = []  # break-off rows not yet in the file
         self._steps: dict[int, str] = {}  # k -> the snapshot's XDMF text, made once
         self._next_k = 0
         self._restarted = False  # reopened by open_for_restart: new columns may be added
+        self._t_restart = 0.0  # the checkpoint time of truncate_after (/breakoffs' t_from)
 
     def root_attrs(self) -> dict[str, Any]:
         """Return the file's root attributes (scene_toml, seed, restarts, ...)."""
@@ -103,6 +113,7 @@ class RunFile:
             for k, v in root.items():
                 f.attrs[k] = v
             f.create_group("series")
+            _breakoff_group(f, 0.0)
             s = f.create_group("snapshots")
             s.attrs["state_names"] = json.dumps({str(k): v for k, v in STATE_NAMES.items()})
             f.flush()
@@ -157,6 +168,12 @@ class RunFile:
                     series[c].resize((n,))
             self._columns = {c: series[c].dtype for c in series}
             self._nrows = n
+        b = f.get(_BREAKOFFS)
+        if b is not None and len(b):
+            n = min(b[c].shape[0] for c in b)
+            for c in b:
+                if b[c].shape[0] != n:
+                    b[c].resize((n,))
         self._restarted = True
         self._reload_grids()
         f.flush()
@@ -209,7 +226,8 @@ class RunFile:
             self._columns[k] = dt
 
     def _write_series(self) -> None:
-        """Move the buffered series rows into the file (one resize per column)."""
+        """Move the buffered series (and break-off) rows into the file (one resize per column)."""
+        self._write_breakoffs()
         if not self._pending:
             return
         g = self._f["series"]
@@ -220,6 +238,38 @@ class RunFile:
             ds[n:] = np.array([r[k] for r in self._pending], dtype=dt)
         self._nrows = n + p
         self._pending = []
+
+    # -- break-offs -------------------------------------------------------------------------
+    def append_breakoffs(self, pieces: list[dict]) -> None:
+        """Append break-off rows {t, cells, bonds, x_min, x_max} (pbem.cells.events.break_offs).
+
+        Buffered like series rows; they reach the file with them.
+        """
+        rows = []
+        for p in pieces:  # all checked before any is taken
+            if set(p) != set(BREAKOFF_COLUMNS):
+                raise ValueError(f"break-off row keys {sorted(p)} are not {sorted(BREAKOFF_COLUMNS)}")
+            if not all(np.isfinite(float(v)) for v in p.values()):
+                raise ValueError(f"break-off row {p} is not finite")
+            rows.append({k: _series_value(f"breakoffs/{k}", p[k], np.dtype(dt))
+                         for k, dt in BREAKOFF_COLUMNS.items()})
+        self._pending_breakoffs.extend(rows)
+        if len(self._pending_breakoffs) >= _SERIES_BUFFER:
+            self._write_breakoffs()
+
+    def _write_breakoffs(self) -> None:
+        """Move the buffered break-off rows into /breakoffs (made on a restarted older file)."""
+        if not self._pending_breakoffs:
+            return
+        g = self._f.get(_BREAKOFFS)
+        if g is None:  # a file from before break-offs were recorded, restarted
+            g = _breakoff_group(self._f, self._t_restart)
+        n, p = g["t"].shape[0], len(self._pending_breakoffs)
+        for k, dt in BREAKOFF_COLUMNS.items():
+            ds = g[k]
+            ds.resize((n + p,))
+            ds[n:] = np.array([r[k] for r in self._pending_breakoffs], dtype=dt)
+        self._pending_breakoffs = []
 
     # -- snapshots --------------------------------------------------------------------------
     def write_snapshot(self, t: float, ids, positions, states, bonds,
@@ -317,7 +367,7 @@ class RunFile:
 
     # -- restart ----------------------------------------------------------------------------
     def truncate_after(self, t: float) -> None:
-        """Drop the series rows and snapshots later than t (restart from a checkpoint at t)."""
+        """Drop the series rows, break-offs and snapshots later than t (restart from a checkpoint at t)."""
         t = float(t)
         self._write_series()
         series = self._f["series"]
@@ -328,6 +378,15 @@ class RunFile:
             for c in series:
                 series[c].resize((keep,))
             self._nrows = keep
+        self._t_restart = t
+        b = self._f.get(_BREAKOFFS)
+        if b is None:  # a file from before break-offs were recorded: from the checkpoint on
+            _breakoff_group(self._f, t)
+        elif "t" in b:
+            n = min(b[c].shape[0] for c in b)
+            keep = int(np.searchsorted(b["t"][:n], t, side="right"))  # rows are in time order
+            for c in b:
+                b[c].resize((keep,))
         snaps = self._f["snapshots"]
         for name in list(snaps):
             st = snaps[name].attrs.get("t")
@@ -400,6 +459,36 @@ def read_series(path: str | Path, key: str | None = None) -> dict[str, np.ndarra
     return cols
 
 
+def read_breakoffs(path: str | Path, key: str | None = None) -> list[dict]:
+    """Return the run file's break-offs [{t, cells, bonds, x_min, x_max (a)}] in time order ([] without /breakoffs)."""
+    key = key or str(path)
+    with _open_read(path, key) as f:
+        g = f.get(_BREAKOFFS)
+        if not _is_group(g) or any(c not in g for c in BREAKOFF_COLUMNS):
+            return []
+        cols = {c: g[c][()] for c in BREAKOFF_COLUMNS}
+    n = min(len(v) for v in cols.values())
+    return [{c: (int(v[i]) if v.dtype.kind == "i" else float(v[i])) for c, v in cols.items()}
+            for i in range(n)]
+
+
+def breakoffs_from(path: str | Path, key: str | None = None) -> float | None:
+    """Return the time from which the run file records break-offs (None: it records none)."""
+    key = key or str(path)
+    with _open_read(path, key) as f:
+        g = f.get(_BREAKOFFS)
+        return float(g.attrs.get("t_from", 0.0)) if _is_group(g) else None
+
+
+def _breakoff_group(f, t_from: float):
+    """Create /breakoffs with its empty resizable columns, recording from t_from."""
+    g = f.create_group(_BREAKOFFS)
+    for k, dt in BREAKOFF_COLUMNS.items():
+        g.create_dataset(k, shape=(0,), maxshape=(None,), dtype=dt, chunks=(1024,))
+    g.attrs["t_from"] = float(t_from)
+    return g
+
+
 def read_snapshot(path: str | Path, k: int, key: str | None = None) -> Snapshot:
     """Return snapshot k of a run file."""
     key = key or str(path)
@@ -418,7 +507,7 @@ def read_snapshot(path: str | Path, k: int, key: str | None = None) -> Snapshot:
 
 def copy_run(src: str | Path, dst: str | Path, keep, t_checkpoint: float,
              key: str = "RUN.h5") -> dict[str, int]:
-    """Copy a run file's attrs, series, latest checkpoint and the snapshots keep(t) accepts.
+    """Copy a run file's attrs, series, break-offs, latest checkpoint and the snapshots keep(t) accepts.
 
     The last snapshot at or before t_checkpoint is kept too, so that a restart from the copy
     numbers its snapshots as the original run does. The copy is gzip-compressed and
@@ -446,6 +535,8 @@ def copy_run(src: str | Path, dst: str | Path, keep, t_checkpoint: float,
                 for k, v in f.attrs.items():
                     g.attrs[k] = v
                 f.copy(f["series"], g, name="series")  # resizable columns, as the run made them
+                if _is_group(f.get(_BREAKOFFS)):
+                    f.copy(f[_BREAKOFFS], g, name=_BREAKOFFS)
                 s = g.create_group("snapshots")
                 for k, v in snaps.attrs.items():
                     s.attrs[k] = v

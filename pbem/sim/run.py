@@ -279,7 +279,9 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
                 raise
             st.step += 1
             ext.step(scene.time.at(st.step), dyn.integrator.last_max_speed)
-            dyn.events(st)
+            ev = dyn.events(st)
+            if rf is not None and ev.get("breakoffs"):
+                rf.append_breakoffs(ev["breakoffs"])  # pieces that lost the wall this step
             max_cells = max(max_cells, st.cells.n)
             if st.step % n_out == 0:
                 output()
@@ -299,7 +301,11 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
                                     + (f" dt/{1 << st.level}" if st.level else ""))
     bar.close()
     wall_s = time.perf_counter() - t0
-    return {"steps": st.step - n0, "loop_s": wall_s, "max_cells": max_cells,
+    from pbem.cells import model as C
+    from pbem.output.metrics import reference_face
+
+    face = reference_face(dyn.bodies.x_face, st.cells.pos, st.cells.state, C.WALL)
+    return {"steps": st.step - n0, "face": face, "loop_s": wall_s, "max_cells": max_cells,
             "final": series_row(st, dyn), "extremes": ext.summary(),
             "n_pushed": st.n_pushed}
 
@@ -308,14 +314,16 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
     """Return summary.json: the static solve's fields plus `streamer` and `dynamics`."""
     from pbem.bem.solver import summary_dict
     from pbem.output.metrics import streamer_summary
-    from pbem.output.runfile import read_series
+    from pbem.output.runfile import breakoffs_from, read_breakoffs, read_series
 
     s = summary_dict(solver.solution()) if solver is not None else {
         "pbem_version": __import__("pbem").__version__, "bodies": [], "box": scene.box,
         "flow": list(scene.flow)}
     ser = read_series(target)
     s["streamer"] = streamer_summary(ser, scene.output.average_from, scene.time.t_end,
-                                     dyn.bodies.x_face)
+                                     dyn.bodies.x_face, breakoffs=read_breakoffs(target),
+                                     l_outlet=scene.box[0] - loop["face"] if scene.box else None,
+                                     breakoffs_from=breakoffs_from(target))
     s["rheology"] = rheology_summary(ser, (scene.output.average_from, scene.time.t_end))
     steps = max(loop["steps"], 1)
     tm = {k: v for k, v in flow.timers.items()}

@@ -13,22 +13,58 @@ def series_row(st: RunState, dyn) -> dict:
     """Return the series row of run.h5 at the state's step; dyn: the run's cells.dynamics.Dynamics.
 
     l_st is measured from the bodies' downstream face (from the wall cells' largest x
-    without bodies) to the farthest wall-connected cell.
+    without bodies) to the farthest wall-connected cell; n_strands, streamer_length_2nd and
+    n_adherent_longest describe the wall-connected strands (strands).
     """
     cells = st.cells
     conn = np.isin(cells.ids, st.connected)
     face = reference_face(dyn.bodies.x_face, cells.pos, cells.state, C.WALL)
     lst = float(max(0.0, cells.pos[conn, 0].max() - face)) if conn.any() else 0.0
+    ls, ns = strands(cells.ids, cells.pos, cells.state, st.bonds.pairs, conn, face)
     it = dyn.integrator
     sig, eps, cubes, rate = rheology_row(st, dyn.scene, face, it.velocity_of(cells.ids))
     return {"t": dyn.scene.time.at(st.step), "streamer_length": lst,
-            "n_adherent": int(conn.sum()), "n_cells": cells.n, "n_bonds": st.bonds.m,
+            "n_adherent": int(conn.sum()),
+            # the wall-connected strands: how many, the second-longest's l_st (0 without one),
+            # the cells of the longest (the one that sets l_st)
+            "n_strands": len(ls), "streamer_length_2nd": float(ls[1]) if len(ls) > 1 else 0.0,
+            "n_adherent_longest": int(ns[0]) if len(ns) else 0,
+            "n_cells": cells.n, "n_bonds": st.bonds.m,
             "n_detachments": st.n_detachments, "n_shed": st.n_shed,
             "n_wall": int((cells.state == C.WALL).sum()),
             "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left,
             "max_speed": it.last_max_speed, "substeps": it.last_substeps,
             # Appendix A.2 (output.rheology): means over the streamer cubes downstream of face
             "stress": sig, "strain": eps, "strain_rate": rate, "streamer_cubes": cubes}
+
+
+def strands(ids: np.ndarray, pos: np.ndarray, state: np.ndarray, pairs: np.ndarray,
+            conn: np.ndarray, face: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return (l_st (s,) a, cells (s,)) of each wall-connected strand, longest first (ties: more cells first).
+
+    ids (n,), pos (n, 3), state (n,), pairs (m, 2) ids, conn (n,) mask of the wall-connected
+    non-wall cells. A strand is a connected piece of the bond graph (wall cells included) with
+    at least one wall-connected cell; its l_st is max(0, its cells' largest x - face), its cells
+    are its non-wall cells.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n = len(ids)
+    conn = np.asarray(conn, bool)
+    if not conn.any():
+        return np.zeros(0), np.zeros(0, np.int64)
+    order = np.argsort(ids, kind="stable")
+    r = order[np.searchsorted(ids[order], np.asarray(pairs, np.int64).reshape(-1, 2))]
+    g = coo_matrix((np.ones(len(r)), (r[:, 0], r[:, 1])), shape=(n, n))
+    _, lab = connected_components(g, directed=False)
+    labs, inv = np.unique(lab[conn], return_inverse=True)
+    x = np.full(len(labs), -np.inf)
+    np.maximum.at(x, inv, np.asarray(pos, float)[conn, 0])
+    cells = np.bincount(inv, minlength=len(labs))
+    length = np.maximum(0.0, x - face)
+    k = np.lexsort((-cells, -length))
+    return length[k], cells[k]
 
 
 def rheology_row(st: RunState, scene, face: float, velocity: np.ndarray) -> tuple:
