@@ -581,9 +581,10 @@ def test_signal_stops_after_a_step_with_a_checkpoint_and_restart_is_bit_for_bit(
     events = Dynamics.events
 
     def events_then_signal(self, st):
-        events(self, st)
+        ev = events(self, st)
         if st.step == 73:
             os.kill(os.getpid(), signal.SIGINT)
+        return ev  # the loop records its break-offs
 
     monkeypatch.setattr(Dynamics, "events", events_then_signal)
     # the handler in place before the run comes back after it: Python's default, or SIG_IGN
