@@ -111,7 +111,7 @@ def streamer_line(h5: Path) -> str:
     """Return one line of the streamer's time averages and dissociations so far (partial runs too)."""
     from pbem.output.runfile import scene_of
     from pbem.output.metrics import streamer_summary
-    from pbem.output.runfile import read_series
+    from pbem.output.runfile import read_breakoffs, read_series
     from pbem.cells.walls import downstream_face
 
     scene = scene_of(h5)
@@ -124,9 +124,11 @@ def streamer_line(h5: Path) -> str:
         return (f"streamer: no rows yet in the averaging window t* >= {scene.output.average_from:g} "
                 f"(output.average_from); the run is at t* = {reached:g} of {scene.time.t_end:g}")
     dis = st["dissociations"]
+    bo = read_breakoffs(h5)
     return (f"streamer: mean length {st['mean_length']:.3g} a, mean adherent cells "
             f"{st['mean_adherent']:.4g} over t* in [{st['window'][0]:g}, {st['window'][1]:g}] "
-            f"({st['rows_averaged']} rows); {dis['count']} dissociation(s); the run is at "
+            f"({st['rows_averaged']} rows); {dis['count']} dissociation(s); {len(bo)} "
+            f"break-off(s) of {sum(b['cells'] for b in bo)} cells; the run is at "
             f"t* = {reached:g} of {scene.time.t_end:g}")
 
 

@@ -210,6 +210,13 @@ def test_the_series_has_the_strands(chain_run):
     assert all(np.isfinite(v).all() for v in ser.values())
 
 
+def test_pbem_plot_counts_the_break_offs(chain_run, capsys):
+    from pbem.cli import main
+
+    assert main(["plot", str(chain_run)]) == 0
+    assert "; 2 break-off(s) of 4 cells;" in capsys.readouterr().err
+
+
 def test_the_plot_ticks_the_break_offs(chain_run):
     from matplotlib.collections import LineCollection
 
