@@ -637,7 +637,7 @@ def test_readers_name_the_file_in_their_errors(tmp_path):
 
 
 def test_restart_adds_a_new_column_with_fill_before_it(tmp_path):
-    """A run file from before a series column existed: on restart it gets -1 / NaN before."""
+    """A run file from before a series column existed: on restart it gets -1 / 0 before (read as NaN)."""
     ids, pos, st, bonds = cells(2)
     with new_run(tmp_path) as rf:
         for i in range(3):
@@ -651,6 +651,11 @@ def test_restart_adds_a_new_column_with_fill_before_it(tmp_path):
     ser = read_series(p)
     assert ser["substeps"].tolist() == [-1, -1, -1, 2]
     assert np.isnan(ser["err"][:3]).all() and ser["err"][3] == 0.5
+    import h5py
+
+    with h5py.File(p, "r") as f:  # the file itself holds no NaN: 0 and where the values begin
+        assert f["series/err"][()].tolist() == [0.0, 0.0, 0.0, 0.5]
+        assert f["series/err"].attrs["first_row"] == 3
     assert ser["t"].tolist() == [0.0, 1.0, 2.0, 3.0]
     (tmp_path / "fresh").mkdir()
     with new_run(tmp_path / "fresh") as rf:  # a file not reopened keeps refusing new keys

@@ -214,7 +214,11 @@ class RunFile:
             self._write_series()
 
     def _add_columns(self, names: list[str], row: dict) -> None:
-        """Add series columns new in this version to a restarted file; earlier rows get -1 / NaN."""
+        """Add series columns new in this version to a restarted file.
+
+        The file holds no NaN: the earlier rows get -1 (integers) or 0, and the dataset's
+        attribute first_row says where its values begin; read_series gives NaN (floats) there.
+        """
         self._write_series()
         g = self._f["series"]
         for k in names:
@@ -222,7 +226,8 @@ class RunFile:
             dt = np.dtype(np.int64) if _is_int(row[k]) else np.dtype(np.float64)
             ds = g.create_dataset(k, shape=(self._nrows,), maxshape=(None,), dtype=dt,
                                   chunks=(1024,))
-            ds[...] = -1 if dt.kind == "i" else np.nan
+            ds[...] = -1 if dt.kind == "i" else 0.0
+            ds.attrs["first_row"] = int(self._nrows)
             self._columns[k] = dt
 
     def _write_series(self) -> None:
@@ -446,13 +451,22 @@ def read_root_attrs(path: str | Path, key: str = "--restart") -> dict[str, Any]:
 
 
 def read_series(path: str | Path, key: str | None = None) -> dict[str, np.ndarray]:
-    """Return the series columns (all cut to the same length) of a run file."""
+    """Return the series columns (all cut to the same length) of a run file.
+
+    A float column added at a restart (attribute first_row) reads NaN in the rows before it
+    existed (the file holds 0 there); an integer one -1."""
     key = key or str(path)
     with _open_read(path, key) as f:
         g = f.get("series")
         if not _is_group(g):
             raise _bad(path, key, "no /series group (not a pbem run file?)")
-        cols = {c: g[c][()] for c in g}
+        cols = {}
+        for c in g:
+            v = g[c][()]
+            first = int(g[c].attrs.get("first_row", 0))
+            if first and v.dtype.kind == "f":
+                v[:first] = np.nan
+            cols[c] = v
     if cols:
         n = min(len(v) for v in cols.values())
         cols = {c: v[:n] for c, v in cols.items()}
