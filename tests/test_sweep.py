@@ -228,12 +228,15 @@ def test_tables_mean_and_sd_over_seeds(tmp_path):
     res = {}
     for i, r in enumerate(sw.runs):
         res[r.name] = {"status": "ok", "l_st_mean": float(i), "N_mean": 2.0 * i, "E": None,
-                       "mu_s": 1.0, "dissociations": 0, "wall_time_s": 1.0}
+                       "mu_s": 1.0, "dissociations": 0, "breakoffs": 2, "breakoff_cells": 5,
+                       "breakoff_max_cells": 4, "wall_time_s": 1.0}
     res[sw.runs[5].name] = {"status": "failed: blow-up"}
     S.write_tables(sw, tmp_path, res)
     rows = read_csv(tmp_path / "results.csv")
     assert list(rows[0]) == ["run", "adhesion.r_ad", "seed", "l_st_mean", "N_mean", "E", "mu_s",
-                             "dissociations", "status", "wall_time_s"]
+                             "dissociations", "breakoffs", "breakoff_cells",
+                             "breakoff_max_cells", "status", "wall_time_s"]
+    assert rows[0]["breakoffs"] == "2" and rows[0]["breakoff_max_cells"] == "4"
     assert rows[5]["status"] == "failed: blow-up" and rows[5]["l_st_mean"] == ""
     summ = read_csv(tmp_path / "summary.csv")
     assert [s["adhesion.r_ad"] for s in summ] == ["2.5", "3.5"]
@@ -385,16 +388,20 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
         deadline = time.time() + 60
         while victim is None and time.time() < deadline:
             time.sleep(0.2)
+            # a run past its first checkpoint (written before run_dynamic says "stepping"), so
+            # that the killed task must continue from it however loaded the machine is
             started = [d for d in out.glob("runs/*") if (d / RUN_FILE).exists()
+                       and (d / "run.log").exists() and "stepping t =" in (d / "run.log").read_text()
                        and not (d / "summary.json").exists()]
             if not started:
                 continue
             time.sleep(0.6)  # some steps and checkpoints into the run
             busy = {w: keys for w, keys in client.processing().items() if keys}
             pids = client.run(os.getpid)
+            ready = {d.name for d in started}
             for w, keys in busy.items():
                 name = next(iter(keys)).split("pbem-run-", 1)[1].rsplit("-", 1)[0]
-                if not (out / "runs" / name / "summary.json").exists():
+                if name in ready and not (out / "runs" / name / "summary.json").exists():
                     victim = (name, pids[w])
                     break
         assert victim is not None, "no run in progress to kill"

@@ -563,12 +563,16 @@ def _one_line(e: BaseException) -> str:
 
 def numbers_of(summary: dict) -> dict[str, Any]:
     """Return a run's results columns from its summary.json: l_st_mean (a), N_mean, E, mu_s
-    (None when the rheology fit had no data), dissociations (count)."""
+    (None when the rheology fit had no data), dissociations (count of l_st's falls), and the
+    break-offs: their count, cells in all and largest piece (cells)."""
     st = summary.get("streamer", {})
     rh = summary.get("rheology", {}) or {}
+    bo = st.get("breakoff_stats") or {}
     return {"l_st_mean": st.get("mean_length"), "N_mean": st.get("mean_adherent"),
             "E": rh.get("E"), "mu_s": rh.get("mu_s"),
-            "dissociations": (st.get("dissociations") or {}).get("count")}
+            "dissociations": (st.get("dissociations") or {}).get("count"),
+            "breakoffs": bo.get("count"), "breakoff_cells": bo.get("cells"),
+            "breakoff_max_cells": bo.get("max_cells")}
 
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
@@ -642,7 +646,8 @@ def _one_thread() -> None:
 
 
 # ----------------------------------------------------------------------------- results
-NUMBER_COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s", "dissociations")
+NUMBER_COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s", "dissociations", "breakoffs",
+                  "breakoff_cells", "breakoff_max_cells")
 
 
 def _cell(v: Any) -> str:
