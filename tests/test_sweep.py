@@ -375,10 +375,13 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
 
     p = write_sweep(tmp_path)
     out = tmp_path / "out"
+    before = {k: os.environ.get(k) for k in cluster.THREAD_ENV}
     lc = cluster.local_cluster(2)
     client = Client(lc)
     try:
         assert set(client.run(lambda: os.environ.get("NUMBA_NUM_THREADS")).values()) == {"1"}
+        # and not in this process, whose numba runs with its own threads (CI sets none)
+        assert {k: os.environ.get(k) for k in cluster.THREAD_ENV} == before
         box = {}
         th = threading.Thread(target=lambda: box.update(
             res=S.run_sweep(S.load_sweep(p), out, scheduler=lc.scheduler_address,
@@ -411,6 +414,7 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
     finally:
         client.close()
         lc.close()
+    assert {k: os.environ.get(k) for k in cluster.THREAD_ENV} == before  # the respawn too
     rows = read_csv(out / "results.csv")
     assert_same_as_direct(rows, direct)
     res = json.loads((out / "runs" / victim[0] / "result.json").read_text())

@@ -29,23 +29,17 @@ def local_cores() -> int:
         return os.cpu_count() or 1
 
 
-def _env_config() -> dict[str, Any]:
-    """Return the dask config that gives every spawned worker process THREAD_ENV."""
-    import dask
-
-    pre = dict(dask.config.get("distributed.nanny.pre-spawn-environ", {}) or {})
-    return {"distributed.nanny.pre-spawn-environ": {**pre, **THREAD_ENV}}
-
-
 def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], None] = print):
     """Return a LocalCluster of `workers` single-threaded worker processes (THREAD_ENV set in each)."""
-    import dask
     from distributed import LocalCluster
 
-    with dask.config.set(_env_config()):
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                            env=dict(THREAD_ENV), memory_limit=memory or "auto",
-                            dashboard_address=":8787", silence_logs=40)
+    # env, not distributed.nanny.pre-spawn-environ: the nannies of a LocalCluster live in this
+    # process and write pre-spawn variables into its os.environ, where numba, already running
+    # with this process's threads, then refuses another NUMBA_NUM_THREADS; env is set in each
+    # worker process before it runs anything (numba is imported by the first task)
+    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                        env=dict(THREAD_ENV), memory_limit=memory or "auto",
+                        dashboard_address=":8787", silence_logs=40)
 
 
 def batch_cluster(spec: dict[str, Any]):
