@@ -7,7 +7,9 @@ InputError naming the key, before anything is computed or written.
 from __future__ import annotations
 
 import copy
+import json
 import math
+import re
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -655,3 +657,56 @@ def parse_value(text: str) -> Any:
         return tomllib.loads(f"v = {text}")["v"]
     except tomllib.TOMLDecodeError:
         return text
+
+
+# ----------------------------------------------------------------------------- TOML text
+# the one writer of scene dicts (pbem sweep's run scenes, the tests' mutated scenes)
+def _toml_key(k: str) -> str:
+    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return "nan"
+        if math.isinf(v):
+            return "inf" if v > 0 else "-inf"
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    if isinstance(v, dict):
+        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
+    raise TypeError(f"no TOML form for {type(v).__name__}")
+
+
+def _is_aot(v: Any) -> bool:
+    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+
+def dump_toml(raw: dict, header: str = "") -> str:
+    """Return a scene's TOML dict as TOML text (tomllib.loads gives the dict back)."""
+    lines = [f"# {ln}" for ln in header.splitlines()]
+
+    def table(path: list[str], d: dict, aot: bool = False) -> None:
+        name = ".".join(_toml_key(p) for p in path)
+        if path:
+            lines.append("")
+            lines.append(f"[[{name}]]" if aot else f"[{name}]")
+        for k, v in d.items():
+            if not isinstance(v, dict) and not _is_aot(v):
+                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
+        for k, v in d.items():
+            if isinstance(v, dict):
+                table(path + [k], v)
+            elif _is_aot(v):
+                for item in v:
+                    table(path + [k], item, aot=True)
+
+    table([], raw)
+    return "\n".join(lines).lstrip("\n") + "\n"

@@ -11,6 +11,8 @@ import math
 
 import pytest
 
+from pbem.scene import dump_toml
+
 BASE = {
     "domain": {"box": [20.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]},
     "ewald": {"tol": 1e-4},
@@ -24,47 +26,6 @@ BASE = {
 
 BAD_VALUES = ["x", True, [], {}, [1.0], math.nan, math.inf, -math.inf, 0, -1, -1.5, 1e300,
               1e-300, 7]
-
-
-def _toml_value(v) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{k} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(type(v))
-
-
-def toml(raw: dict) -> str:
-    """A scene dict as TOML: tables of scalars, lists and inline tables; cells.place as [[...]]."""
-    out = []
-    for name, table in raw.items():
-        if not isinstance(table, dict):
-            out.append(f"{name} = {_toml_value(table)}")
-            continue
-        out.append(f"[{name}]")
-        rows = []
-        for k, v in table.items():
-            if name == "cells" and k == "place" and isinstance(v, list) and v and \
-                    all(isinstance(p, dict) for p in v):
-                rows = v
-                continue
-            out.append(f"{k} = {_toml_value(v)}")
-        for p in rows:
-            out.append("[[cells.place]]")
-            out.extend(f"{k} = {_toml_value(x)}" for k, x in p.items())
-    return "\n".join(out) + "\n"
 
 
 def mutations():
@@ -100,7 +61,7 @@ def test_no_mutated_scene_ends_in_a_traceback(tmp_path, capsys):
     bad, refused, ran = [], 0, 0
     for n, (label, raw) in enumerate(CASES):
         scene = tmp_path / f"s{n}.toml"
-        scene.write_text(toml(raw))
+        scene.write_text(dump_toml(raw))
         try:
             status = main(["run", str(scene), "--out", str(tmp_path / f"o{n}")])
         except BaseException as e:  # noqa: BLE001 - anything escaping main is the failure
@@ -124,7 +85,7 @@ def test_the_fuzz_scene_runs_as_is(tmp_path):
     """The unmutated scene is valid (so a status 2 above is the mutation's)."""
     from pbem.cli import main
 
-    (tmp_path / "s.toml").write_text(toml(BASE))
+    (tmp_path / "s.toml").write_text(dump_toml(BASE))
     assert main(["run", str(tmp_path / "s.toml"), "--out", str(tmp_path / "o")]) == 0
 
 
@@ -142,7 +103,7 @@ def test_internal_error_is_one_line_status_1_and_keeps_output(tmp_path, capsys, 
         raise ZeroDivisionError("planted")
 
     monkeypatch.setattr(commands, "run", boom)
-    (tmp_path / "s.toml").write_text(toml(BASE))
+    (tmp_path / "s.toml").write_text(dump_toml(BASE))
     assert main(["run", str(tmp_path / "s.toml"), "--out", str(out)]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and err[0].startswith("pbem: internal error") and "planted" in err[0], err

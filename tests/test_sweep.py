@@ -21,6 +21,7 @@ import pytest
 from pbem.cli import main
 from pbem.errors import InputError
 from pbem.sim import sweep as S
+from pbem.scene import dump_toml
 
 BASE = """\
 [domain]
@@ -121,7 +122,7 @@ def test_paper_scene_and_toml_round_trip(tmp_path):
     sw = S.load_sweep(p)
     assert sw.source == "paper (coarse, staggered)" and len(sw.runs) == 2
     for r in sw.runs:
-        assert tomllib.loads(S.dump_toml(r.raw, "a header\nin two lines")) == r.raw
+        assert tomllib.loads(dump_toml(r.raw, "a header\nin two lines")) == r.raw
     assert len(sw.runs[0].scene.bodies) == 6
 
 

@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any, Callable, Iterator
 
 from pbem.errors import BlowUp, InputError, SolverError
-from pbem.scene import Scene, override, parse_scene
+from pbem.scene import Scene, dump_toml, override, parse_scene
 
 SWEEP_KEYS = {"scene", "variant", "layout", "seeds", "vary", "case", "override", "cluster"}
 CLUSTER_KINDS = ("local", "slurm", "pbs")
@@ -347,58 +347,6 @@ def run_name(values: dict, seed: int, short: dict[str, str]) -> str:
     label = case_label(values, short)
     name = f"{label},seed={seed}" if label else f"seed={seed}"
     return re.sub(r"[^A-Za-z0-9._=,+-]", "-", name)
-
-
-# ----------------------------------------------------------------------------- TOML
-def _toml_key(k: str) -> str:
-    return k if re.fullmatch(r"[A-Za-z0-9_-]+", k) else json.dumps(k)
-
-
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, int):
-        return str(v)
-    if isinstance(v, float):
-        if math.isnan(v):
-            return "nan"
-        if math.isinf(v):
-            return "inf" if v > 0 else "-inf"
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, (list, tuple)):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    if isinstance(v, dict):
-        return "{" + ", ".join(f"{_toml_key(k)} = {_toml_value(x)}" for k, x in v.items()) + "}"
-    raise TypeError(f"no TOML form for {type(v).__name__}")
-
-
-def _is_aot(v: Any) -> bool:
-    return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-
-def dump_toml(raw: dict, header: str = "") -> str:
-    """Return a scene's TOML dict as TOML text (tomllib.loads gives the dict back)."""
-    lines = [f"# {ln}" for ln in header.splitlines()]
-
-    def table(path: list[str], d: dict, aot: bool = False) -> None:
-        name = ".".join(_toml_key(p) for p in path)
-        if path:
-            lines.append("")
-            lines.append(f"[[{name}]]" if aot else f"[{name}]")
-        for k, v in d.items():
-            if not isinstance(v, dict) and not _is_aot(v):
-                lines.append(f"{_toml_key(k)} = {_toml_value(v)}")
-        for k, v in d.items():
-            if isinstance(v, dict):
-                table(path + [k], v)
-            elif _is_aot(v):
-                for item in v:
-                    table(path + [k], item, aot=True)
-
-    table([], raw)
-    return "\n".join(lines).lstrip("\n") + "\n"
 
 
 # ----------------------------------------------------------------------------- cost
