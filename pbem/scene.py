@@ -33,7 +33,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
                "wall_adherent", "wall_adherent_file",
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
-_ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs"}
+_ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
 _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
@@ -113,6 +113,8 @@ class AdhesionSpec:
     r_ad_wall: float = 1.0              # Appendix A.1: a flowing cell this close to a wall sticks
     pairs: str = "eps"                  # "eps": any pair with a wall or bonded cell bonds;
                                         # "free-eps": only a free cell with one (capture only)
+    wall_capture: bool = False          # Fig. 8a: any cell within r_ad_wall of a wall sticks to it
+                                        # during the run too (not only in the A.1 pre-run)
 
 
 @dataclass(frozen=True)
@@ -396,6 +398,9 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if pairs not in BOND_PAIRS:
         raise InputError("adhesion.pairs", f"must be one of {', '.join(map(repr, BOND_PAIRS))}, "
                                            f"got {pairs!r}")
+    capture = ad.get("wall_capture", d.wall_capture)
+    if not isinstance(capture, bool):
+        raise InputError("adhesion.wall_capture", f"must be true or false, got {capture!r}")
 
     ce = _table(raw.get("cells", {}), "cells")
     _check_keys(ce, _CELLS_KEYS, "cells.")
@@ -471,7 +476,8 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     scene.cells = CellsSpec(radius=radius, influx_rate=rate, seed=seed, wall_adherent=n_wall,
                             wall_adherent_file=wfile, wall_adherent_dt=w_dt,
                             place=tuple(placed), contact=contact, contact_distance=d_c)
-    scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w, pairs=pairs)
+    scene.adhesion = AdhesionSpec(k=k, c=c, r_ad=r_ad, r_det=r_det, r_ad_wall=r_w, pairs=pairs,
+                                  wall_capture=capture)
     scene.time = time_spec
     scene.output = OutputSpec(every=every, checkpoint_every=ck, average_from=avg)
 

@@ -1172,3 +1172,29 @@ def test_tracer_substeps(mesh_dir, reuse):
     err_off = np.abs(x_off[free] - ref.cells.pos[free]).max()
     assert e_on <= 0.03 < e_off, (e_on, e_off)
     assert err_on < err_off / 4, (err_on, err_off)
+
+
+@pytest.mark.parametrize("capture", [False, True])
+def test_wall_capture(capture):
+    """adhesion.wall_capture (Fig. 8a): a free and a bonded cell touching a pillar become wall
+    cells at the next events, the bonded one keeping its bond; cells 3a and 5a off stay mobile.
+    Without it (the paper's default, Fig. 8b) no cell's state changes."""
+    p = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
+    # the pillar's faces are at x = 8, 12 and y = 3, 7; r_ad_wall = 1 = the radius
+    place = [{"position": [7.0, 5.0, 5.0], "state": "free"},       # touching: 1a off
+             {"position": [10.0, 2.0, 5.0], "state": "free"},      # touching (bonded below)
+             {"position": [10.0, 0.0, 5.0], "state": "free"},      # 3a off, bonded to the last
+             {"position": [3.0, 5.0, 5.0], "state": "free"}]       # 5a off, 4a from the first
+    sc = box_scene(t_end=1.0, rate=0.0, bodies=[p], place=place)
+    sc = override(sc, "adhesion.wall_capture", capture)
+    sc = override(sc, "adhesion.pairs", "eps")
+    dyn = Dynamics(sc, None)
+    st = initial_state(sc, None, dyn)
+    st.bonds.add(np.array([[st.cells.ids[1], st.cells.ids[2]]]), np.array([2.0]))
+    C.update_states(st.cells, st.bonds)
+    ev = dyn.events(st)
+    want = ([C.WALL, C.WALL, C.BONDED, C.FREE] if capture
+            else [C.FREE, C.BONDED, C.BONDED, C.FREE])
+    assert list(st.cells.state) == want
+    assert st.bonds.m == 1  # the captured cell keeps its bond; no new one within r_ad
+    assert ev.get("captured", 0) == (2 if capture else 0)

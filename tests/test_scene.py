@@ -139,6 +139,7 @@ def dyn(**kw):
      "cells.contact_distance"),
     (lambda s: s["time"].update(locate_events="yes"), "time.locate_events"),
     (lambda s: s["adhesion"].update(pairs="all"), "adhesion.pairs"),
+    (lambda s: s["adhesion"].update(wall_capture=1), "adhesion.wall_capture"),
     (lambda s: s["cells"]["place"][0].update(position=[25.0, 25.0, 3.0]), "cells.place[0].position"),
     (lambda s: s["cells"]["place"][0].update(position=[60.0, 5.0, 5.0]), "cells.place[0].position"),
     (lambda s: s["cells"]["place"][0].update(position=[5.0, -1.0, 5.0]), "cells.place[0].position"),

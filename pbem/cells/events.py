@@ -154,6 +154,8 @@ class Events:
                 st.n_detachments += k
                 bonds.keep(keep)
             C.update_states(cells, bonds)
+            if self.ad.wall_capture:
+                ev["captured"] = self.capture(cells)
             pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs)
             if len(pairs):
                 bonds.add(pairs, rest)
@@ -170,6 +172,16 @@ class Events:
         st.connected = now
         self.timers["bonds_s"] += time.perf_counter() - t0
         return ev
+
+    def capture(self, cells: C.CellSet) -> int:
+        """Make every mobile cell within r_ad_wall of a body a wall cell (adhesion.wall_capture,
+        Fig. 8a); return how many. Its bonds stay: it now holds them at the wall."""
+        mob = np.flatnonzero(cells.state != C.WALL)
+        if not len(mob) or not self.bodies.any:
+            return 0
+        stick = mob[self.bodies.distance(cells.pos[mob], self.ad.r_ad_wall) <= self.ad.r_ad_wall]
+        cells.state[stick] = C.WALL
+        return len(stick)
 
     def influx(self, st: RunState) -> int:
         """Add the cells due by the state's time at x = 0, uniform in (y, z) outside bodies."""
