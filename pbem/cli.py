@@ -58,10 +58,14 @@ def _parser() -> argparse.ArgumentParser:
                    help="the pillars and the flow only, without §3.1's cells, bonds and time "
                         "(a static solve)")
 
-    pl = sub.add_parser("plot", help="plot a cell run: streamer length and adherent cells",
+    pl = sub.add_parser("plot", help="plot a cell run (streamer length, adherent cells) or a "
+                                     "sweep (Figs 4-7a)",
                         description="Draw l_st(t) and N(t) (Fig. 3b) from DIR/run.h5 into "
-                                    "DIR/streamer.png.", allow_abbrev=False)
-    pl.add_argument("dir", metavar="DIR", help="output folder of a cell run")
+                                    "DIR/streamer.png. For a sweep's folder (DIR/sweep.json, "
+                                    "results.csv): the paper's Figs 4-6 and 7a as DIR/fig*.png "
+                                    "and DIR/phase.json, from the keys the sweep varies "
+                                    "(docs/sweeps.md).", allow_abbrev=False)
+    pl.add_argument("dir", metavar="DIR", help="output folder of a cell run or of a sweep")
     pl.add_argument("--snapshots", default=None, metavar="T1,T2,...",
                     help="also draw the snapshots nearest these times (Fig. 2: side and top "
                          "view) into DIR/snapshot_t<T>.png")

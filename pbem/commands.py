@@ -133,13 +133,20 @@ def streamer_line(h5: Path) -> str:
 
 
 def plot(run_dir: str, snapshots: str | None = None) -> int:
-    """Draw DIR/streamer.png from DIR/run.h5 (and snapshot pictures at the given times)."""
+    """Draw DIR/streamer.png from DIR/run.h5 (and snapshot pictures at the given times); a
+    sweep's folder (sweep.json or results.csv): its figures (plot_sweep)."""
     from pbem.bem.solver import log
     from pbem.output.matplotlib import plot_run
+    from pbem.output.sweeps import is_sweep_dir
 
     d = Path(run_dir)
+    if not (d / "run.h5").is_file() and is_sweep_dir(d):
+        if snapshots:
+            raise InputError("--snapshots", f"only for a cell run's folder; {d} is a sweep's")
+        return plot_sweep(d)
     if not (d / "run.h5").is_file():
-        raise InputError("DIR", f"{d / 'run.h5'} not found (not the output folder of a cell run)")
+        raise InputError("DIR", f"{d / 'run.h5'} not found (not the output folder of a cell run, "
+                                "nor of a sweep: no sweep.json or results.csv)")
     times = []
     if snapshots:
         try:
@@ -411,3 +418,43 @@ def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
     if sol.mesh is not None:
         write_fields(out, sol.mesh, sol.traction)
     write_json(out / "summary.json", s)
+
+
+def plot_sweep(d: Path) -> int:
+    """Draw a sweep folder's figures (Figs 4-6, 7a with DIR/phase.json) from DIR/results.csv;
+    one line per file written and per figure skipped."""
+    from pbem.bem.solver import log
+    from pbem.output import sweeps as W
+    from pbem.output.files import write_json
+    from pbem.output.matplotlib import plot_phase, plot_sweep_figure
+
+    t = W.read_results(d)  # InputError (one line) when missing, empty or without an ok run
+    base = W.read_base(d)
+    if t.left_out:
+        log(f"plot: {len(t.seed)} of {t.total} runs of {d / 'results.csv'} are ok; left out: "
+            + ", ".join(f"{n} {s}" for s, n in t.left_out.items()))
+    for spec in W.FIGURES:
+        pl = W.plan(t, base, spec)
+        if pl.skip:
+            log(f"skipped {pl.figure} ({pl.stem}.png): {pl.skip}")
+            continue
+        p = plot_sweep_figure(pl, d / f"{pl.stem}.png")
+        held = f"{',' if pl.line else ''} at {W.describe(pl.fixed)}" if pl.fixed else ""
+        log(f"wrote {p} ({pl.figure}: {', '.join(x.column for x in pl.panels)} against {pl.x}"
+            + (f", a line per {pl.line}" if pl.line else "") + f"{held}; {pl.runs} runs"
+            + (f"; {pl.dropped} line(s) of a single {pl.x} value left out" if pl.dropped else "")
+            + ")")
+    stem, figure = W.PHASE_FIGURE
+    ph = W.phase(t, base)
+    if "skip" in ph:
+        log(f"skipped {figure} ({stem}.png, phase.json): {ph['skip']}")
+        return 0
+    p = plot_phase(ph, d / f"{stem}.png")
+    write_json(d / "phase.json", ph)
+    fit = (f"threshold influx ~ c*^p, p = {ph['p']:.3f}"
+           + (f" ± {ph['p_se']:.2g}" if ph["p_se"] is not None else "") if ph["p"] is not None
+           else "no power-law fit (fewer than 2 boundary points)")
+    log(f"wrote {p} and {d / 'phase.json'} ({figure}: {len(ph['points'])} (c*, influx) points, "
+        f"{len(ph['boundary'])} boundary point(s), {len(ph['skipped'])} c* value(s) without a "
+        f"crossing of l_st* = {ph['threshold']:g}; {fit})")
+    return 0

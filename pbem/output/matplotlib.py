@@ -305,3 +305,173 @@ def plot_rheology(result: dict, path: Path) -> Path:
     plt.close(fig)
     os.replace(tmp, path)
     return path
+
+
+# -- sweeps: `pbem plot DIR` on a sweep folder (Figs 4-7a; the numbers: pbem.output.sweeps) -----
+
+SWEEP_LABELS = {  # axis labels: the paper's starred dimensionless quantities
+    "adhesion.r_ad": r"$r_{ad}^* = r_{ad}/a$ (adhesion distance)",
+    "adhesion.r_det": r"$r_{det}^* = r_{det}/a$ (detachment distance)",
+    "adhesion.k": r"$k^* = k/\mu U$ (spring constant)",
+    "adhesion.c": r"$c^* = c/\mu a$ (damping coefficient)",
+    "cells.influx_rate": r"influx rate (cells per $a/U$ through the inlet)",
+    "influx_density": r"influx density (cells per $a^2$ per $a/U$)",
+    "l_st_mean": r"$\bar{l}_{st}^* = \bar{l}_{st}/a$ (streamer length)",
+    "N_mean": r"$\bar{N}$ (adherent cells)",
+    "E": r"$E^* = Ea/\mu U$ (Young's modulus)",
+    "mu_s": r"$\mu_s^* = \mu_s/\mu$ (elongational viscosity)",
+}
+SWEEP_NAMES = {"adhesion.r_ad": r"$r_{ad}^*$", "adhesion.r_det": r"$r_{det}^*$",
+               "adhesion.k": r"$k^*$", "adhesion.c": r"$c^*$", "l_st_mean": r"$\bar{l}_{st}^*$",
+               "N_mean": r"$\bar{N}$", "E": r"$E^*$", "mu_s": r"$\mu_s^*$",
+               "cells.influx_rate": "influx rate"}
+
+
+def _save_figure(fig, path: Path) -> Path:
+    """Write a matplotlib Figure to path as a PNG, atomically; return path."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+
+    FigureCanvasAgg(fig)
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
+    fig.savefig(tmp, format="png")
+    os.replace(tmp, path)
+    return path
+
+
+def _held_text(fixed: dict) -> str:
+    from pbem.output.sweeps import show
+
+    return ", ".join(f"{SWEEP_NAMES.get(k, k)} = {show(v)}" for k, v in fixed.items())
+
+
+def _fit_text(fit: dict) -> str:
+    se = f" ± {fit['p_se']:.2g}" if fit.get("p_se") is not None else f" ({fit['n']} points)"
+    return f"power law, slope {fit['p']:.3g}{se}"
+
+
+def plot_sweep_figure(pl, path: Path) -> Path:
+    """Draw one of Figs 4-6 from a pbem.output.sweeps.Plan: a panel per column, a line per value
+    of pl.line, seed means with ±1 s.d. bars (none on single-seed points), fitted power laws
+    dashed with their slope in the legend; return path."""
+    from matplotlib.figure import Figure
+
+    from pbem.output.sweeps import show
+
+    n = len(pl.panels)
+    fig = Figure(figsize=(4.9 * n + 0.9, 4.5), dpi=110)
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    seeds = 0
+    for ax, panel in zip(axes, pl.panels):
+        for i, ln in enumerate(panel.lines):
+            colour = f"C{i % 10}"
+            seeds = max(seeds, int(ln.n.max()))
+            label = (f"{SWEEP_NAMES.get(pl.line, pl.line)} = {show(ln.value)}" if ln.value is not None
+                     else "mean ± s.d. over seeds")
+            if ln.fit:
+                label += f": {_fit_text(ln.fit)}"
+            yerr = np.where(ln.n > 1, ln.sd, np.nan)  # no bar on a single seed
+            ax.errorbar(ln.x, ln.mean, yerr=yerr, fmt="o-", color=colour, ms=5, capsize=3,
+                        lw=1.2, label=label)
+            if ln.fit:
+                xx = np.geomspace(ln.x.min(), ln.x.max(), 50)
+                ax.plot(xx, ln.fit["prefactor"] * xx ** ln.fit["p"], "--", color=colour, lw=0.9)
+        if pl.logx:
+            ax.set_xscale("log")
+        if pl.logy:
+            ax.set_yscale("log")
+        ax.set_xlabel(SWEEP_LABELS.get(pl.x, pl.x))
+        ax.set_ylabel(SWEEP_LABELS.get(panel.column, panel.column))
+        ax.set_title(f"({panel.letter})", loc="left", fontsize=10)
+        ax.grid(True, which="both" if (pl.logx or pl.logy) else "major", alpha=0.3)
+        ax.legend(fontsize=7, frameon=False)
+    held = _held_text(pl.fixed)
+    fig.suptitle(f"{pl.figure}" + (f" at {held}" if held else "") + f"\n{pl.runs} ok runs; "
+                 f"mean ± s.d. over up to {seeds} seed(s), no bar on a single seed", fontsize=9)
+    fig.tight_layout()
+    return _save_figure(fig, path)
+
+
+def _contour_lines(x: np.ndarray, y: np.ndarray, z: np.ndarray, level: float) -> list[np.ndarray]:
+    """Return the level's contour lines [(k, 2), ...] of z (ny, nx) on the grid x (nx,), y (ny,)
+    (NaN: no data), linear in the given coordinates."""
+    import warnings
+
+    from matplotlib.figure import Figure
+
+    ax = Figure().subplots()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # "no contour levels were found"
+        cs = ax.contour(x, y, np.ma.masked_invalid(z), levels=[level])
+    out = []
+    for p in cs.get_paths():
+        out += [s for s in p.to_polygons(closed_only=False) if len(s) > 1]
+    return out
+
+
+def plot_phase(ph: dict, path: Path) -> Path:
+    """Draw Fig. 7a from pbem.output.sweeps.phase: the seed-mean l_st* over (c*, influx density),
+    log-log, coloured about the threshold, the l_st* = threshold contour (linear in l_st*
+    against log c*, log influx), the boundary points per c* and the fitted power law with
+    p ± p_se; return path."""
+    import math
+
+    from matplotlib.colors import Normalize, TwoSlopeNorm
+    from matplotlib.figure import Figure
+
+    from pbem.output.sweeps import grid
+
+    pts = ph["points"]
+    c = np.array([p["c"] for p in pts])
+    q = np.array([p["influx"] for p in pts])
+    lst = np.array([p["l_st_mean"] for p in pts])
+    thr = ph["threshold"]
+    fig = Figure(figsize=(7.0, 5.2), dpi=110)
+    ax = fig.subplots()
+    # colour: l_st* on a log scale (it spans decades) diverging about the threshold
+    floor = thr / 100.0
+    v = np.log10(np.maximum(lst, floor))
+    lo, hi, mid = float(v.min()), float(v.max()), math.log10(thr)
+    norm = (TwoSlopeNorm(vcenter=mid, vmin=lo, vmax=hi) if lo < mid < hi
+            else Normalize(lo, hi if hi > lo else lo + 1.0))
+    sc = ax.scatter(c, q, c=v, cmap="coolwarm", norm=norm, s=70, edgecolors="k",
+                    linewidths=0.5, zorder=3)
+    cb = fig.colorbar(sc, ax=ax, label=SWEEP_LABELS["l_st_mean"] + ", log scale")
+    ticks = [t for t in (0.2, 0.5, 1, 2, 5, 10, 20, 50, 100, 200, 500, 1000, 2000, 5000)
+             if lo <= math.log10(t) <= hi]
+    cb.set_ticks([math.log10(t) for t in ticks], labels=[f"{t:g}" for t in ticks])
+    cu, qu, z = grid(c, q, lst)
+    if len(cu) > 1 and len(qu) > 1 and np.isfinite(z).sum() >= 3:
+        for k, s in enumerate(_contour_lines(np.log10(cu), np.log10(qu), z, thr)):
+            ax.plot(10 ** s[:, 0], 10 ** s[:, 1], "-", color="0.3", lw=1.2, zorder=2,
+                    label=rf"$\bar{{l}}_{{st}}^* = {thr:g}$ (contour)" if k == 0 else None)
+    b = ph["boundary"]
+    if b:
+        ax.plot([p["c"] for p in b], [p["influx"] for p in b], "D", mfc="none", mec="k", ms=8,
+                zorder=4, label=f"boundary per $c^*$ ({len(b)}; interpolated in log influx)")
+    if ph["p"] is not None:
+        cb_ = [p["c"] for p in b]
+        cc = np.geomspace(min(cb_), max(cb_), 50)  # over the boundary's c*, no extrapolation
+        se = f" ± {ph['p_se']:.2g}" if ph["p_se"] is not None else " (2 points: no s.e.)"
+        ax.plot(cc, ph["prefactor"] * cc ** ph["p"], "-", color="red", lw=1.6, zorder=2,
+                label="fitted threshold: influx $\\propto c^{*p}$")
+        text = (f"threshold influx = {ph['prefactor']:.3g} $c^{{*p}}$\n"
+                f"p = {ph['p']:.3f}{se} ({ph['fit_points']} values of $c^*$)")
+    else:
+        text = f"{len(b)} boundary point(s): no power-law fit (needs 2)"
+    if ph["skipped"]:
+        text += "\nno crossing at $c^*$ = " + ", ".join(f"{s['c']:g}" for s in ph["skipped"])
+    ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=8, va="bottom",
+            bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"})
+    ax.set_xscale("log")
+    ax.set_yscale("log")
+    ax.set_xlabel(SWEEP_LABELS["adhesion.c"])
+    ax.set_ylabel(SWEEP_LABELS["influx_density"])
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=7, loc="upper right", frameon=True, framealpha=0.8)
+    held = _held_text({k: v for k, v in ph["fixed"].items()})
+    ax.set_title(f"{ph['figure']}: streamer ($\\bar{{l}}_{{st}}^* \\geq {thr:g}$) against influx "
+                 f"and damping" + (f"\nat {held}" if held else "") + f"; inlet {ph['inlet_area']:g} $a^2$",
+                 fontsize=9)
+    fig.tight_layout()
+    return _save_figure(fig, path)
