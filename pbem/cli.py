@@ -74,6 +74,15 @@ def _parser() -> argparse.ArgumentParser:
     rh.add_argument("dir", metavar="DIR", help="output folder of a cell run")
     rh.add_argument("--window", default=None, metavar="T0,T1",
                     help="fit the output rows with t* in [T0, T1] only (default: all)")
+    rh.add_argument("--strain", default="spring", choices=["spring", "bond"],
+                    help="spring: the springs' strain, the dashpots' extension left out (the "
+                         "paper's 'strain of spring elements', default); bond: the whole bonds' "
+                         "(docs/rheology.md)")
+    rh.add_argument("--rate", default="dashpot", choices=["dashpot", "velocity"],
+                    help="dashpot: the dashpots' strain rate T/(c r0) (default); velocity: the "
+                         "whole bonds' rate from the cells' velocities")
+    rh.add_argument("--min-cubes", type=int, default=1, metavar="N",
+                    help="leave out the output rows with fewer than N streamer cubes (default 1)")
 
     k = sub.add_parser("compact", help="a small restartable copy of a cell run's run.h5",
                        description="Copy RUN.h5's series, its latest checkpoint and the "
@@ -161,7 +170,8 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "rheology":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
-            return commands.rheology(args.dir, args.window)
+            return commands.rheology(args.dir, args.window, args.strain, args.rate,
+                                     args.min_cubes)
         if args.cmd == "compact":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

@@ -157,9 +157,12 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
     return 0
 
 
-def rheology(run_dir: str, window: str | None = None) -> int:
-    """Write DIR/rheology.json and DIR/rheology.png: E* and mu_s* of the streamer (Appendix A.2)."""
+def rheology(run_dir: str, window: str | None = None, strain: str = "spring",
+             rate: str = "dashpot", min_cubes: int = 1) -> int:
+    """Write DIR/rheology.json and DIR/rheology.png: E* and mu_s* of the streamer (Appendix A.2)
+    with the strain and rate readings named (output.rheology.STRAIN_READINGS, RATE_READINGS)."""
     from pbem.bem.solver import log
+    from pbem.output.rheology import RATE_READINGS, STRAIN_READINGS
 
     d = Path(run_dir)
     if not (d / "run.h5").is_file():
@@ -172,63 +175,111 @@ def rheology(run_dir: str, window: str | None = None) -> int:
             win = ()
         if len(win) != 2 or not win[0] < win[1]:
             raise InputError("--window", f"must be T0,T1 with T0 < T1, got {window!r}")
-    res = rheology_of(d / "run.h5", win)
+    if strain not in STRAIN_READINGS:
+        raise InputError("--strain", f"must be one of {', '.join(STRAIN_READINGS)}, got {strain!r}")
+    if rate not in RATE_READINGS:
+        raise InputError("--rate", f"must be one of {', '.join(RATE_READINGS)}, got {rate!r}")
+    if isinstance(min_cubes, bool) or not isinstance(min_cubes, int) or min_cubes < 1:
+        raise InputError("--min-cubes", f"must be a whole number >= 1, got {min_cubes!r}")
+    res = rheology_of(d / "run.h5", win, strain, rate, min_cubes)
     (d / "rheology.json").write_text(json.dumps(res, indent=1) + "\n")
     from pbem.output.matplotlib import plot_rheology
 
     plot_rheology(res, d / "rheology.png")
     log(f"wrote {d / 'rheology.json'} and {d / 'rheology.png'}")
-    log(f"rheology: E* = {res['E']:.4g} ± {res['E_se']:.2g} ({res['SI']['E_Pa']:.3g} Pa), "
-        f"mu_s* = {res['mu_s']:.4g} ± {res['mu_s_se']:.2g} ({res['SI']['mu_s_Pa_s']:.3g} Pa s), "
-        f"over {res['points']} output rows in t* [{res['window'][0]:g}, {res['window'][1]:g}] "
-        f"({res['source']})")
+    log(f"rheology ({strain} strain, {rate} rate): E* = {res['E']:.4g} ± {res['E_se']:.2g} "
+        f"({res['SI']['E_Pa']:.3g} Pa, R² {res['fit_strain']['r2']:.2f}), "
+        f"mu_s* = {res['mu_s']:.4g} ± {res['mu_s_se']:.2g} ({res['SI']['mu_s_Pa_s']:.3g} Pa s, "
+        f"R² {res['fit_strain_rate']['r2']:.2f}), over {res['points']} output rows in t* "
+        f"[{res['window'][0]:g}, {res['window'][1]:g}] ({res['source']})")
     return 0
 
 
-def rheology_of(h5: Path, window=None) -> dict:
-    """Return output.rheology.rheology of a run file: from /series when it has the columns, else
-    from the snapshots (InputError, one line, when there is nothing to fit)."""
+def rheology_of(h5: Path, window=None, strain: str = "spring", rate: str = "dashpot",
+                min_cubes: int = 1) -> dict:
+    """Return output.rheology.rheology of a run file with the named readings: from /series when
+    it has their columns, else from the snapshots (InputError, one line, when there is nothing
+    to fit)."""
+    from pbem.output.rheology import RATE_READINGS, STRAIN_READINGS, rheology as fit
+    from pbem.output.runfile import read_series
+
+    ser = read_series(h5)
+    ecol, rcol = STRAIN_READINGS[strain][0], RATE_READINGS[rate][0]
+    approx = 0
+    # a file without the velocity rate has no velocities in its snapshots either: rows' differences
+    if "stress" in ser and ecol in ser and (rcol in ser or rate == "velocity"):
+        t, sig, eps, cubes = ser["t"], ser["stress"], ser[ecol], ser["streamer_cubes"]
+        r = ser.get(rcol)
+        source = f"the series' columns stress, {ecol}" + (f" and {rcol}" if r is not None else "")
+    else:
+        t, cols, stored = _snapshot_rheology(h5, window)
+        # where a snapshot cannot give a value exactly (no r0, no velocities), the run's own
+        # series value at that time, when it has one, is exact
+        at = _rows_at(ser["t"], t)
+        inexact = np.zeros(len(t), bool)
+        for col in (ecol, rcol):
+            exact = stored & np.isfinite(cols[col])
+            if col in ser:
+                sv = np.where(at >= 0, ser[col][np.maximum(at, 0)], np.nan)
+                use = ~exact & np.isfinite(sv)
+                cols[col][use] = sv[use]
+                exact |= use
+            inexact |= ~exact & np.isfinite(cols[col])
+        sig, eps, cubes, r = cols["stress"], cols[ecol], cols["streamer_cubes"], cols[rcol]
+        if not np.isfinite(r).any():
+            r = None
+        approx = int((inexact & (cubes >= min_cubes)).sum())
+        lack = [c for c in ("stress", ecol, rcol) if c not in ser]
+        source = f"{len(t)} snapshots (the series has no {' or '.join(lack)} column)"
+    try:
+        res = fit(t, sig, eps, cubes, window, r, strain, rate, min_cubes)
+    except ValueError as e:
+        key = "--min-cubes" if min_cubes > 1 else "--window" if window is not None else "DIR"
+        raise InputError(key, f"{h5}: {e}") from None
+    res["source"] = source
+    if approx:
+        res["readings"]["natural_length"] = (
+            f"not stored in {approx} of the snapshot rows with streamer cubes (files older than "
+            f"rest and dashpot): there r0 + the dashpot's extension (length - tension / k) stands "
+            f"for r0, so the strain of either reading is the spring's over r0 + dX2 and the "
+            f"dashpot's rate is over r0 + dX2 (mu_s from the velocity rate is not meaningful)")
+    return res
+
+
+def _rows_at(t: np.ndarray, ts: np.ndarray) -> np.ndarray:
+    """Return the index of the series row at each time ts (-1 where the series has none within 1e-6)."""
+    t, ts = np.asarray(t, float), np.asarray(ts, float)
+    if len(t) == 0:
+        return np.full(len(ts), -1)
+    i = np.minimum(np.searchsorted(t, ts - 1e-6), len(t) - 1)  # the first row at or after ts
+    return np.where(np.abs(t[i] - ts) <= 1e-6, i, -1)
+
+
+def _snapshot_rheology(h5: Path, window) -> tuple[np.ndarray, dict, np.ndarray]:
+    """Return (t (s,), {column: (s,)}, r0 stored (s,) bool) of the run file's snapshots in the window
+    (output.rheology.snapshot_rheology; NaN for strain_rate where a snapshot has no velocities)."""
     from pbem.cells.model import WALL
     from pbem.cells.walls import downstream_face
     from pbem.output.metrics import reference_face
-    from pbem.output.rheology import rheology as fit, snapshot_stress_strain
-    from pbem.output.runfile import read_series, read_snapshot, scene_of, snapshot_times
+    from pbem.output.rheology import COLUMNS, snapshot_rheology
+    from pbem.output.runfile import read_snapshot, scene_of, snapshot_times
 
-    ser = read_series(h5)
-    if "stress" in ser:
-        t, sig, eps, cubes = ser["t"], ser["stress"], ser["strain"], ser["streamer_cubes"]
-        rate = ser.get("strain_rate")
-        source = "the series' columns stress, strain" + (" and strain_rate" if rate is not None else "")
-        rest_stored = True
-    else:
-        scene = scene_of(h5)
-        x0 = downstream_face(scene.bodies, scene.box)
-        ks, ts = snapshot_times(h5)
-        if window is not None:
-            sel = (ts >= window[0] - 1e-9) & (ts <= window[1] + 1e-9)
-            ks, ts = ks[sel], ts[sel]
-        rows = []
-        for k in ks:
-            snap = read_snapshot(h5, int(k))
-            face = reference_face(x0, snap.positions, snap.states, WALL)
-            rows.append(snapshot_stress_strain(snap, scene.adhesion.k, face, scene.box))
-        t = ts
-        sig = np.array([r[0] for r in rows])
-        eps = np.array([r[1] for r in rows])
-        cubes = np.array([r[2] for r in rows], np.int64)
-        rest_stored = all(r[3] for r in rows)
-        rate = None
-        source = f"{len(ks)} snapshots (a run file without the series' columns)"
-    try:
-        res = fit(t, sig, eps, cubes, window, rate)
-    except ValueError as e:
-        raise InputError("--window" if window is not None else "DIR", f"{h5}: {e}") from None
-    res["source"] = source
-    if not rest_stored:
-        res["readings"]["natural_length"] = ("not stored in this file: r0 + the dashpot's "
-                                             "extension (length - tension / k), so the strain is "
-                                             "the spring's alone and mu_s is not meaningful")
-    return res
+    scene = scene_of(h5)
+    x0 = downstream_face(scene.bodies, scene.box)
+    ks, ts = snapshot_times(h5)
+    if window is not None:
+        sel = (ts >= window[0] - 1e-9) & (ts <= window[1] + 1e-9)
+        ks, ts = ks[sel], ts[sel]
+    vals, stored = [], []
+    for k in ks:
+        snap = read_snapshot(h5, int(k))
+        face = reference_face(x0, snap.positions, snap.states, WALL)
+        v, s = snapshot_rheology(snap, scene.adhesion.k, scene.adhesion.c, face, scene.box)
+        vals.append(v)
+        stored.append(s)
+    cols = {c: np.array([v.get(c, np.nan) for v in vals], float) for c in COLUMNS}
+    cols["streamer_cubes"] = cols["streamer_cubes"].astype(np.int64)
+    return ts, cols, np.array(stored, bool)
 
 
 def compact(src: str, dst: str, every: float) -> int:

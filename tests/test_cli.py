@@ -359,7 +359,8 @@ def test_a_blow_up_stops_the_run_with_status_3_one_line_and_no_runaway_value_wri
 
 
 def test_rheology_bad_input(tmp_path):
-    """pbem rheology: no run.h5, a malformed window, a window without 3 rows: one line, status 2."""
+    """pbem rheology: no run.h5, a malformed window, a window without 3 rows, an unknown reading,
+    a bad minimum cube count: one line, status 2, nothing written."""
     def pbem(*a):
         p = subprocess.run([sys.executable, "-m", "pbem.cli", "rheology", *a], capture_output=True,
                            text=True)
@@ -375,4 +376,12 @@ def test_rheology_bad_input(tmp_path):
     assert rc == 2 and "--window" in err and "T0,T1" in err and "Traceback" not in err, err
     rc, err = pbem(str(d), "--window", "1601,1700")
     assert rc == 2 and "--window" in err and "need at least 3" in err, err
+    # the readings and the minimum cube count (docs/rheology.md)
+    for opt, bad, what in (("--strain", "whole", "invalid choice"), ("--rate", "total", "invalid choice"),
+                           ("--min-cubes", "x", "invalid int"), ("--min-cubes", "0", ">= 1")):
+        rc, err = pbem(str(d), opt, bad)
+        assert rc == 2 and err.count("\n") == 0 and opt in err and what in err, err
+        assert "Traceback" not in err, err
+    rc, err = pbem(str(d), "--window", "400,480", "--min-cubes", "100000")
+    assert rc == 2 and "--min-cubes" in err and "need at least 3" in err, err
     assert not (d / "rheology.json").exists()

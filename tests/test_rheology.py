@@ -1,4 +1,5 @@
-"""Micro-macro (Appendix A.2): bond strain, cube stress, the line fit, and E and mu_s of a lattice."""
+"""Micro-macro (Appendix A.2): bond and spring strains, dashpot rates, cube stress, the line fit,
+and E and mu_s of a lattice and of a run."""
 
 import math
 
@@ -6,8 +7,9 @@ import numpy as np
 import pytest
 
 from pbem.cells import model as C
-from pbem.output.rheology import (CUBE, bond_strain, cell_strain, fit_line, rheology,
-                                  state_stress_strain, streamer_cubes)
+from pbem.output.rheology import (CUBE, bond_strain, cell_strain, dashpot_strain_rate, fit_line,
+                                  rheology, snapshot_rheology, spring_strain, state_rheology,
+                                  streamer_cubes)
 
 
 def test_bond_strain_of_a_known_stretch():
@@ -27,13 +29,13 @@ def test_cube_stress_of_known_forces():
     pos = np.array([[10.2, 0.3, 0.3], [11.9, 2.0, 1.0], [13.0, 0.3, 0.3], [9.0, 0.3, 0.3]])
     fx = np.array([-3.0, -1.0, -2.5, -100.0])  # the last is upstream of x0 = 10: not counted
     eps = np.array([0.1, 0.3, 0.05, 9.0])
-    s, e, n = streamer_cubes(pos, fx, eps, np.ones(4, bool), 10.0, (50.0, 10.0, 10.0))
+    s, e, n = streamer_cubes(pos, fx, {"strain": eps}, np.ones(4, bool), 10.0, (50.0, 10.0, 10.0))
     order = np.argsort(s)
     assert np.allclose(s[order], [2.5 / CUBE**2, 4.0 / CUBE**2])
-    assert np.allclose(e[order], [0.05, 0.2]) and list(n[order]) == [1, 2]
+    assert np.allclose(e["strain"][order], [0.05, 0.2]) and list(n[order]) == [1, 2]
     # y and z wrap into the box: a cell at y = -0.5 is in the last cube row
     s2, _, _ = streamer_cubes(np.array([[10.2, -0.5, 0.3], [10.2, 9.5, 0.3]]), np.array([-1.0, -1.0]),
-                              np.zeros(2), np.ones(2, bool), 10.0, (50.0, 10.0, 10.0))
+                              {"strain": np.zeros(2)}, np.ones(2, bool), 10.0, (50.0, 10.0, 10.0))
     assert len(s2) == 1 and s2[0] == pytest.approx(2.0 / CUBE**2)
 
 
@@ -94,9 +96,9 @@ class Lattice:
         p[:, 0] += shift[layer]
         return p
 
-    def measure(self, k, f, damper, ext_rate=None):
-        """(mean sigma, mean eps) with the bond forces from the library's bond law; with the x bonds'
-        extension rates ext_rate (N,) also the mean strain rate from the layers' velocities."""
+    def measure(self, k, f, damper, ext_rate=None, c=1.0):
+        """The state's rheology columns (state_rheology) with the bond forces from the library's bond
+        law; with the x bonds' extension rates ext_rate (N,) also the velocity strain rate."""
         T = self.tensions(f)
         ext = np.array([f * (self.N - l + 1) / k for l in range(1, self.N + 1)])
         ext += np.array([damper[self.kind == l][0] for l in range(1, self.N + 1)])
@@ -110,10 +112,10 @@ class Lattice:
         F, tens, _ = C.bond_forces(pos, self.rows, rest, damper, k, self.box)
         assert np.allclose(tens, T, atol=1e-9)
         assert np.allclose(F[self.states != C.WALL, 0], -f, atol=1e-9)  # in balance with the load
-        got = state_stress_strain(pos, self.states, np.ones(len(pos), bool), self.rows, rest,
-                                  F[:, 0], self.x0, self.box, velocity=vel)
-        assert got[2] == self.N * self.n * self.n  # one cell per cube
-        return got[:2] if vel is None else (got[0], got[1], got[3])
+        got = state_rheology(pos, self.states, np.ones(len(pos), bool), self.rows, rest, tens,
+                             F[:, 0], k, c, self.x0, self.box, velocity=vel)
+        assert got["streamer_cubes"] == self.N * self.n * self.n  # one cell per cube
+        return got
 
     def constant(self):
         """C with mean eps = C T_unit / (k s): interior cells average 2 x bonds over 6, the last layer 1 over 5."""
@@ -127,9 +129,13 @@ def test_lattice_young_modulus(k):
     """Elastic limit (no dashpot extension): sigma = f/A, eps = C f/(k s), so E = k s / (A C), prop. to k."""
     lat = Lattice()
     loads = np.array([0.5, 1.0, 1.5, 2.0, 3.0])
-    sig, eps = np.array([lat.measure(k, f, np.zeros(len(lat.rows))) for f in loads]).T
+    got = [lat.measure(k, f, np.zeros(len(lat.rows))) for f in loads]
+    sig, eps = np.array([(g["stress"], g["strain"]) for g in got]).T
     assert np.allclose(sig, loads / CUBE**2)
-    out = rheology(np.arange(len(loads), dtype=float), sig, eps, np.ones(len(loads)))
+    # without dashpot extension the bond's strain is the spring's
+    assert np.allclose([g["strain_spring"] for g in got], eps, rtol=1e-12, atol=0)
+    out = rheology(np.arange(len(loads), dtype=float), sig, eps, np.ones(len(loads)),
+                   strain_reading="bond")
     want = k * lat.s / (CUBE**2 * lat.constant())
     assert out["E"] == pytest.approx(want, rel=1e-9)
     assert out["fit_strain"]["r2"] == pytest.approx(1.0)
@@ -137,8 +143,9 @@ def test_lattice_young_modulus(k):
 
 @pytest.mark.parametrize("c", [100.0, 1000.0, 1e4])
 def test_lattice_elongational_viscosity(c):
-    """Viscous limit: a load ramping in time, f = f0 (1 + t), the dashpots creep at T/c, so the
-    strain rate is C f/(c s) plus a constant (the elastic part's rate), and mu_s = c s / (A C)."""
+    """The bond reading's viscous limit: a load ramping in time, f = f0 (1 + t), the dashpots creep
+    at T/c, so the whole bond's strain rate between rows is C f/(c s) plus a constant (the elastic
+    part's rate), and mu_s = c s / (A C) when k is large."""
     lat, k, f0 = Lattice(), 1e6, 1.0
     t = np.linspace(0.0, 4.0, 9)
     sig, eps = [], []
@@ -146,10 +153,11 @@ def test_lattice_elongational_viscosity(c):
     for tt in t:
         f = f0 * (1.0 + tt)
         damper = unit * f0 * (tt + 0.5 * tt * tt) / c  # int_0^t T/c dt
-        s_, e_ = lat.measure(k, f, damper)
-        sig.append(s_)
-        eps.append(e_)
-    out = rheology(t, np.array(sig), np.array(eps), np.ones(len(t)))
+        g = lat.measure(k, f, damper)
+        sig.append(g["stress"])
+        eps.append(g["strain"])
+    out = rheology(t, np.array(sig), np.array(eps), np.ones(len(t)), strain_reading="bond",
+                   rate_reading="velocity")
     want = c * lat.s / (CUBE**2 * lat.constant())
     assert out["mu_s"] == pytest.approx(want, rel=1e-6)
     assert out["relaxation_time"] == pytest.approx(out["mu_s"] / out["E"])
@@ -168,15 +176,105 @@ def test_lattice_elongational_viscosity_from_velocities(c):
     for tt in t:
         f = f0 * (1.0 + tt)
         damper = unit * f0 * (tt + 0.5 * tt * tt) / c
-        rows.append(lat.measure(k, f, damper, ext_rate=u_l * (f / c + f0 / k)))
+        g = lat.measure(k, f, damper, ext_rate=u_l * (f / c + f0 / k))
+        rows.append((g["stress"], g["strain"], g["strain_rate"]))
     sig, eps, rate = np.array(rows).T
     # each x bond's rate is its extension rate over r0 = s; transverse bonds have none
     cells_rate = [(u_l[l - 1] * (f0 * (1 + t[-1]) / c + f0 / k)) / lat.s for l in range(1, lat.N + 1)]
     assert rate[-1] > 0 and rate[-1] < max(cells_rate)
-    out = rheology(t, sig, eps, np.ones(len(t)), rate=rate)
+    out = rheology(t, sig, eps, np.ones(len(t)), rate=rate, strain_reading="bond",
+                   rate_reading="velocity")
     want = c * lat.s / (CUBE**2 * lat.constant())
     assert out["mu_s"] == pytest.approx(want, rel=1e-6)
+    assert out["readings"]["strain_rate"].startswith("velocity: ")
     assert "velocities" in out["readings"]["strain_rate"]
+
+
+@pytest.mark.parametrize("c", [10.0, 1000.0])
+@pytest.mark.parametrize("k", [10.0, 100.0, 1000.0])
+def test_lattice_maxwell_readings(k, c):
+    """A finite spring and a finite dashpot at once: the load f = f0 (1 + t + t^2/4) with each
+    x bond's dashpot extended by its history, int_0^t T/c. The spring's extension is T/k whatever
+    the dashpot did, so the spring reading's mean strain is C f/(k s) at every row and
+    E = k s/(A C) at any c; the dashpot's rate is T/c, so mu_s = c s/(A C) at any k."""
+    lat, f0 = Lattice(), 1.0
+    t = np.linspace(0.0, 4.0, 9)
+    unit = np.where(lat.kind > 0, lat.N - lat.kind + 1, 0.0)  # T / f per bond
+    got = []
+    for tt in t:
+        f = f0 * (1.0 + tt + 0.25 * tt * tt)
+        damper = unit * f0 * (tt + 0.5 * tt * tt + tt**3 / 12.0) / c  # int_0^t T/c dt
+        got.append(lat.measure(k, f, damper, c=c))
+    col = {n: np.array([g[n] for g in got]) for n in got[0]}
+    f = f0 * (1.0 + t + 0.25 * t * t)
+    C_ = lat.constant()
+    assert np.allclose(col["stress"], f / CUBE**2, rtol=1e-12, atol=0)
+    assert np.allclose(col["strain_spring"], C_ * f / (k * lat.s), rtol=1e-9, atol=0)
+    assert np.allclose(col["strain_rate_dashpot"], C_ * f / (c * lat.s), rtol=1e-9, atol=0)
+    out = rheology(t, col["stress"], col["strain_spring"], col["streamer_cubes"],
+                   rate=col["strain_rate_dashpot"])  # the defaults: spring, dashpot
+    assert out["strain_reading"] == "spring" and out["rate_reading"] == "dashpot"
+    assert out["E"] == pytest.approx(k * lat.s / (CUBE**2 * C_), rel=1e-6)
+    assert out["mu_s"] == pytest.approx(c * lat.s / (CUBE**2 * C_), rel=1e-6)
+    assert out["fit_strain"]["r2"] == pytest.approx(1.0)
+    assert out["fit_strain_rate"]["r2"] == pytest.approx(1.0)
+    assert out["readings"]["strain"].startswith("spring: ") and "spring elements" in out["readings"]["strain"]
+    assert out["readings"]["strain_rate"].startswith("dashpot: ")
+    # the whole bond's strain carries the dashpots' creep, which grows with the load: a smaller slope
+    bond = rheology(t, col["stress"], col["strain"], col["streamer_cubes"],
+                    rate=col["strain_rate_dashpot"], strain_reading="bond")
+    assert bond["E"] < out["E"] and bond["readings"]["strain"].startswith("bond: ")
+
+
+def one_bond(theta=np.radians(30.0)):
+    """r0 = 2.5, dashpot extension 0.3, length 3.2 at theta to x (both orientations), k = 50:
+    the spring's extension is 3.2 - 2.5 - 0.3 = 0.4, T = 20."""
+    d = 3.2 * np.array([[math.cos(theta), math.sin(theta), 0.0], [-math.cos(theta), -math.sin(theta), 0.0]])
+    return d, np.full(2, 3.2), np.full(2, 2.5), np.full(2, 0.3), 50.0
+
+
+def test_spring_strain_and_dashpot_rate_of_one_bond():
+    """By hand: eps_s = 0.4/2.5 cos(30) = 0.16 cos(30); at c = 200 the dashpot's rate is
+    T/c/r0 cos(30) = 0.1/2.5 cos(30) = 0.04 cos(30); the whole bond's strain 0.7/2.5 cos(30)."""
+    d, r, rest, damper, k = one_bond()
+    cs = math.cos(math.radians(30.0))
+    f = C.tension(r, rest, damper, k)  # the library's bond law
+    assert np.allclose(f, 20.0, rtol=1e-14)
+    assert np.allclose(spring_strain(d, r, rest, f, k), 0.16 * cs, rtol=1e-14, atol=0)
+    assert np.allclose(dashpot_strain_rate(d, r, rest, f, 200.0), 0.04 * cs, rtol=1e-14, atol=0)
+    assert np.allclose(bond_strain(d, r, rest), 0.28 * cs, rtol=1e-14, atol=0)
+    # the spring's strain is (|r| - dashpot - r0)/r0 |r_hat . e_x|
+    assert np.allclose(spring_strain(d, r, rest, f, k), (r - damper - rest) / rest * cs, rtol=1e-14)
+
+
+def test_snapshot_of_one_bond_and_the_older_files():
+    """A wall cell and a cell on that bond (along x, theta = 0) in a Snapshot: sigma = -F_x/A = T/A,
+    eps_s = 0.16, the dashpot's rate 0.04 at c = 200. A snapshot without rest and dashpot (older
+    files) has only r0 + dX2 = length - T/k = 2.8: eps_s = 0.4/2.8, and says so."""
+    from pbem.output.runfile import Snapshot
+
+    d, r, rest, damper, k = one_bond(0.0)
+    pos = np.array([[0.0, 1.0, 1.0], [3.2, 1.0, 1.0]])
+    rows = np.array([[0, 1]])
+    F, f, _ = C.bond_forces(pos, rows, rest[:1], damper[:1], k, (50.0, 10.0, 10.0))
+    cells = {"force": F, "connected": np.array([1, 1], np.int8)}
+    bonds = {"tension": f, "length": r[:1], "rest": rest[:1], "dashpot": damper[:1]}
+
+    def snap(eb):
+        return Snapshot(k=0, t=1.0, ids=np.array([0, 1]), positions=pos,
+                        states=np.array([C.WALL, C.BONDED]), bonds=rows, bond_index=rows,
+                        extra_cells=cells, extra_bonds=eb)
+
+    got, stored = snapshot_rheology(snap(bonds), k, 200.0, 0.0, (50.0, 10.0, 10.0))
+    assert stored and got["streamer_cubes"] == 1 and "strain_rate" not in got  # no velocities
+    assert got["stress"] == pytest.approx(20.0 / CUBE**2, rel=1e-13)
+    assert got["strain_spring"] == pytest.approx(0.16, rel=1e-13)
+    assert got["strain_rate_dashpot"] == pytest.approx(0.04, rel=1e-13)
+    assert got["strain"] == pytest.approx(0.28, rel=1e-13)
+    old, stored = snapshot_rheology(snap({"tension": f, "length": r[:1]}), k, 200.0, 0.0,
+                                    (50.0, 10.0, 10.0))
+    assert not stored and old["strain_spring"] == pytest.approx(0.4 / 2.8, rel=1e-13)
+    assert old["strain"] == pytest.approx(old["strain_spring"], rel=1e-13)
 
 
 def test_bond_strain_rate_is_the_derivative_of_bond_strain():
@@ -207,44 +305,82 @@ def test_rheology_needs_three_rows():
 
 
 def test_run_records_stress_and_strain(tmp_path):
-    """A cell run's /series holds the mean stress and strain of its streamer cubes, equal to the
-    snapshot's (cells and bonds with their rest lengths), and summary.json its E* and mu_s*:
-    one cell held by a bond to a wall cell in uniform flow, its cube's sigma = -F_x / A."""
+    """A cell run's /series holds the streamer cubes' mean stress, both strains and both rates,
+    equal to the snapshot's (cells and bonds with their rest lengths and dashpots), and
+    summary.json its E* and mu_s*: one cell held by a bond to a wall cell in uniform flow, its
+    cube's sigma = -F_x / A = T / A. With the default readings the Maxwell element gives them
+    exactly, through the whole transient: eps_s = T/(k r0) and the dashpot's rate T/(c r0), so
+    E = k r0 / A and mu_s = c r0 / A."""
     import json
+    import shutil
     import sys
     from pathlib import Path
+
+    import h5py
 
     sys.path.insert(0, str(Path(__file__).parent))
     from test_dynamics import bond_scene
 
-    from pbem.output.rheology import snapshot_stress_strain
+    from pbem.commands import rheology_of
+    from pbem.errors import InputError
     from pbem.output.runfile import read_series, read_snapshot, snapshot_times
     from pbem.sim.run import run_dynamic
 
-    sc = bond_scene(k=10.0, c=20.0, r0=2.5, dt=0.05, t_end=3.0, every=0.25)
+    k_, c_ = 10.0, 20.0
+    sc = bond_scene(k=k_, c=c_, r0=2.5, dt=0.05, t_end=3.0, every=0.25)
     run_dynamic(sc, tmp_path, progress=lambda m: None)
-    ser = read_series(tmp_path / "run.h5")
-    ks, ts = snapshot_times(tmp_path / "run.h5")
+    h5 = tmp_path / "run.h5"
+    ser = read_series(h5)
+    ks, ts = snapshot_times(h5)
     assert np.allclose(ser["t"], ts) and (ser["streamer_cubes"] == 1).all()
-    for k, s_, e_ in zip(ks, ser["stress"], ser["strain"]):
-        snap = read_snapshot(tmp_path / "run.h5", int(k))
+    for i, k in enumerate(ks):
+        snap = read_snapshot(h5, int(k))
         assert "rest" in snap.extra_bonds and "dashpot" in snap.extra_bonds
         fx = snap.extra_cells["force"][snap.states != C.WALL, 0]
-        assert s_ == pytest.approx(-fx[0] / CUBE**2, rel=1e-12)
-        s2, e2, n2, stored = snapshot_stress_strain(snap, sc.adhesion.k, 0.0, sc.box)
-        assert stored and n2 == 1 and s2 == pytest.approx(s_) and e2 == pytest.approx(e_)
-        L, r = snap.extra_bonds["rest"][0], snap.extra_bonds["length"][0]
-        assert e_ == pytest.approx((r - L) / L, rel=1e-9)  # along x: the whole stretch
+        assert ser["stress"][i] == pytest.approx(-fx[0] / CUBE**2, rel=1e-12)
+        got, stored = snapshot_rheology(snap, k_, c_, 0.0, sc.box)
+        assert stored and got["streamer_cubes"] == 1
+        for col in ("stress", "strain", "strain_spring", "strain_rate", "strain_rate_dashpot"):
+            assert got[col] == pytest.approx(ser[col][i], rel=1e-9, abs=1e-15), col
+        eb = snap.extra_bonds
+        L, r, x2, T = eb["rest"][0], eb["length"][0], eb["dashpot"][0], eb["tension"][0]
+        assert ser["strain"][i] == pytest.approx((r - L) / L, rel=1e-9)  # along x: the whole stretch
+        assert ser["strain_spring"][i] == pytest.approx((r - x2 - L) / L, rel=1e-9)
+        assert ser["strain_rate_dashpot"][i] == pytest.approx(T / c_ / L, rel=1e-9)
+        # the velocity rate: the cell's mean velocity over the step before the row, over r0 (the
+        # bond lies along x and the wall cell is fixed), as the snapshot's velocity field has it
+        v = snap.extra_cells["velocity"][snap.states != C.WALL, 0][0]
+        assert ser["strain_rate"][i] == pytest.approx(v / L, rel=1e-9, abs=1e-15)
+    L = float(read_snapshot(h5, int(ks[-1])).extra_bonds["rest"][0])
     rh = json.loads((tmp_path / "summary.json").read_text())["rheology"]
     # over output.average_from to t_end, as the streamer's means
     assert rh["points"] == int((ts >= sc.output.average_from - 1e-9).sum()) and rh["points"] >= 3
-    # the bond loads while the cell slows down: sigma rises with eps (E > 0) while the strain
-    # rate falls (mu_s < 0 over this transient: not the viscous limit, see the lattice tests)
-    assert rh["E"] > 0 and math.isfinite(rh["mu_s"]) and "readings" in rh and "data" not in rh
-    # the strain rate: the cell's mean velocity over the step before the row, over r0 (the bond
-    # lies along x and the wall cell is fixed), as the snapshot's velocity field has it
-    for k, rate in zip(ks, ser["strain_rate"]):
-        snap = read_snapshot(tmp_path / "run.h5", int(k))
-        v = snap.extra_cells["velocity"][snap.states != C.WALL, 0][0]
-        assert rate == pytest.approx(v / snap.extra_bonds["rest"][0], rel=1e-9, abs=1e-15)
+    assert rh["strain_reading"] == "spring" and rh["rate_reading"] == "dashpot"
+    assert rh["E"] == pytest.approx(k_ * L / CUBE**2, rel=1e-9)
+    assert rh["mu_s"] == pytest.approx(c_ * L / CUBE**2, rel=1e-9)
+    assert "readings" in rh and "data" not in rh
+    # the whole bond's reading: sigma rises with eps (E > 0) while the velocity rate falls
+    # (mu_s < 0 over this transient: not the viscous limit, see the lattice tests)
+    bond = rheology(ser["t"], ser["stress"], ser["strain"], ser["streamer_cubes"],
+                    (sc.output.average_from, sc.time.t_end), ser["strain_rate"], "bond", "velocity")
+    assert bond["E"] > 0 and math.isfinite(bond["mu_s"])
 
+    # pbem rheology: the series' columns, and the same from the snapshots of a file without them
+    d2 = tmp_path / "old"
+    d2.mkdir()
+    shutil.copy(h5, d2 / "run.h5")
+    with h5py.File(d2 / "run.h5", "a") as f:
+        for col in ("strain_spring", "strain_rate_dashpot"):
+            del f["series"][col]
+    for strain, rate in (("spring", "dashpot"), ("bond", "velocity"), ("spring", "velocity"),
+                         ("bond", "dashpot")):
+        a = rheology_of(h5, None, strain, rate)
+        b = rheology_of(d2 / "run.h5", None, strain, rate)
+        assert a["source"].startswith("the series' columns")
+        assert b["source"].startswith(f"{len(ks)} snapshots") == ((strain, rate) != ("bond", "velocity"))
+        assert (a["strain_reading"], a["rate_reading"]) == (strain, rate) and not a["rate_from_rows"]
+        for key in ("E", "mu_s"):
+            assert b[key] == pytest.approx(a[key], rel=1e-9), (strain, rate, key)
+    with pytest.raises(InputError) as e:
+        rheology_of(h5, None, min_cubes=9)
+    assert e.value.key == "--min-cubes" and "at least 9 streamer cubes" in e.value.message

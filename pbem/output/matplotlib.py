@@ -283,10 +283,19 @@ def plot_rheology(result: dict, path: Path) -> Path:
 
     d = result["data"]
     sig = np.asarray(d["sigma"])
+    # the axes name the readings used (output.rheology.STRAIN_READINGS, RATE_READINGS)
+    strain = {"spring": "spring strain ε_s (spring extension / r⁰)",
+              "bond": "bond strain ε ((|r| − r⁰) / r⁰, dashpot's creep included)"}
+    rate = {"dashpot": "dashpot strain rate ε̇_d = T / (c r⁰) (U/a)",
+            "velocity": "bond strain rate ε̇ from the cells' velocities (U/a)"}
+    xe = strain.get(result.get("strain_reading"), "strain ε")
+    xr = rate.get(result.get("rate_reading"), "strain rate ε̇ (U/a)")
+    if result.get("rate_from_rows"):
+        xr = "d ε̄/dt between output rows (U/a)"
     fig, axes = plt.subplots(1, 2, figsize=(9.5, 4.0), dpi=110)
-    for ax, key, fit, name, label in ((axes[0], "eps", result["fit_strain"], "E*", "strain ε"),
+    for ax, key, fit, name, label in ((axes[0], "eps", result["fit_strain"], "E*", xe),
                                        (axes[1], "eps_rate", result["fit_strain_rate"], "μ_s*",
-                                        "strain rate ε̇ (U/a)")):
+                                        xr)):
         x = np.asarray(d[key])
         sc = ax.scatter(x, sig, c=d["t"], s=12, cmap="viridis")
         xx = np.linspace(x.min(), x.max(), 2)
@@ -299,7 +308,8 @@ def plot_rheology(result: dict, path: Path) -> Path:
     fig.colorbar(sc, ax=axes, label="t*")
     w = result["window"]
     fig.suptitle(f"streamer cubes of {result['cube']:g}a downstream, t* in [{w[0]:g}, {w[1]:g}], "
-                 f"{result['points']} output rows", fontsize=9)
+                 f"{result['points']} output rows (≥ {result.get('min_cubes', 1)} cubes)",
+                 fontsize=9)
     tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
     fig.savefig(tmp, format="png")
     plt.close(fig)

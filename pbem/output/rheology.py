@@ -5,23 +5,65 @@ from x0 (in x) and from 0 (in y and z, wrapped into the box). A *streamer cube* 
 least one wall-connected cell. In each (eqs A1-A2):
 
     sigma = -sum_i F_x^i / A                 A = CUBE^2, F^i the net bond force on cell i
-    eps   = (1/n) sum_i eps_cell^i           eps_cell: the mean over the cell's bonds of
-    eps^j = ((|r^j| - r0^j) / r0^j) |r^j . e_x| / |r^j|,   r0 the bond's natural length.
+    eps   = (1/n) sum_i eps_cell^i           eps_cell: the mean over the cell's bonds of eps^j
 
-sigma and eps are averaged over the streamer cubes at each output time, and E is the slope
-of the least-squares line of sigma against eps over a window of times; mu_s the slope of
-sigma against the strain rate (READINGS says which rate, and the other open readings).
-Units: sigma in mu U / a, so E* = E a / (mu U) and mu_s* = mu_s / mu directly.
-Plain numpy on arrays; no PETSc, no files.
+A bond is a Maxwell element, a spring k in series with a dashpot c (cells.model): its length
+is |r| = r0 + dX1 + dX2 with the spring's extension dX1 = T/k and the dashpot's dX2, and
+T = k dX1 = c d(dX2)/dt. eps^j and its rate have two readings each (STRAIN_READINGS,
+RATE_READINGS; the defaults are the paper's words):
+
+    spring   eps^j = (dX1 / r0) |r . e_x| / |r|              (default)
+    bond     eps^j = ((|r| - r0) / r0) |r . e_x| / |r|       (the dashpot's creep included)
+    dashpot  rate^j = (d dX2/dt / r0) |r . e_x| / |r| = (T / c) / r0 |r . e_x| / |r|  (default)
+    velocity rate^j = d(bond eps^j)/dt from the two cells' velocities
+
+sigma, eps and the rates are averaged over the streamer cubes at each output time, and E is
+the slope of the least-squares line of sigma against eps over a window of times; mu_s the
+slope of sigma against the strain rate. Units: sigma in mu U / a, so E* = E a / (mu U) and
+mu_s* = mu_s / mu directly. Plain numpy on arrays; no PETSc, no files.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from pbem.cells import model as C
 from pbem.cells.model import WALL
 
 CUBE = 2.5  # a: the grid's side dx = dy = dz (Appendix A.2)
+
+# The readings of eps^j and of its rate: name -> (the series column, what it is). The one
+# definition: the series, pbem rheology's --strain / --rate and rheology.json all use these.
+STRAIN_READINGS = {
+    "spring": ("strain_spring",
+               "the spring's strain (dX1 / r0) |r . e_x| / |r|, dX1 = T / k the spring's "
+               "extension (cells.model.tension): the paper's eps^j with |r^j| \"the length of "
+               "the j-th spring\" and eps_cell \"the average strain of spring elements\" "
+               "(Appendix A.2). A bond is a spring in series with a dashpot, so the spring's "
+               "length is |r| less the dashpot's extension: the dashpot's creep is not this "
+               "strain, and E = sigma / eps is the springs' stiffness seen through the streamer "
+               "(the paper's E* proportional to k* and independent of c*). The default"),
+    "bond": ("strain",
+             "the whole bond's strain ((|r| - r0) / r0) |r . e_x| / |r|: the spring's and the "
+             "dashpot's extensions together, so a creeping streamer's strain grows while its "
+             "stress does not (pbem's reading before the spring's)"),
+}
+RATE_READINGS = {
+    "dashpot": ("strain_rate_dashpot",
+                "the dashpot's strain rate (d dX2/dt / r0) |r . e_x| / |r| = (T / c) / r0 "
+                "|r . e_x| / |r| (cells.model.dashpot_rate): in the Maxwell element the same "
+                "tension drives the spring's strain and the dashpot's rate, so mu_s = sigma / rate "
+                "is the dashpots' viscosity seen through the streamer (the paper's mu_s* "
+                "proportional to c* and independent of k*), the counterpart of the spring's "
+                "strain. The default"),
+    "velocity": ("strain_rate",
+                 "d eps^j/dt of the whole bond's strain from its two cells' velocities over the "
+                 "last step (bond_strain_rate): the spring's and the dashpot's rates together"),
+}
+DEFAULT_STRAIN, DEFAULT_RATE = "spring", "dashpot"
+# every rheology column of the series (sim.series.rheology_row), in the row's order
+COLUMNS = ("stress", "strain", "strain_spring", "strain_rate", "strain_rate_dashpot",
+           "streamer_cubes")
 
 # the paper leaves these open (issue 20); each is ours, and rheology.json carries them
 READINGS = {
@@ -32,13 +74,10 @@ READINGS = {
                      "is taken by the wall)",
     "strain_projection": "|r . e_x| / |r|: a bond stretched along the flow counts whatever its "
                          "orientation",
-    "natural_length": "r0 = the bond's rest length, the distance at formation (the dashpot's "
-                      "extension is part of the strain)",
+    "natural_length": "r0 = the bond's rest length, the distance at formation",
     "fit": "least-squares line with an intercept; E and mu_s are its slopes",
-    "strain_rate": "each bond's d eps^j/dt from its two cells' velocities over the last step "
-                   "(bond_strain_rate), averaged as eps is (the series column strain_rate)",
 }
-# the strain rate of files written before the series had its strain_rate column
+# the strain rate of files written without the chosen rate (velocity) anywhere
 RATE_FROM_ROWS = ("d(mean eps)/dt by second-order differences between output rows (np.gradient), "
                   "over the rows with streamer cubes: this file has no strain_rate column")
 
@@ -46,10 +85,27 @@ RATE_FROM_ROWS = ("d(mean eps)/dt by second-order differences between output row
 A_M, MU_PA_S, U_M_S = 1e-6, 1e-3, 4.5e-3
 
 
+def projection(d: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """Return |r_hat . e_x| (m,) of bonds with vectors d (m, 3) and lengths r (m,) in a."""
+    return np.abs(np.asarray(d, float)[:, 0]) / np.maximum(np.asarray(r, float), 1e-300)
+
+
 def bond_strain(d: np.ndarray, r: np.ndarray, rest: np.ndarray) -> np.ndarray:
-    """Return eps^j (m,): ((r - r0)/r0) |d_x|/r of bonds with vectors d (m, 3), lengths r and r0 (m,)."""
-    r = np.asarray(r, float)
-    return (r - rest) / rest * np.abs(np.asarray(d, float)[:, 0]) / np.maximum(r, 1e-300)
+    """Return the whole bond's strain (m,): ((r - r0)/r0) |d_x|/r; d (m, 3), r and r0 (m,) in a."""
+    return (np.asarray(r, float) - rest) / rest * projection(d, r)
+
+
+def spring_strain(d: np.ndarray, r: np.ndarray, rest: np.ndarray, f: np.ndarray, k: float) -> np.ndarray:
+    """Return the spring's strain (m,): (f/k)/r0 |d_x|/r; d (m, 3), r, r0 (m,) in a, f (m,) mu a U."""
+    # f / k is the spring's extension dX1: f from cells.model.tension, inverted, not a second law
+    return np.asarray(f, float) / k / rest * projection(d, r)
+
+
+def dashpot_strain_rate(d: np.ndarray, r: np.ndarray, rest: np.ndarray, f: np.ndarray,
+                        c: float) -> np.ndarray:
+    """Return the dashpot's strain rate (m,) U/a: (f/c)/r0 |d_x|/r; d (m, 3), r, r0, tension f (m,)."""
+    # dX2/dt from the bond law's other half, cells.model.dashpot_rate
+    return C.dashpot_rate(np.asarray(f, float), float(c)) / rest * projection(d, r)
 
 
 def bond_strain_rate(d: np.ndarray, r: np.ndarray, rest: np.ndarray, dv: np.ndarray) -> np.ndarray:
@@ -59,13 +115,23 @@ def bond_strain_rate(d: np.ndarray, r: np.ndarray, rest: np.ndarray, dv: np.ndar
     r = np.maximum(np.asarray(r, float), 1e-300)
     rest = np.asarray(rest, float)
     rdot = (d * dv).sum(axis=1) / r                       # d|r|/dt
-    ax = np.abs(d[:, 0]) / r                              # |r . e_x| / |r|
+    ax = projection(d, r)                                 # |r . e_x| / |r|
     axdot = np.sign(d[:, 0]) * dv[:, 0] / r - ax * rdot / r
     return rdot / rest * ax + (r - rest) / rest * axdot
 
 
+def bond_values(d, r, rest, f, k: float, c: float, dv=None) -> dict[str, np.ndarray]:
+    """Return each bond's strains and strain rates (m,) by series column (COLUMNS): d (m, 3), r,
+    r0, tension f (m,); with the cells' relative velocities dv (m, 3) also the velocity rate."""
+    out = {"strain": bond_strain(d, r, rest), "strain_spring": spring_strain(d, r, rest, f, k),
+           "strain_rate_dashpot": dashpot_strain_rate(d, r, rest, f, c)}
+    if dv is not None:
+        out["strain_rate"] = bond_strain_rate(d, r, rest, dv)
+    return out
+
+
 def cell_strain(n: int, rows: np.ndarray, eps: np.ndarray) -> np.ndarray:
-    """Return each cell's mean bond strain (n,), NaN for a cell without bonds; rows (m, 2)."""
+    """Return each cell's mean (n,) of a bond value eps (m,) over bonds rows (m, 2); NaN without bonds."""
     rows = np.asarray(rows, np.int64).reshape(-1, 2)
     s = np.bincount(rows[:, 0], eps, n) + np.bincount(rows[:, 1], eps, n)
     c = np.bincount(rows[:, 0], minlength=n) + np.bincount(rows[:, 1], minlength=n)
@@ -84,20 +150,17 @@ def cube_keys(pos: np.ndarray, x0: float, box, dx: float = CUBE) -> np.ndarray:
     return np.column_stack([np.floor((p[:, 0] - x0) / dx), np.floor(yz / dx)]).astype(np.int64)
 
 
-def streamer_cubes(pos, force_x, eps_cell, member, x0: float, box, dx: float = CUBE,
-                   rate_cell=None):
-    """Return (sigma (k,), eps (k,), cells (k,)) of the streamer cubes, mu U / a and 1, and with
-    rate_cell (n,) given also the cubes' strain rates (k,) (1 per unit time) last.
+def streamer_cubes(pos, force_x, cell_values: dict, member, x0: float, box, dx: float = CUBE):
+    """Return (sigma (k,) mu U / a, {name: the cubes' means (k,)}, cells (k,)) of the streamer cubes.
 
     member (n,): the cells that count (READINGS["cells_counted"]); force_x (n,) the x component
-    of each cell's net bond force; eps_cell (n,) from cell_strain, rate_cell the same of
-    bond_strain_rate. A cube's eps is the mean over its counted cells with bonds.
+    of each cell's net bond force; cell_values {name: (n,)}, each cell's mean of a bond value
+    (cell_strain). A cube's value is the mean over its counted cells with bonds.
     """
     pos = np.asarray(pos, float).reshape(-1, 3)
     i = np.flatnonzero(np.asarray(member, bool) & (pos[:, 0] >= x0))
     if len(i) == 0:
-        empty = (np.zeros(0), np.zeros(0), np.zeros(0, np.int64))
-        return empty if rate_cell is None else (*empty, np.zeros(0))
+        return np.zeros(0), {n: np.zeros(0) for n in cell_values}, np.zeros(0, np.int64)
     _, inv = np.unique(cube_keys(pos[i], x0, box, dx), axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     k = int(inv.max()) + 1
@@ -108,39 +171,49 @@ def streamer_cubes(pos, force_x, eps_cell, member, x0: float, box, dx: float = C
         ok = np.isfinite(e)
         return np.bincount(inv[ok], e[ok], k) / np.maximum(np.bincount(inv[ok], minlength=k), 1)
 
-    out = (sigma, mean(eps_cell), np.bincount(inv, minlength=k))
-    return out if rate_cell is None else (*out, mean(rate_cell))
+    return sigma, {n: mean(v) for n, v in cell_values.items()}, np.bincount(inv, minlength=k)
 
 
-def state_stress_strain(pos, states, connected, rows, rest, force_x, x0: float, box,
-                        dx: float = CUBE, velocity=None) -> tuple:
-    """Return (mean sigma, mean eps, streamer cubes) of one state: pos (n, 3), states (n,),
-    connected (n,) bool, bond rows (m, 2) with natural lengths rest (m,), force_x (n,); with
-    the cells' velocities (n, 3) also the mean strain rate, last.
+def state_rheology(pos, states, connected, rows, rest, f, force_x, k: float, c: float, x0: float,
+                   box, velocity=None, dx: float = CUBE) -> dict:
+    """Return one state's means over the streamer cubes by series column (COLUMNS; strain_rate
+    only with velocity): pos (n, 3), states (n,), connected (n,) bool, bond rows (m, 2) with
+    natural lengths rest and tensions f (m,), force_x (n,), the cells' velocities (n, 3).
 
     Zeros when there is no streamer cube: run.h5 holds no NaN, and the count tells.
     """
     pos = np.asarray(pos, float).reshape(-1, 3)
     rows = np.asarray(rows, np.int64).reshape(-1, 2)
-    d = pos[rows[:, 1]] - pos[rows[:, 0]]
-    if box is not None:  # minimum image in y and z, as the bonds (x is not wrapped)
-        L = np.asarray(box[1:], float)
-        d[:, 1:] -= L * np.round(d[:, 1:] / L)
-    r = np.sqrt((d * d).sum(axis=1))
-    rest = np.asarray(rest, float)
-    eps_c = cell_strain(len(pos), rows, bond_strain(d, r, rest))
-    rate_c = None
+    d, r = C.bond_geometry(pos, rows, box)  # minimum image in y and z, as the bonds
+    dv = None
     if velocity is not None:
         v = np.asarray(velocity, float).reshape(-1, 3)
-        rate_c = cell_strain(len(pos), rows,
-                             bond_strain_rate(d, r, rest, v[rows[:, 1]] - v[rows[:, 0]]))
+        dv = v[rows[:, 1]] - v[rows[:, 0]]
+    per_bond = bond_values(d, r, np.asarray(rest, float), f, k, c, dv)
+    per_cell = {n: cell_strain(len(pos), rows, v) for n, v in per_bond.items()}
     member = np.asarray(connected, bool) & (np.asarray(states) != WALL)
-    got = streamer_cubes(pos, force_x, eps_c, member, x0, box, dx, rate_c)
-    s, e = got[0], got[1]
-    if len(s) == 0:
-        return (0.0, 0.0, 0) if velocity is None else (0.0, 0.0, 0, 0.0)
-    out = (float(s.mean()), float(e.mean()), len(s))
-    return out if velocity is None else (*out, float(got[3].mean()))
+    sigma, cubes, _ = streamer_cubes(pos, force_x, per_cell, member, x0, box, dx)
+    out = {"stress": float(sigma.mean()) if len(sigma) else 0.0}
+    out.update({n: float(v.mean()) if len(sigma) else 0.0 for n, v in cubes.items()})
+    out["streamer_cubes"] = len(sigma)
+    return {n: out[n] for n in COLUMNS if n in out}
+
+
+def snapshot_rheology(snap, k: float, c: float, x0: float, box) -> tuple[dict, bool]:
+    """Return (state_rheology of a run file's Snapshot, r0 stored?).
+
+    Snapshots store each bond's rest length r0 ("rest") and dashpot extension since issue 20;
+    older ones only its length and tension, from which only r0 plus the dashpot's extension
+    (length - tension / k) follows: then every value divides by r0 + dX2 instead of r0, the
+    bond's strain is the spring's, and the last value says so (False). strain_rate needs the
+    cells' velocities (stored since the series had that column) and r0.
+    """
+    eb, ec = snap.extra_bonds, snap.extra_cells
+    has_rest = "rest" in eb
+    rest = eb["rest"] if has_rest else eb["length"] - eb["tension"] / k
+    vel = ec.get("velocity") if has_rest else None
+    return state_rheology(snap.positions, snap.states, ec["connected"] > 0, snap.bond_index, rest,
+                          eb["tension"], ec["force"][:, 0], k, c, x0, box, velocity=vel), has_rest
 
 
 def fit_line(x, y) -> dict:
@@ -162,30 +235,39 @@ def fit_line(x, y) -> dict:
             "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"), "n": n}
 
 
-def rheology(t, sigma, eps, cubes, window=None, rate=None) -> dict:
-    """Return E*, mu_s* and their fits from the mean sigma and eps (arrays over output rows, t*).
+def rheology(t, sigma, eps, cubes, window=None, rate=None, strain_reading: str = DEFAULT_STRAIN,
+             rate_reading: str = DEFAULT_RATE, min_cubes: int = 1) -> dict:
+    """Return E*, mu_s* and their fits from the rows' mean sigma, eps and rate (arrays over output
+    rows at times t*; eps and rate of the named readings, STRAIN_READINGS and RATE_READINGS).
 
-    rate: the rows' mean strain rates (the series' strain_rate); None: d eps/dt between rows
-    (RATE_FROM_ROWS). Rows without streamer cubes (cubes == 0) are left out; window (t0, t1)
-    selects the rows. Raises ValueError naming what is missing when fewer than 3 rows remain.
+    rate None: d eps/dt between rows (RATE_FROM_ROWS). Rows with fewer than min_cubes (>= 1)
+    streamer cubes, or a NaN, are left out; window (t0, t1) selects the rows. Raises ValueError
+    naming what is missing when fewer than 3 rows remain.
     """
+    if strain_reading not in STRAIN_READINGS or rate_reading not in RATE_READINGS:
+        raise ValueError(f"unknown reading {strain_reading!r} / {rate_reading!r}")
+    min_cubes = max(int(min_cubes), 1)
     t, sigma, eps = (np.asarray(v, float) for v in (t, sigma, eps))
     given = rate is not None
     rate = np.asarray(rate, float) if given else np.zeros_like(t)
-    # a restarted older file has NaN in the rows before its strain_rate column existed
-    ok = (np.asarray(cubes) > 0) & np.isfinite(sigma) & np.isfinite(eps) & np.isfinite(rate)
+    # a restarted older file has NaN in the rows before a column existed
+    ok = (np.asarray(cubes) >= min_cubes) & np.isfinite(sigma) & np.isfinite(eps) & np.isfinite(rate)
     if window is not None:
         ok &= (t >= window[0] - 1e-9) & (t <= window[1] + 1e-9)
     if ok.sum() < 3:
-        raise ValueError(f"{int(ok.sum())} output row(s) with streamer cubes"
+        which = "streamer cubes" if min_cubes == 1 else f"at least {min_cubes} streamer cubes"
+        raise ValueError(f"{int(ok.sum())} output row(s) with {which}"
                          f"{' in the window' if window is not None else ''}: need at least 3")
     t, sigma, eps, rate = t[ok], sigma[ok], eps[ok], rate[ok]
     if not given:
         rate = np.gradient(eps, t, edge_order=2)
     fe, fm = fit_line(eps, sigma), fit_line(rate, sigma)
     readings = dict(READINGS)
-    if not given:
-        readings["strain_rate"] = RATE_FROM_ROWS
+    readings["strain"] = f"{strain_reading}: {STRAIN_READINGS[strain_reading][1]}"
+    readings["strain_rate"] = (f"{rate_reading}: {RATE_READINGS[rate_reading][1]}" if given
+                               else f"{rate_reading}: {RATE_FROM_ROWS}")
+    readings["min_cubes"] = (f"{min_cubes}: rows with fewer streamer cubes are left out (a row of "
+                             f"one or two cubes is a few cells, not a streamer's mean)")
     E, mu = fe["slope"], fm["slope"]
     return {
         "E": E, "E_se": fe["slope_se"], "mu_s": mu, "mu_s_se": fm["slope_se"],
@@ -196,21 +278,9 @@ def rheology(t, sigma, eps, cubes, window=None, rate=None) -> dict:
                "relaxation_time_s": (mu / E) * A_M / U_M_S if E != 0 else float("nan"),
                "conversion": "a = 1 um, mu = 1 mPa s, U = 4.5 mm/s (the paper's)"},
         "units": "E* = E a / (mu U), mu_s* = mu_s / mu, relaxation time in a / U",
+        "strain_reading": strain_reading, "rate_reading": rate_reading,
+        "rate_from_rows": not given, "min_cubes": min_cubes,
         "readings": readings, "cube": CUBE,
         "data": {"t": t.tolist(), "sigma": sigma.tolist(), "eps": eps.tolist(),
                  "eps_rate": rate.tolist()},
     }
-
-
-def snapshot_stress_strain(snap, k: float, x0: float, box) -> tuple[float, float, int, bool]:
-    """Return (mean sigma, mean eps, streamer cubes, r0 stored?) of a run file's Snapshot.
-
-    Snapshots store each bond's rest length r0 ("rest") since issue 20; older ones only its
-    length and tension, from which only r0 plus the dashpot's extension (length - tension / k)
-    follows: then the strain is the spring's alone, and the last value says so.
-    """
-    eb, ec = snap.extra_bonds, snap.extra_cells
-    has_rest = "rest" in eb
-    rest = eb["rest"] if has_rest else eb["length"] - eb["tension"] / k
-    return (*state_stress_strain(snap.positions, snap.states, ec["connected"] > 0, snap.bond_index,
-                                 rest, ec["force"][:, 0], x0, box), has_rest)

@@ -56,15 +56,19 @@ def _time_controls(scene: Scene) -> dict:
 
 
 def rheology_summary(series: dict, window) -> dict:
-    """Return summary.json's `rheology`: E* and mu_s* over the averaging window (output.rheology),
-    without the per-row data; {"error": why} when the window has fewer than 3 rows to fit."""
-    from pbem.output.rheology import rheology
+    """Return summary.json's `rheology`: E* and mu_s* over the averaging window (output.rheology)
+    with the default readings (the spring's strain, the dashpot's rate), without the per-row
+    data; {"error": why} when the window has fewer than 3 rows to fit."""
+    from pbem.output.rheology import (DEFAULT_RATE, DEFAULT_STRAIN, RATE_READINGS,
+                                      STRAIN_READINGS, rheology)
 
-    if "stress" not in series:
-        return {"error": "the series has no stress column"}
+    ecol, rcol = STRAIN_READINGS[DEFAULT_STRAIN][0], RATE_READINGS[DEFAULT_RATE][0]
+    for col in ("stress", ecol, rcol):
+        if col not in series:
+            return {"error": f"the series has no {col} column"}
     try:
-        r = rheology(series["t"], series["stress"], series["strain"], series["streamer_cubes"],
-                     window, series.get("strain_rate"))
+        r = rheology(series["t"], series["stress"], series[ecol], series["streamer_cubes"],
+                     window, series[rcol])
     except ValueError as e:
         return {"error": str(e)}
     r.pop("data")

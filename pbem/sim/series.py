@@ -22,7 +22,6 @@ def series_row(st: RunState, dyn) -> dict:
     lst = float(max(0.0, cells.pos[conn, 0].max() - face)) if conn.any() else 0.0
     ls, ns = strands(cells.ids, cells.pos, cells.state, st.bonds.pairs, conn, face)
     it = dyn.integrator
-    sig, eps, cubes, rate = rheology_row(st, dyn.scene, face, it.velocity_of(cells.ids))
     return {"t": dyn.scene.time.at(st.step), "streamer_length": lst,
             "n_adherent": int(conn.sum()),
             # the wall-connected strands: how many, the second-longest's l_st (0 without one),
@@ -34,8 +33,9 @@ def series_row(st: RunState, dyn) -> dict:
             "n_wall": int((cells.state == C.WALL).sum()),
             "n_bonded": int((cells.state == C.BONDED).sum()), "n_left": st.n_left,
             "max_speed": it.last_max_speed, "substeps": it.last_substeps,
-            # Appendix A.2 (output.rheology): means over the streamer cubes downstream of face
-            "stress": sig, "strain": eps, "strain_rate": rate, "streamer_cubes": cubes}
+            # Appendix A.2 (output.rheology): means over the streamer cubes downstream of face,
+            # both readings of the strain and of its rate (output.rheology.COLUMNS)
+            **rheology_row(st, dyn.scene, face, it.velocity_of(cells.ids))}
 
 
 def strands(ids: np.ndarray, pos: np.ndarray, state: np.ndarray, pairs: np.ndarray,
@@ -67,17 +67,20 @@ def strands(ids: np.ndarray, pos: np.ndarray, state: np.ndarray, pairs: np.ndarr
     return length[k], cells[k]
 
 
-def rheology_row(st: RunState, scene, face: float, velocity: np.ndarray) -> tuple:
-    """Return (mean sigma (mu U / a), mean eps, streamer cubes, mean strain rate) of the state
-    with the cells' velocities (n, 3) (output.rheology)."""
-    from pbem.output.rheology import state_stress_strain
+def rheology_row(st: RunState, scene, face: float, velocity: np.ndarray) -> dict:
+    """Return the state's rheology columns (output.rheology.COLUMNS: mean sigma in mu U / a, the
+    bond's and the spring's mean strain, the velocity and the dashpot strain rates in U / a,
+    streamer cubes) with the cells' velocities (n, 3)."""
+    from pbem.output.rheology import state_rheology
 
     cells, bonds = st.cells, st.bonds
     rows = cells.rows(bonds.pairs)
-    F, _, _ = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, scene.adhesion.k, scene.box)
+    ad = scene.adhesion
+    # the tensions from the bond law itself (cells.model.tension), as the dynamics has them
+    F, f, _ = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, ad.k, scene.box)
     conn = np.isin(cells.ids, st.connected)
-    return state_stress_strain(cells.pos, cells.state, conn, rows, bonds.rest, F[:, 0], face,
-                               scene.box, velocity=velocity)
+    return state_rheology(cells.pos, cells.state, conn, rows, bonds.rest, f, F[:, 0], ad.k, ad.c,
+                          face, scene.box, velocity=velocity)
 
 
 def snapshot_fields(st: RunState, ad, box, velocity: np.ndarray) -> tuple[dict, dict]:
