@@ -220,6 +220,8 @@ def test_lattice_maxwell_readings(k, c):
     assert out["fit_strain_rate"]["r2"] == pytest.approx(1.0)
     assert out["readings"]["strain"].startswith("spring: ") and "spring elements" in out["readings"]["strain"]
     assert out["readings"]["strain_rate"].startswith("dashpot: ")
+    # per bond the dashpot's rate is k/c times the spring's strain: mu_s / E = c / k identically
+    assert out["relaxation_time"] == pytest.approx(c / k, rel=1e-12)
     # the whole bond's strain carries the dashpots' creep, which grows with the load: a smaller slope
     bond = rheology(t, col["stress"], col["strain"], col["streamer_cubes"],
                     rate=col["strain_rate_dashpot"], strain_reading="bond")
@@ -358,6 +360,7 @@ def test_run_records_stress_and_strain(tmp_path):
     assert rh["strain_reading"] == "spring" and rh["rate_reading"] == "dashpot"
     assert rh["E"] == pytest.approx(k_ * L / CUBE**2, rel=1e-9)
     assert rh["mu_s"] == pytest.approx(c_ * L / CUBE**2, rel=1e-9)
+    assert rh["relaxation_time"] == pytest.approx(c_ / k_, rel=1e-9)
     assert "readings" in rh and "data" not in rh
     # the whole bond's reading: sigma rises with eps (E > 0) while the velocity rate falls
     # (mu_s < 0 over this transient: not the viscous limit, see the lattice tests)

@@ -284,14 +284,13 @@ def plot_rheology(result: dict, path: Path) -> Path:
     d = result["data"]
     sig = np.asarray(d["sigma"])
     # the axes name the readings used (output.rheology.STRAIN_READINGS, RATE_READINGS)
-    strain = {"spring": "spring strain ε_s (spring extension / r⁰)",
-              "bond": "bond strain ε ((|r| − r⁰) / r⁰, dashpot's creep included)"}
-    rate = {"dashpot": "dashpot strain rate ε̇_d = T / (c r⁰) (U/a)",
-            "velocity": "bond strain rate ε̇ from the cells' velocities (U/a)"}
+    strain = {"spring": "spring strain ε_s = T/(k r⁰)", "bond": "bond strain (|r| − r⁰)/r⁰"}
+    rate = {"dashpot": "dashpot strain rate T/(c r⁰) (U/a)",
+            "velocity": "bond strain rate, velocities (U/a)"}
     xe = strain.get(result.get("strain_reading"), "strain ε")
     xr = rate.get(result.get("rate_reading"), "strain rate ε̇ (U/a)")
     if result.get("rate_from_rows"):
-        xr = "d ε̄/dt between output rows (U/a)"
+        xr = "d ε̄/dt between rows (U/a)"
     fig, axes = plt.subplots(1, 2, figsize=(9.5, 4.0), dpi=110)
     for ax, key, fit, name, label in ((axes[0], "eps", result["fit_strain"], "E*", xe),
                                        (axes[1], "eps_rate", result["fit_strain_rate"], "μ_s*",

@@ -42,7 +42,8 @@ STRAIN_READINGS = {
                "(Appendix A.2). A bond is a spring in series with a dashpot, so the spring's "
                "length is |r| less the dashpot's extension: the dashpot's creep is not this "
                "strain, and E = sigma / eps is the springs' stiffness seen through the streamer "
-               "(the paper's E* proportional to k* and independent of c*). The default"),
+               "(the paper's E* 'almost proportional' to k*, c* without 'significant "
+               "influence'). The default"),
     "bond": ("strain",
              "the whole bond's strain ((|r| - r0) / r0) |r . e_x| / |r|: the spring's and the "
              "dashpot's extensions together, so a creeping streamer's strain grows while its "
@@ -55,7 +56,9 @@ RATE_READINGS = {
                 "tension drives the spring's strain and the dashpot's rate, so mu_s = sigma / rate "
                 "is the dashpots' viscosity seen through the streamer (the paper's mu_s* "
                 "proportional to c* and independent of k*), the counterpart of the spring's "
-                "strain. The default"),
+                "strain. Per bond it is k/c times the spring's strain, so with that strain "
+                "mu_s / E = c / k exactly and the two fits share R^2: mu_s is E rescaled, not a "
+                "second measurement. The default"),
     "velocity": ("strain_rate",
                  "d eps^j/dt of the whole bond's strain from its two cells' velocities over the "
                  "last step (bond_strain_rate): the spring's and the dashpot's rates together"),
@@ -75,7 +78,9 @@ READINGS = {
     "strain_projection": "|r . e_x| / |r|: a bond stretched along the flow counts whatever its "
                          "orientation",
     "natural_length": "r0 = the bond's rest length, the distance at formation",
-    "fit": "least-squares line with an intercept; E and mu_s are its slopes",
+    "fit": "least-squares line with an intercept; E and mu_s are its slopes, both over the same "
+           "rows (a row without sigma, eps or the rate, NaN before a column existed, is left "
+           "out of both)",
 }
 # the strain rate of files written without the chosen rate (velocity) anywhere
 RATE_FROM_ROWS = ("d(mean eps)/dt by second-order differences between output rows (np.gradient), "
