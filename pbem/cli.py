@@ -87,6 +87,9 @@ def _parser() -> argparse.ArgumentParser:
                          "whole bonds' rate from the cells' velocities")
     rh.add_argument("--min-cubes", type=int, default=1, metavar="N",
                     help="leave out the output rows with fewer than N streamer cubes (default 1)")
+    rh.add_argument("--fit", default="origin", choices=["origin", "line"],
+                    help="origin: sigma = E eps through the origin (default); line: a line with an "
+                         "intercept (docs/rheology.md); rheology.json gives the other beside it")
 
     k = sub.add_parser("compact", help="a small restartable copy of a cell run's run.h5",
                        description="Copy RUN.h5's series, its latest checkpoint and the "
@@ -175,7 +178,7 @@ def main(argv: list[str] | None = None) -> int:
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
             return commands.rheology(args.dir, args.window, args.strain, args.rate,
-                                     args.min_cubes)
+                                     args.min_cubes, args.fit)
         if args.cmd == "compact":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

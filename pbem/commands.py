@@ -165,11 +165,11 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
 
 
 def rheology(run_dir: str, window: str | None = None, strain: str = "spring",
-             rate: str = "dashpot", min_cubes: int = 1) -> int:
+             rate: str = "dashpot", min_cubes: int = 1, fit: str = "origin") -> int:
     """Write DIR/rheology.json and DIR/rheology.png: E* and mu_s* of the streamer (Appendix A.2)
     with the strain and rate readings named (output.rheology.STRAIN_READINGS, RATE_READINGS)."""
     from pbem.bem.solver import log
-    from pbem.output.rheology import RATE_READINGS, STRAIN_READINGS
+    from pbem.output.rheology import FITS, RATE_READINGS, STRAIN_READINGS
 
     d = Path(run_dir)
     if not (d / "run.h5").is_file():
@@ -188,13 +188,15 @@ def rheology(run_dir: str, window: str | None = None, strain: str = "spring",
         raise InputError("--rate", f"must be one of {', '.join(RATE_READINGS)}, got {rate!r}")
     if isinstance(min_cubes, bool) or not isinstance(min_cubes, int) or min_cubes < 1:
         raise InputError("--min-cubes", f"must be a whole number >= 1, got {min_cubes!r}")
-    res = rheology_of(d / "run.h5", win, strain, rate, min_cubes)
+    if fit not in FITS:
+        raise InputError("--fit", f"must be one of {', '.join(FITS)}, got {fit!r}")
+    res = rheology_of(d / "run.h5", win, strain, rate, min_cubes, fit)
     (d / "rheology.json").write_text(json.dumps(res, indent=1) + "\n")
     from pbem.output.matplotlib import plot_rheology
 
     plot_rheology(res, d / "rheology.png")
     log(f"wrote {d / 'rheology.json'} and {d / 'rheology.png'}")
-    log(f"rheology ({strain} strain, {rate} rate): E* = {res['E']:.4g} ± {res['E_se']:.2g} "
+    log(f"rheology ({strain} strain, {rate} rate, {fit} fit): E* = {res['E']:.4g} ± {res['E_se']:.2g} "
         f"({res['SI']['E_Pa']:.3g} Pa, R² {res['fit_strain']['r2']:.2f}), "
         f"mu_s* = {res['mu_s']:.4g} ± {res['mu_s_se']:.2g} ({res['SI']['mu_s_Pa_s']:.3g} Pa s, "
         f"R² {res['fit_strain_rate']['r2']:.2f}), over {res['points']} output rows in t* "
@@ -203,11 +205,11 @@ def rheology(run_dir: str, window: str | None = None, strain: str = "spring",
 
 
 def rheology_of(h5: Path, window=None, strain: str = "spring", rate: str = "dashpot",
-                min_cubes: int = 1) -> dict:
+                min_cubes: int = 1, fit: str = "origin") -> dict:
     """Return output.rheology.rheology of a run file with the named readings: from /series when
     it has their columns, else from the snapshots (InputError, one line, when there is nothing
     to fit)."""
-    from pbem.output.rheology import RATE_READINGS, STRAIN_READINGS, rheology as fit
+    from pbem.output.rheology import RATE_READINGS, STRAIN_READINGS, rheology as fit_rows
     from pbem.output.runfile import read_series
 
     ser = read_series(h5)
@@ -239,7 +241,7 @@ def rheology_of(h5: Path, window=None, strain: str = "spring", rate: str = "dash
         lack = [c for c in ("stress", ecol, rcol) if c not in ser]
         source = f"{len(t)} snapshots (the series has no {' or '.join(lack)} column)"
     try:
-        res = fit(t, sig, eps, cubes, window, r, strain, rate, min_cubes)
+        res = fit_rows(t, sig, eps, cubes, window, r, strain, rate, min_cubes, fit)
     except ValueError as e:
         key = "--min-cubes" if min_cubes > 1 else "--window" if window is not None else "DIR"
         raise InputError(key, f"{h5}: {e}") from None

@@ -8,6 +8,7 @@ import pytest
 
 from pbem.cells import model as C
 from pbem.output.rheology import (CUBE, bond_strain, cell_strain, dashpot_strain_rate, fit_line,
+                                  fit_origin,
                                   rheology, snapshot_rheology, spring_strain, state_rheology,
                                   streamer_cubes)
 
@@ -50,6 +51,28 @@ def test_fit_line_recovers_a_known_slope():
     assert g["slope"] == pytest.approx(54.0, rel=1e-12) and g["r2"] == pytest.approx(1.0)
     with pytest.raises(ValueError, match="at least 3"):
         fit_line([0.0, 1.0], [0.0, 1.0])
+
+
+def test_fit_origin_recovers_a_known_slope():
+    """sigma = E eps through the origin on a narrow strain range: the origin fit finds E within its
+    standard error where a line with an intercept, free to tilt, is far off (docs/rheology.md)."""
+    rng = np.random.default_rng(5)
+    x = rng.uniform(0.40, 0.48, 200)          # a window's mean spring strains: 8 % wide
+    y = 54.0 * x * (1 + rng.normal(0, 0.05, 200))
+    f = fit_origin(x, y)
+    assert abs(f["slope"] - 54.0) < 3 * f["slope_se"] and f["slope_se"] < 0.5
+    assert f["intercept"] == 0.0 and f["n"] == 200
+    line = fit_line(x, y)
+    assert line["slope_se"] > 10 * f["slope_se"]  # the intercept's freedom costs the slope
+    g = fit_origin(x, 54.0 * x)
+    assert g["slope"] == pytest.approx(54.0, rel=1e-12) and g["r2"] == pytest.approx(1.0)
+    # by hand: slope = sum xy / sum xx
+    assert fit_origin([1.0, 2.0, 3.0], [1.0, 2.0, 4.0])["slope"] == pytest.approx(17.0 / 14.0)
+    with pytest.raises(ValueError, match="at least 3"):
+        fit_origin([1.0, 2.0], [1.0, 2.0])
+    r = rheology(np.arange(5.0), 54.0 * x[:5], x[:5], np.ones(5), rate=x[:5] / 10, fit="line")
+    assert r["fit"] == "line" and r["other_fit"]["fit"] == "origin"
+    assert r["other_fit"]["E"] == pytest.approx(54.0, rel=1e-12)
 
 
 class Lattice:
@@ -156,8 +179,9 @@ def test_lattice_elongational_viscosity(c):
         g = lat.measure(k, f, damper)
         sig.append(g["stress"])
         eps.append(g["strain"])
+    # the elastic part's constant rate is an offset: the line with an intercept is exact here
     out = rheology(t, np.array(sig), np.array(eps), np.ones(len(t)), strain_reading="bond",
-                   rate_reading="velocity")
+                   rate_reading="velocity", fit="line")
     want = c * lat.s / (CUBE**2 * lat.constant())
     assert out["mu_s"] == pytest.approx(want, rel=1e-6)
     assert out["relaxation_time"] == pytest.approx(out["mu_s"] / out["E"])
@@ -183,7 +207,7 @@ def test_lattice_elongational_viscosity_from_velocities(c):
     cells_rate = [(u_l[l - 1] * (f0 * (1 + t[-1]) / c + f0 / k)) / lat.s for l in range(1, lat.N + 1)]
     assert rate[-1] > 0 and rate[-1] < max(cells_rate)
     out = rheology(t, sig, eps, np.ones(len(t)), rate=rate, strain_reading="bond",
-                   rate_reading="velocity")
+                   rate_reading="velocity", fit="line")  # the elastic rate's offset, as above
     want = c * lat.s / (CUBE**2 * lat.constant())
     assert out["mu_s"] == pytest.approx(want, rel=1e-6)
     assert out["readings"]["strain_rate"].startswith("velocity: ")

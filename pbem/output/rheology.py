@@ -78,10 +78,19 @@ READINGS = {
     "strain_projection": "|r . e_x| / |r|: a bond stretched along the flow counts whatever its "
                          "orientation",
     "natural_length": "r0 = the bond's rest length, the distance at formation",
-    "fit": "least-squares line with an intercept; E and mu_s are its slopes, both over the same "
-           "rows (a row without sigma, eps or the rate, NaN before a column existed, is left "
-           "out of both)",
 }
+# how the slope is taken (the paper: "the slope of the least-squares linear approximation at
+# the plotted points"; whether through the origin it does not say)
+FITS = {
+    "origin": "least squares through the origin, sigma = E eps: the law of an elastic streamer "
+              "has no offset, and within a window the rows' mean strain spans only 8-38 %, so "
+              "a line with an intercept is set by the cloud's shape (docs/rheology.md). The "
+              "default",
+    "line": "least-squares line with an intercept; E and mu_s are its slopes",
+}
+DEFAULT_FIT = "origin"
+ROWS_USED = ("both fits over the same rows (a row without sigma, eps or the rate, NaN before a "
+             "column existed, is left out of both)")
 # the strain rate of files written without the chosen rate (velocity) anywhere
 RATE_FROM_ROWS = ("d(mean eps)/dt by second-order differences between output rows (np.gradient), "
                   "over the rows with streamer cubes: this file has no strain_rate column")
@@ -240,8 +249,27 @@ def fit_line(x, y) -> dict:
             "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"), "n": n}
 
 
+def fit_origin(x, y) -> dict:
+    """Return the least-squares line y = slope x through the origin: slope, its standard error,
+    R^2 (1 - SS_res / SS_tot about the mean, as fit_line's: negative when the mean fits better)
+    and the number of points (n >= 3); intercept 0."""
+    x, y = np.asarray(x, float), np.asarray(y, float)
+    n = len(x)
+    if n < 3:
+        raise ValueError(f"a line through {n} point(s): need at least 3")
+    sxx = float(x @ x)
+    if not sxx > 0:
+        raise ValueError("every point at x = 0: no slope through the origin")
+    slope = float(x @ y) / sxx
+    res = y - slope * x
+    ss_res, ss_tot = float(res @ res), float(((y - y.mean()) ** 2).sum())
+    return {"slope": slope, "intercept": 0.0,
+            "slope_se": float(np.sqrt(ss_res / (n - 1) / sxx)), "intercept_se": 0.0,
+            "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"), "n": n}
+
+
 def rheology(t, sigma, eps, cubes, window=None, rate=None, strain_reading: str = DEFAULT_STRAIN,
-             rate_reading: str = DEFAULT_RATE, min_cubes: int = 1) -> dict:
+             rate_reading: str = DEFAULT_RATE, min_cubes: int = 1, fit: str = DEFAULT_FIT) -> dict:
     """Return E*, mu_s* and their fits from the rows' mean sigma, eps and rate (arrays over output
     rows at times t*; eps and rate of the named readings, STRAIN_READINGS and RATE_READINGS).
 
@@ -249,8 +277,8 @@ def rheology(t, sigma, eps, cubes, window=None, rate=None, strain_reading: str =
     streamer cubes, or a NaN, are left out; window (t0, t1) selects the rows. Raises ValueError
     naming what is missing when fewer than 3 rows remain.
     """
-    if strain_reading not in STRAIN_READINGS or rate_reading not in RATE_READINGS:
-        raise ValueError(f"unknown reading {strain_reading!r} / {rate_reading!r}")
+    if strain_reading not in STRAIN_READINGS or rate_reading not in RATE_READINGS or fit not in FITS:
+        raise ValueError(f"unknown reading {strain_reading!r} / {rate_reading!r} / {fit!r}")
     min_cubes = max(int(min_cubes), 1)
     t, sigma, eps = (np.asarray(v, float) for v in (t, sigma, eps))
     given = rate is not None
@@ -266,8 +294,17 @@ def rheology(t, sigma, eps, cubes, window=None, rate=None, strain_reading: str =
     t, sigma, eps, rate = t[ok], sigma[ok], eps[ok], rate[ok]
     if not given:
         rate = np.gradient(eps, t, edge_order=2)
-    fe, fm = fit_line(eps, sigma), fit_line(rate, sigma)
+    how = {"origin": fit_origin, "line": fit_line}
+    fe, fm = how[fit](eps, sigma), how[fit](rate, sigma)
+    other = "line" if fit == "origin" else "origin"
+    try:  # the other reading beside it, for comparison
+        oe, om = how[other](eps, sigma), how[other](rate, sigma)
+        beside = {"fit": other, "E": oe["slope"], "E_se": oe["slope_se"], "r2": oe["r2"],
+                  "mu_s": om["slope"], "mu_s_se": om["slope_se"]}
+    except ValueError as e:
+        beside = {"fit": other, "error": str(e)}
     readings = dict(READINGS)
+    readings["fit"] = f"{fit}: {FITS[fit]}; {ROWS_USED}"
     readings["strain"] = f"{strain_reading}: {STRAIN_READINGS[strain_reading][1]}"
     readings["strain_rate"] = (f"{rate_reading}: {RATE_READINGS[rate_reading][1]}" if given
                                else f"{rate_reading}: {RATE_FROM_ROWS}")
@@ -276,7 +313,9 @@ def rheology(t, sigma, eps, cubes, window=None, rate=None, strain_reading: str =
     E, mu = fe["slope"], fm["slope"]
     return {
         "E": E, "E_se": fe["slope_se"], "mu_s": mu, "mu_s_se": fm["slope_se"],
-        "fit_strain": fe, "fit_strain_rate": fm, "points": int(ok.sum()),
+        "fit": fit, "fit_strain": fe, "fit_strain_rate": fm,
+        "other_fit": beside,
+        "points": int(ok.sum()),
         "window": [float(t[0]), float(t[-1])],
         "relaxation_time": mu / E if E != 0 else float("nan"),
         "SI": {"E_Pa": E * MU_PA_S * U_M_S / A_M, "mu_s_Pa_s": mu * MU_PA_S,
