@@ -1184,17 +1184,25 @@ def test_wall_capture(capture):
     place = [{"position": [7.0, 5.0, 5.0], "state": "free"},       # touching: 1a off
              {"position": [10.0, 2.0, 5.0], "state": "free"},      # touching (bonded below)
              {"position": [10.0, 0.0, 5.0], "state": "free"},      # 3a off, bonded to the last
-             {"position": [3.0, 5.0, 5.0], "state": "free"}]       # 5a off, 4a from the first
+             {"position": [3.0, 5.0, 5.0], "state": "free"},       # 5a off, 4a from the first
+             {"position": [12.5, 0.0, 5.0], "state": "wall"}]      # holds the third at 2.5a
     sc = box_scene(t_end=1.0, rate=0.0, bodies=[p], place=place)
     sc = override(sc, "adhesion.wall_capture", capture)
     sc = override(sc, "adhesion.pairs", "eps")
     dyn = Dynamics(sc, None)
     st = initial_state(sc, None, dyn)
-    st.bonds.add(np.array([[st.cells.ids[1], st.cells.ids[2]]]), np.array([2.0]))
+    ids = st.cells.ids
+    assert st.bonds.m == 1  # the third cell bonded to the wall cell at t = 0
+    st.bonds.add(np.array([[ids[1], ids[2]]]), np.array([2.0]))
     C.update_states(st.cells, st.bonds)
+    st.connected = ids[C.wall_connected(st.cells, st.bonds)]
+    assert list(st.connected) == [ids[1], ids[2]]
     ev = dyn.events(st)
-    want = ([C.WALL, C.WALL, C.BONDED, C.FREE] if capture
-            else [C.FREE, C.BONDED, C.BONDED, C.FREE])
+    want = ([C.WALL, C.WALL, C.BONDED, C.FREE, C.WALL] if capture
+            else [C.FREE, C.BONDED, C.BONDED, C.FREE, C.WALL])
     assert list(st.cells.state) == want
-    assert st.bonds.m == 1  # the captured cell keeps its bond; no new one within r_ad
+    assert st.bonds.m == 2  # the captured cell keeps its bond; no new one within r_ad
     assert ev.get("captured", 0) == (2 if capture else 0)
+    # the second cell went from wall-connected to wall: not shed, not a break-off
+    assert ev["breakoffs"] == [] and st.n_shed == 0
+    assert list(st.connected) == ([ids[2]] if capture else [ids[1], ids[2]])

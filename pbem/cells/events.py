@@ -164,10 +164,13 @@ class Events:
         ev["entered"] = self.influx(st)
         conn = C.wall_connected(cells, bonds)
         now = cells.ids[conn]
-        lost = np.setdiff1d(st.connected, now, assume_unique=True)
+        was = st.connected
+        if ev.get("captured"):  # a cell that became a wall cell is at the wall, not shed from it
+            was = was[~np.isin(was, cells.ids[cells.state == C.WALL])]
+        lost = np.setdiff1d(was, now, assume_unique=True)
         # a cell that left through the outlet while connected was not shed from the wall
         st.n_shed += int(np.isin(lost, cells.ids).sum())
-        ev["breakoffs"] = (break_offs(self.scene.time.at(st.step), st.connected, now, cells.ids,
+        ev["breakoffs"] = (break_offs(self.scene.time.at(st.step), was, now, cells.ids,
                                       cells.pos, bonds.pairs) if len(lost) else [])
         st.connected = now
         self.timers["bonds_s"] += time.perf_counter() - t0
