@@ -8,7 +8,7 @@ import pytest
 
 from pbem.cells import model as C
 from pbem.output.rheology import (CUBE, bond_strain, cell_strain, dashpot_strain_rate, fit_line,
-                                  fit_origin,
+                                  fit_origin, serial_factor,
                                   rheology, snapshot_rheology, spring_strain, state_rheology,
                                   streamer_cubes)
 
@@ -73,6 +73,31 @@ def test_fit_origin_recovers_a_known_slope():
     r = rheology(np.arange(5.0), 54.0 * x[:5], x[:5], np.ones(5), rate=x[:5] / 10, fit="line")
     assert r["fit"] == "line" and r["other_fit"]["fit"] == "origin"
     assert r["other_fit"]["E"] == pytest.approx(54.0, rel=1e-12)
+
+
+def test_serial_factor_of_correlated_rows():
+    """AR(1) residuals e_i = rho e_(i-1) + w_i: the lag-1 estimate recovers rho and the slope's
+    standard error grows by sqrt((1 + rho)/(1 - rho)); over 400 replicas the slopes' own s.d.
+    matches the corrected se (within 15 %), where the independent rows' se is 3x too small."""
+    rng = np.random.default_rng(11)
+    n, rho = 600, 0.8
+    x = rng.uniform(0.40, 0.48, n)
+    slopes, se, se_iid, lag = [], [], [], []
+    for _ in range(400):
+        w = rng.normal(0, 1.0, n)
+        e = np.empty(n)
+        e[0] = w[0] / np.sqrt(1 - rho**2)
+        for i in range(1, n):
+            e[i] = rho * e[i - 1] + w[i]
+        f = fit_origin(x, 54.0 * x + e)
+        slopes.append(f["slope"]), se.append(f["slope_se"]), se_iid.append(f["slope_se_iid"])
+        lag.append(f["lag1"])
+    assert np.mean(lag) == pytest.approx(rho, abs=0.03)
+    sd = np.std(slopes, ddof=1)
+    assert np.mean(se) == pytest.approx(sd, rel=0.15)
+    assert np.mean(se_iid) < sd / 2.5
+    r, g = serial_factor(rng.normal(0, 1, 5000))  # white noise: no correction
+    assert r < 0.05 and g < 1.06
 
 
 class Lattice:

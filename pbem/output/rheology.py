@@ -230,9 +230,21 @@ def snapshot_rheology(snap, k: float, c: float, x0: float, box) -> tuple[dict, b
                           eb["tension"], ec["force"][:, 0], k, c, x0, box, velocity=vel), has_rest
 
 
+def serial_factor(res: np.ndarray) -> tuple[float, float]:
+    """Return (rho, f): the lag-1 autocorrelation rho of residuals (n,) in time order, clipped to
+    [0, 0.99], and the factor f = sqrt((1 + rho) / (1 - rho)) by which an AR(1) series' standard
+    error of a mean (or slope) exceeds the independent rows' (n / f^2 effective points)."""
+    r = np.asarray(res, float) - np.mean(res)
+    den = float(r @ r)
+    rho = float(r[1:] @ r[:-1]) / den if den > 0 and len(r) > 2 else 0.0
+    rho = min(max(rho, 0.0), 0.99)
+    return rho, float(np.sqrt((1 + rho) / (1 - rho)))
+
+
 def fit_line(x, y) -> dict:
-    """Return the least-squares line y = slope x + intercept: slope, intercept, their standard
-    errors, R^2 and the number of points (n >= 3)."""
+    """Return the least-squares line y = slope x + intercept of points in time order: slope,
+    intercept, their standard errors (serial_factor times the independent rows' ones: output
+    rows 1 t* apart are correlated; slope_se_iid without it), R^2 and the number of points (n >= 3)."""
     x, y = np.asarray(x, float), np.asarray(y, float)
     n = len(x)
     if n < 3:
@@ -243,14 +255,17 @@ def fit_line(x, y) -> dict:
     ss_res, ss_tot = float(res @ res), float(((y - y.mean()) ** 2).sum())
     s2 = ss_res / (n - 2)
     cov = s2 * np.linalg.pinv(X.T @ X)
+    rho, f = serial_factor(res)
+    se = float(np.sqrt(max(cov[0, 0], 0.0)))
     return {"slope": float(beta[0]), "intercept": float(beta[1]),
-            "slope_se": float(np.sqrt(max(cov[0, 0], 0.0))),
-            "intercept_se": float(np.sqrt(max(cov[1, 1], 0.0))),
+            "slope_se": f * se, "slope_se_iid": se, "lag1": rho,
+            "intercept_se": f * float(np.sqrt(max(cov[1, 1], 0.0))),
             "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"), "n": n}
 
 
 def fit_origin(x, y) -> dict:
-    """Return the least-squares line y = slope x through the origin: slope, its standard error,
+    """Return the least-squares line y = slope x through the origin of points in time order: slope,
+    its standard error (serial_factor times the independent rows' one, slope_se_iid),
     R^2 (1 - SS_res / SS_tot about the mean, as fit_line's: negative when the mean fits better)
     and the number of points (n >= 3); intercept 0."""
     x, y = np.asarray(x, float), np.asarray(y, float)
@@ -263,8 +278,10 @@ def fit_origin(x, y) -> dict:
     slope = float(x @ y) / sxx
     res = y - slope * x
     ss_res, ss_tot = float(res @ res), float(((y - y.mean()) ** 2).sum())
-    return {"slope": slope, "intercept": 0.0,
-            "slope_se": float(np.sqrt(ss_res / (n - 1) / sxx)), "intercept_se": 0.0,
+    rho, f = serial_factor(res)
+    se = float(np.sqrt(ss_res / (n - 1) / sxx))
+    return {"slope": slope, "intercept": 0.0, "slope_se": f * se, "slope_se_iid": se,
+            "lag1": rho, "intercept_se": 0.0,
             "r2": 1.0 - ss_res / ss_tot if ss_tot > 0 else float("nan"), "n": n}
 
 
