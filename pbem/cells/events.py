@@ -139,12 +139,7 @@ class Events:
                 ev["left"] = int(gone.sum())
                 st.n_left += ev["left"]
         if self.wall_adhesion:
-            free = np.flatnonzero(cells.state == C.FREE)
-            if len(free) and self.bodies.any:
-                stick = free[self.bodies.distance(cells.pos[free], self.ad.r_ad_wall)
-                             <= self.ad.r_ad_wall]
-                cells.state[stick] = C.WALL
-                ev["stuck"] = len(stick)
+            ev["stuck"] = self.capture(cells, np.flatnonzero(cells.state == C.FREE))
         else:
             if bonds.m:
                 _, r = C.bond_geometry(cells.pos, cells.rows(bonds.pairs), box)
@@ -155,7 +150,7 @@ class Events:
                 bonds.keep(keep)
             C.update_states(cells, bonds)
             if self.ad.wall_capture:
-                ev["captured"] = self.capture(cells)
+                ev["captured"] = self.capture(cells, np.flatnonzero(cells.state != C.WALL))
             pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs)
             if len(pairs):
                 bonds.add(pairs, rest)
@@ -176,13 +171,15 @@ class Events:
         self.timers["bonds_s"] += time.perf_counter() - t0
         return ev
 
-    def capture(self, cells: C.CellSet) -> int:
-        """Make every mobile cell within r_ad_wall of a body a wall cell (adhesion.wall_capture,
-        Fig. 8a); return how many. Its bonds stay: it now holds them at the wall."""
-        mob = np.flatnonzero(cells.state != C.WALL)
-        if not len(mob) or not self.bodies.any:
+    def capture(self, cells: C.CellSet, rows: np.ndarray) -> int:
+        """Make the cells rows (k,) within r_ad_wall of a body wall cells; return how many.
+
+        The A.1 pre-run's free cells, and with adhesion.wall_capture (Fig. 8a) every mobile
+        cell during the run; a captured cell's bonds stay: it now holds them at the wall.
+        """
+        if not len(rows) or not self.bodies.any:
             return 0
-        stick = mob[self.bodies.distance(cells.pos[mob], self.ad.r_ad_wall) <= self.ad.r_ad_wall]
+        stick = rows[self.bodies.distance(cells.pos[rows], self.ad.r_ad_wall) <= self.ad.r_ad_wall]
         cells.state[stick] = C.WALL
         return len(stick)
 
