@@ -41,6 +41,10 @@ class QuadratureParams:
     # f_c of each stage; the base traction's flow keeps wall_sum_tol): measured error 5e-5 of
     # max|u| at 1e-3, 0.66x the wall-flow time of 1e-5 (docs/performance.md)
     response_sum_tol: float = 1e-3
+    # tolerance of the cells' own point sums (their Stokeslets at the other cells and at the
+    # wall nodes, eq. 2.12); None: ewald.tol. Measured on the t* = 1600 state of the paper
+    # run (benchmarks/cell_sum_tol.py, docs/accuracy.md)
+    cell_sum_tol: float | None = None
     # elements within wall_local_ratio diameters of a moving cell get the wall flow's local
     # correction (the near-singular or mid rule); beyond, the far rule of the point sum. The
     # operator keeps mid_ratio. Measured on the paper mesh against kernels.velocity: 4.1e-5
@@ -53,8 +57,9 @@ class QuadratureParams:
     # 0 is the paper's point coupling, whose mobility is indefinite for cells touching a
     # wall (docs/journal.md, "Dense clusters")
     cell_blob: float = 0.5
-    # a moving cell's near-wall local correction is taken at the centre of the cube of side
-    # cell_reuse (cell radii) that holds it, and kept while the cell stays in that cube
-    # (bem.wallflow.LocalRows): bonded cells in a streamer barely move between steps. 0 =
+    # a moving cell's near-wall local correction, and its blob correction, are taken at the
+    # centre of the cube of side cell_reuse (cell radii) that holds it, and kept while the
+    # cell stays in that cube (bem.wallflow.CubeRows): bonded cells in a streamer barely
+    # move between steps. 0 =
     # evaluated at the cell every stage. Measured error and saving: docs/accuracy.md
     cell_reuse: float = 0.0

@@ -74,6 +74,34 @@ def test_at_cells_matches_the_force_sheet(tmp_path, d):
         assert np.abs(np.delete(u, comp)).max() < 2e-3, (d, f0, u)
 
 
+def test_at_cells_memo_is_the_blob_at_the_cube_centre(tmp_path):
+    """With keys and reuse > 0, at_cells is its value at the centre of each point's cube (to
+    rounding); a point that stays in its cube reuses its rows, one that leaves gets new ones."""
+    sc, mesh = _pillar_mesh(tmp_path)
+    reuse = 0.05
+    plain, memo = BlobCoupling(mesh, 2.0, sc.box), BlobCoupling(mesh, 2.0, sc.box, reuse=reuse)
+    rng = np.random.default_rng(3)
+    x = np.column_stack([27.5 + rng.uniform(0.5, 4.0, 40), rng.uniform(8, 32, 40), rng.uniform(3, 17, 40)])
+    f = rng.normal(size=(mesh.n_nodes, 3))
+    keys = np.arange(40) * 5 + 2
+    centres = (np.floor(x / reuse) + 0.5) * reuse
+    ref = plain.at_cells(centres, f)
+    scale = np.abs(ref).max()
+    assert scale > 0
+    assert np.abs(memo.at_cells(x, f, keys) - ref).max() < 1e-12 * scale
+    assert memo.memo.built == 40 and memo.memo.reused == 0
+    y = centres + 0.4 * reuse * np.sin(np.arange(40))[:, None]  # the same cubes, another traction
+    g = rng.normal(size=(mesh.n_nodes, 3))
+    assert np.abs(memo.at_cells(y[::-1], g, keys[::-1]) - plain.at_cells(centres[::-1], g)).max() < 1e-12 * scale
+    assert memo.memo.built == 40 and memo.memo.reused == 40
+    z = x + np.array([3 * reuse, 0.0, 0.0])
+    assert np.abs(memo.at_cells(z, f, keys) - plain.at_cells((np.floor(z / reuse) + 0.5) * reuse, f)).max() \
+        < 1e-12 * scale
+    assert memo.memo.built == 80
+    # without keys: the value at the points themselves
+    assert np.abs(memo.at_cells(x, f) - plain.at_cells(x, f)).max() == 0.0
+
+
 def test_at_nodes_touches_only_nodes_within_two_eps(tmp_path):
     """The correction at the nodes is local: nodes 2 eps or more from the cell keep the point Stokeslet."""
     sc, mesh = _pillar_mesh(tmp_path, size=1.5)

@@ -38,6 +38,7 @@ def base(**kw):
     (lambda s: s.update(quadrature={"cell_reuse": -0.1}), "quadrature.cell_reuse"),
     (lambda s: s.update(quadrature={"wall_sum_tol": 0.0}), "quadrature.wall_sum_tol"),
     (lambda s: s.update(quadrature={"response_sum_tol": 1.0}), "quadrature.response_sum_tol"),
+    (lambda s: s.update(quadrature={"cell_sum_tol": 0.0}), "quadrature.cell_sum_tol"),
     (lambda s: s.update(quadrature={"wall_local_ratio": 1.0}), "quadrature.wall_local_ratio"),
 ])
 def test_bad_input_names_key(mutate, key):
@@ -46,6 +47,16 @@ def test_bad_input_names_key(mutate, key):
     with pytest.raises(InputError) as e:
         parse_scene(s)
     assert e.value.key == key
+
+
+def test_cell_sum_tol_defaults_to_ewald_tol():
+    """The cells' point sums take quadrature.cell_sum_tol when given, else ewald.tol."""
+    from pbem.bem.pointsums import point_sum_tol
+    s = base()
+    s["ewald"] = {"tol": 1e-5}
+    assert point_sum_tol(parse_scene(s)) == 1e-5
+    s["quadrature"] = {"cell_sum_tol": 1e-3}
+    assert point_sum_tol(parse_scene(s)) == 1e-3
 
 
 def test_pillar_needs_box():

@@ -185,7 +185,10 @@ CROSSOVER_PAIRS = 3.2e4
 
 
 def point_sum_tol(scene) -> float:
-    """Return the tolerance of the cells' point sums: ewald.tol, or EWALD_TOL in paper mode."""
+    """Return the tolerance of the cells' point sums: quadrature.cell_sum_tol, else ewald.tol, or EWALD_TOL in paper mode."""
+    q = getattr(scene, "quad", None)
+    if q is not None and q.cell_sum_tol is not None:
+        return float(q.cell_sum_tol)
     e = scene.ewald
     return e.tol if (e and e.tol) else EWALD_TOL
 

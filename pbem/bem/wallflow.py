@@ -69,6 +69,7 @@ from __future__ import annotations
 
 import math
 import time
+from typing import Callable
 
 import numpy as np
 import scipy.sparse as sp
@@ -293,28 +294,27 @@ def _wrap(x: np.ndarray, box: np.ndarray) -> np.ndarray:
     return np.where(y >= box, y - box, y)
 
 
-class LocalRows:
-    """The local correction at moving points, memoised per point on a grid of spacing `reuse` (a).
+class CubeRows:
+    """Rows of a linear map of nodal values, memoised per key on a grid of cubes of side `reuse` (a).
 
-    A point's correction is taken at the centre of the cube of side reuse that holds it
-    (so at most sqrt(3)/2 reuse away), where it is a fixed linear map of the nodal traction:
-    its rows (3x3 blocks on the nodes of its local elements) and the base traction's part are
-    kept per key (a cell's id) until the key's point leaves its cube. The correction is then a
-    function of the points alone, so a run restarted from a checkpoint repeats the
-    uninterrupted one bit for bit. Error: the change of the correction over that distance
-    (tools/local_reuse). Cubes are in the unwrapped coordinates the points come in. Rows live
-    in an append-only pool, compacted when over half of it is stale.
+    A key's rows (entries (node, 6 coefficients xx, yy, zz, xy, xz, yz) of symmetric 3x3
+    blocks) are built at the centre of the cube that holds its point (so at most
+    sqrt(3)/2 reuse away) and kept, with any per-key extras, until the point leaves that
+    cube; the result is then a function of the points alone (a restart repeats the
+    uninterrupted run bit for bit). Cubes are in the unwrapped coordinates the points come
+    in. build(centres (P, 3)) -> (extras: tuple of arrays of first dimension P, rptr (P + 1,),
+    rnode, racc (n, 6)). Rows live in an append-only pool, compacted when over half of it is
+    stale. Used by LocalRows (the near-wall correction) and cells.blobs (the blob's).
     """
 
-    def __init__(self, wallflow: "WallFlow", reuse: float):
+    def __init__(self, reuse: float, build: Callable):
         if not reuse > 0:
             raise ValueError(f"reuse must be > 0, got {reuse!r}")
-        self.wf = wallflow
         self.reuse = float(reuse)
+        self.build = build
         self.keys = np.zeros(0, np.int64)  # sorted
         self.cube = np.zeros((0, 3), np.int64)
-        self.base = np.zeros((0, 3))  # the base traction's correction at each key's cube centre
-        self.selfq = np.zeros(0, np.int64)
+        self.extras: tuple = ()
         self.start = np.zeros(0, np.int64)  # each key's rows: pool entries start:start + size
         self.size = np.zeros(0, np.int64)
         self.rnode = np.zeros(0, np.int64)  # the pool
@@ -322,9 +322,81 @@ class LocalRows:
         self.built = 0  # rows built (cache misses) and reused, over all calls
         self.reused = 0
 
-    def _build(self, centres: np.ndarray, f0: np.ndarray):
-        """Return (base (P, 3), selfq (P,), rptr (P + 1,), rnode, racc) of the correction at centres."""
+    def lookup(self, keys: np.ndarray, points: np.ndarray):
+        """Return (order, extras, start, size) for keys (P,) at points (P, 3), built where missing.
+
+        Entry i of extras, start and size belongs to keys[order[i]]; keys not given are forgotten.
+        """
+        keys = np.asarray(keys, np.int64)
+        cube = np.floor(points / self.reuse).astype(np.int64)
+        order = np.argsort(keys, kind="stable")
+        k, c = keys[order], cube[order]
+        at = np.minimum(np.searchsorted(self.keys, k), max(len(self.keys) - 1, 0))
+        hit = (np.zeros(len(k), bool) if not len(self.keys)
+               else (self.keys[at] == k) & (self.cube[at] == c).all(axis=1))
+        miss = np.flatnonzero(~hit)
+        nex, nptr, nnode, nacc = self.build((c[miss] + 0.5) * self.reuse)
+        self.built += len(miss)
+        self.reused += len(k) - len(miss)
+        extras = []
+        for i, new in enumerate(nex):
+            e = np.empty((len(k),) + new.shape[1:], new.dtype)
+            if len(self.extras):
+                e[hit] = self.extras[i][at[hit]]
+            e[miss] = new
+            extras.append(e)
+        start = np.empty(len(k), np.int64)
+        size = np.empty(len(k), np.int64)
+        start[hit], size[hit] = self.start[at[hit]], self.size[at[hit]]
+        start[miss], size[miss] = len(self.rnode) + nptr[:-1], np.diff(nptr)
+        if len(miss):
+            self.rnode = np.concatenate([self.rnode, nnode])
+            self.racc = np.concatenate([self.racc, nacc])
+        if 2 * int(size.sum()) < len(self.rnode):  # over half the pool is stale: compact it
+            ptr = np.zeros(len(k) + 1, np.int64)
+            np.cumsum(size, out=ptr[1:])
+            take = np.repeat(start - ptr[:-1], size) + np.arange(ptr[-1])
+            self.rnode, self.racc, start = self.rnode[take], self.racc[take], ptr[:-1].copy()
+        self.keys, self.cube, self.extras = k, c, tuple(extras)
+        self.start, self.size = start, size
+        return order, self.extras, start, size
+
+    def apply(self, start, size, f: np.ndarray, u: np.ndarray) -> None:
+        """Subtract from u (P, 3) the rows' map of f (N, 3): u_p -= sum racc . f[rnode] (lookup's order)."""
+        _rows_apply(start, size, self.rnode, self.racc, np.ascontiguousarray(f, dtype=float), u)
+
+
+class LocalRows:
+    """The local correction at moving points, memoised per point on a grid of spacing `reuse` (a).
+
+    A point's correction is taken at the centre of the cube of side reuse that holds it
+    (CubeRows), where it is a fixed linear map of the nodal traction: its rows (3x3 blocks
+    on the nodes of its local elements) and the base traction's part are kept per key (a
+    cell's id) until the key's point leaves its cube. Error: the change of the correction
+    over that distance (tools/local_reuse).
+    """
+
+    def __init__(self, wallflow: "WallFlow", reuse: float):
+        self.wf = wallflow
+        self.memo = CubeRows(reuse, self._build)
+        self.reuse = self.memo.reuse
+
+    @property
+    def built(self) -> int:
+        return self.memo.built
+
+    @property
+    def reused(self) -> int:
+        return self.memo.reused
+
+    @property
+    def keys(self) -> np.ndarray:
+        return self.memo.keys
+
+    def _build(self, centres: np.ndarray):
+        """Return ((base (P, 3), selfq (P,)), rptr (P + 1,), rnode, racc) of the correction at centres."""
         wf, P = self.wf, len(centres)
+        f0 = wf._base_parts("LocalRows")[0]
         u = np.zeros((P, 3))
         nused = np.zeros(P, np.int64)
         selfq = np.full(P, -1, np.int64)
@@ -337,7 +409,7 @@ class LocalRows:
         racc = np.zeros((rptr[-1], 6))
         if P and wf.mesh.n_elements:
             _local_velocity(*args, 2, rptr, rnode, racc)
-        return u, selfq, rptr, rnode, racc
+        return (u, selfq), rptr, rnode, racc
 
     def correction(self, keys: np.ndarray, points: np.ndarray, fc: np.ndarray | None):
         """Return (local correction (P, 3) for the traction f0 + fc, self_index or None) at points (P, 3).
@@ -345,42 +417,14 @@ class LocalRows:
         keys (P,): distinct integers naming the points across calls; f0 is the wall flow's
         base traction (set_base); fc None: f0 alone. Keys not given are forgotten.
         """
-        f0 = self.wf._base_parts("LocalRows")[0]
-        keys = np.asarray(keys, np.int64)
-        cube = np.floor(points / self.reuse).astype(np.int64)
-        order = np.argsort(keys, kind="stable")
-        k, c = keys[order], cube[order]
-        at = np.minimum(np.searchsorted(self.keys, k), max(len(self.keys) - 1, 0))
-        hit = (np.zeros(len(k), bool) if not len(self.keys)
-               else (self.keys[at] == k) & (self.cube[at] == c).all(axis=1))
-        miss = np.flatnonzero(~hit)
-        nb, ns, nptr, nnode, nacc = self._build((c[miss] + 0.5) * self.reuse, f0)
-        self.built += len(miss)
-        self.reused += len(k) - len(miss)
-        base = np.empty((len(k), 3))
-        selfq = np.empty(len(k), np.int64)
-        start = np.empty(len(k), np.int64)
-        size = np.empty(len(k), np.int64)
-        base[hit], selfq[hit] = self.base[at[hit]], self.selfq[at[hit]]
-        start[hit], size[hit] = self.start[at[hit]], self.size[at[hit]]
-        base[miss], selfq[miss] = nb, ns
-        start[miss], size[miss] = len(self.rnode) + nptr[:-1], np.diff(nptr)
-        if len(miss):
-            self.rnode = np.concatenate([self.rnode, nnode])
-            self.racc = np.concatenate([self.racc, nacc])
-        if 2 * int(size.sum()) < len(self.rnode):  # over half the pool is stale: compact it
-            ptr = np.zeros(len(k) + 1, np.int64)
-            np.cumsum(size, out=ptr[1:])
-            take = np.repeat(start - ptr[:-1], size) + np.arange(ptr[-1])
-            self.rnode, self.racc, start = self.rnode[take], self.racc[take], ptr[:-1].copy()
-        self.keys, self.cube, self.base, self.selfq = k, c, base, selfq
-        self.start, self.size = start, size
+        self.wf._base_parts("LocalRows")
+        order, (base, selfq), start, size = self.memo.lookup(keys, points)
         u = base.copy()
         if fc is not None:
-            _rows_apply(start, size, self.rnode, self.racc, np.ascontiguousarray(fc), u)
+            self.memo.apply(start, size, fc, u)
         out = np.empty_like(u)
         out[order] = u
-        sq = np.empty(len(k), np.int64)
+        sq = np.empty(len(order), np.int64)
         sq[order] = selfq
         return out, (sq if np.any(sq >= 0) else None)
 

@@ -16,7 +16,8 @@ coupled mobility is then a Schur complement of a positive Gram matrix, hence pos
 definite, even where a blob overlaps a wall.
 
 Kernels here are in the normalisation G(d) = I/r + d d^T/r^3 (the caller applies 1/(8 pi mu)).
-numpy and scipy; the surface integral at the cells is one numba loop (self-contained).
+numpy and scipy; the surface integral at the cells is one numba loop (its rows, applied by
+bem.wallflow's, and memoised per cell as the near-wall correction is with quadrature.cell_reuse).
 """
 
 from __future__ import annotations
@@ -26,6 +27,7 @@ from numba import njit, prange
 from scipy.spatial import cKDTree
 
 from pbem.bem.quadrature import subdivided_rule
+from pbem.bem.wallflow import CubeRows, _rows_apply
 from pbem.bem.greens import minimum_image
 from pbem.cells.periodic import wrap
 
@@ -89,19 +91,21 @@ def blob_minus_stokeslet(d: np.ndarray, eps: float) -> np.ndarray:
 
 
 @njit(parallel=True, cache=True)
-def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic, cen, rad):
-    """Return out (P, 3): for each target t, the sum over its elements el[start[t]:start[t+1]]
-    of int_e (b - G)(x_t - y) f(y) dS_y (P1 f, the rule bary, w on each element).
+def _surface_rows(tgt, start, el, verts, tris, bary, w, eps, box, periodic, cen, rad, rptr,
+                  rnode, racc, mode):
+    """Rows of the surface sum: for each target t, int_e (b - G)(x_t - y) f(y) dS_y over its
+    elements el[start[t]:start[t+1]] as entries (node, xx, yy, zz, xy, xz, yz) with
+    u_t = sum racc . f[rnode] (P1 f, the rule bary, w on each element).
 
-    An element whose points are all beyond 2 eps (by its centroid cen (E, 3) and the radius
-    rad (E,) of the sphere about it that holds the element, and by its plane) adds nothing
-    and is skipped before its quadrature."""
-    out = np.zeros((tgt.shape[0], 3))
+    mode 1: rptr[t + 1] = the number of entries of t (3 per element that may reach t);
+    mode 2: fill rnode, racc at rptr[t]:rptr[t + 1]. An element whose points are all beyond
+    2 eps (by its centroid cen (E, 3) and the radius rad (E,) of the sphere about it that
+    holds the element, and by its plane) is skipped before its quadrature."""
     reach2 = 2.0 * eps
     for t in prange(tgt.shape[0]):
-        acc = np.zeros(3)
         d = np.empty(3)
-        fy = np.empty(3)
+        acc = np.zeros((3, 6))
+        nu = 0
         for p in range(start[t], start[t + 1]):
             e = el[p]
             v0, v1, v2 = verts[e, 0], verts[e, 1], verts[e, 2]
@@ -118,30 +122,41 @@ def _surface_sum(tgt, start, el, verts, tris, f, bary, w, eps, box, periodic, ce
             dc = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
             if dc - rad[e] >= reach2 or abs(d[0] * ax + d[1] * ay + d[2] * az) >= reach2 * an:
                 continue
-            f0, f1, f2 = f[tris[e, 0]], f[tris[e, 1]], f[tris[e, 2]]
+            nu += 1
+            if mode == 1:
+                continue
             # the element's image nearest the target (by centroid: the element is far smaller
             # than half the box), so that its points need no rounding of their own
             sx = d[0] - (tgt[t, 0] - cen[e, 0])
             sy = d[1] - (tgt[t, 1] - cen[e, 1])
             sz = d[2] - (tgt[t, 2] - cen[e, 2])
+            acc[:, :] = 0.0
             for q in range(w.shape[0]):
-                b0, b1, b2 = bary[q, 0], bary[q, 1], bary[q, 2]
-                d[0] = tgt[t, 0] + sx - (b0 * v0[0] + b1 * v1[0] + b2 * v2[0])
-                d[1] = tgt[t, 1] + sy - (b0 * v0[1] + b1 * v1[1] + b2 * v2[1])
-                d[2] = tgt[t, 2] + sz - (b0 * v0[2] + b1 * v1[2] + b2 * v2[2])
-                for c in range(3):
-                    fy[c] = b0 * f0[c] + b1 * f1[c] + b2 * f2[c]
+                bq = (bary[q, 0], bary[q, 1], bary[q, 2])
+                d[0] = tgt[t, 0] + sx - (bq[0] * v0[0] + bq[1] * v1[0] + bq[2] * v2[0])
+                d[1] = tgt[t, 1] + sy - (bq[0] * v0[1] + bq[1] * v1[1] + bq[2] * v2[1])
+                d[2] = tgt[t, 2] + sz - (bq[0] * v0[2] + bq[1] * v1[2] + bq[2] * v2[2])
                 r = np.sqrt(d[0] * d[0] + d[1] * d[1] + d[2] * d[2])
                 A, C = _coef(r, eps)
                 if A == 0.0 and C == 0.0:
                     continue
-                ef = (d[0] * fy[0] + d[1] * fy[1] + d[2] * fy[2]) / (r * r)
+                C /= r * r
                 s = w[q] * area
-                for c in range(3):
-                    acc[c] += s * (A * fy[c] + C * ef * d[c])
-        for c in range(3):
-            out[t, c] = acc[c]
-    return out
+                for m in range(3):
+                    sm = s * bq[m]
+                    acc[m, 0] += sm * (A + C * d[0] * d[0])
+                    acc[m, 1] += sm * (A + C * d[1] * d[1])
+                    acc[m, 2] += sm * (A + C * d[2] * d[2])
+                    acc[m, 3] += sm * C * d[0] * d[1]
+                    acc[m, 4] += sm * C * d[0] * d[2]
+                    acc[m, 5] += sm * C * d[1] * d[2]
+            at = rptr[t] + 3 * (nu - 1)
+            for m in range(3):
+                rnode[at + m] = tris[e, m]
+                for k in range(6):
+                    racc[at + m, k] = acc[m, k]
+        if mode == 1:
+            rptr[t + 1] = 3 * nu
 
 
 class BlobCoupling:
@@ -151,10 +166,12 @@ class BlobCoupling:
     period (3,) or None. Elements are integrated with a degree-5 rule on 16 sub-triangles.
     """
 
-    def __init__(self, mesh, eps: float, box=None):
+    def __init__(self, mesh, eps: float, box=None, reuse: float = 0.0):
         if not eps > 0:
             raise ValueError("blob radius eps must be > 0")
         self.mesh, self.eps = mesh, float(eps)
+        # at_cells' rows memoised per cell on cubes of side reuse (a), as the near-wall correction
+        self.memo = CubeRows(reuse, self.rows) if reuse > 0 else None
         self.box = None if box is None else np.asarray(box, float)
         self.reach = 2.0 * self.eps
         self._bary, self._w = subdivided_rule(5, 2)
@@ -192,19 +209,43 @@ class BlobCoupling:
             out[:, c] = np.bincount(n, weights=v[:, c], minlength=self.mesh.n_nodes)
         return out
 
-    def at_cells(self, tgt: np.ndarray, f: np.ndarray) -> np.ndarray:
-        """Return (P, 3): integral over the walls of (b - G)(x_p - y) f(y) dS_y for P1 tractions f (N, 3)."""
+    def rows(self, tgt: np.ndarray):
+        """Return ((), rptr (P + 1,), rnode, racc) of at_cells' map of the nodal traction at tgt (P, 3)."""
+        tgt = np.ascontiguousarray(tgt, dtype=float).reshape(-1, 3)
+        P = len(tgt)
+        rptr = np.zeros(P + 1, np.int64)
+        if P == 0:
+            return (), rptr, np.zeros(0, np.int64), np.zeros((0, 6))
+        lists = self._elem_tree.query_ball_point(self._wrap(tgt), self.reach + self._circ)
+        counts = np.array([len(x) for x in lists], np.int64)
+        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        el = (np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
+              if counts.sum() else np.zeros(0, np.int64))
+        box = self.box if self.box is not None else np.ones(3)
+        args = (tgt, start, el, self.mesh.verts, self._tris, self._bary, self._w, self.eps, box,
+                self.box is not None, self._cen, self._rad)
+        _surface_rows(*args, rptr, np.zeros(0, np.int64), np.zeros((0, 6)), 1)
+        np.cumsum(rptr, out=rptr)
+        rnode = np.zeros(rptr[-1], np.int64)
+        racc = np.zeros((rptr[-1], 6))
+        _surface_rows(*args, rptr, rnode, racc, 2)
+        return (), rptr, rnode, racc
+
+    def at_cells(self, tgt: np.ndarray, f: np.ndarray, keys: np.ndarray | None = None) -> np.ndarray:
+        """Return (P, 3): integral over the walls of (b - G)(x_p - y) f(y) dS_y for P1 tractions f (N, 3).
+
+        keys (P,): the targets' cell ids; with reuse > 0 the map is then memoised per key on
+        cubes of side reuse (bem.wallflow.CubeRows: taken at the cube's centre)."""
         tgt = np.asarray(tgt, float).reshape(-1, 3)
         out = np.zeros((len(tgt), 3))
         if len(tgt) == 0:
             return out
-        lists = self._elem_tree.query_ball_point(self._wrap(tgt), self.reach + self._circ)
-        counts = np.array([len(x) for x in lists], np.int64)
-        if counts.sum() == 0:
+        if keys is not None and self.memo is not None:
+            order, _, start, size = self.memo.lookup(keys, tgt)
+            u = np.zeros((len(tgt), 3))
+            self.memo.apply(start, size, f, u)
+            out[order] = -u
             return out
-        start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
-        el = np.concatenate([np.asarray(x, np.int64) for x in lists if len(x)])
-        box = self.box if self.box is not None else np.ones(3)
-        return _surface_sum(tgt, start, el, self.mesh.verts, self._tris,
-                            np.ascontiguousarray(f, dtype=float), self._bary, self._w,
-                            self.eps, box, self.box is not None, self._cen, self._rad)
+        _, rptr, rnode, racc = self.rows(tgt)
+        _rows_apply(rptr[:-1].copy(), np.diff(rptr), rnode, racc, np.ascontiguousarray(f, dtype=float), out)
+        return -out

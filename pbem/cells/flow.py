@@ -96,7 +96,8 @@ class CoupledFlow:
                     # (the symmetric pairing with at_nodes; tracers take the point value)
                     car = np.flatnonzero(self_index >= 0) if self_index is not None else np.arange(0)
                     if len(car):
-                        u[car] -= INV8PI * self.blobs.at_cells(tgt[car], fc)
+                        u[car] -= INV8PI * self.blobs.at_cells(tgt[car], fc,
+                                                           None if keys is None else keys[car])
                 t2 = time.perf_counter()
                 self.timers["cell_wall_s"] += t1 - t0
                 last = wf.last  # the wall flow's own split: local correction, base, response
@@ -191,7 +192,8 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
     if solver is not None and solver.quad.cell_blob > 0:
         from pbem.cells.blobs import BlobCoupling
 
-        blobs = BlobCoupling(solver.mesh, solver.quad.cell_blob * scene.mesh_size, scene.box)
+        blobs = BlobCoupling(solver.mesh, solver.quad.cell_blob * scene.mesh_size, scene.box,
+                             solver.quad.cell_reuse * scene.cells.radius)
     node_sums = PointSums(green, solver.quad.response_sum_tol) if solver is not None else None
     return solver, CoupledFlow(scene, solver, wallflow, sums, blobs, node_sums)
 

@@ -1,0 +1,74 @@
+"""The cells' own point sums (eq. 2.12's Stokeslets at the other cells) against their tolerance, on a run's state.
+
+Usage: .venv/bin/python benchmarks/cell_sum_tol.py [--file run/progress/streamers-coarse.h5]
+           [--tols 1e-5,1e-4,1e-3,1e-2]
+
+Takes the file's checkpoint (positions; the bonded cells as sources, every cell as a
+target, the bonds' forces as in a run) and evaluates the periodic Stokeslet sum with the
+sum pbem would choose at each `quadrature.cell_sum_tol` (PointSums), against the same sum
+at 1e-8. Prints the time per evaluation (median of 5, after a warm-up), the error as a
+fraction of max|u| of the sum and of the flow speed |v_inf| = 1, and the ratio to the
+time at the first tolerance. Quadrature.cell_sum_tol unset is ewald.tol (1e-4 in the
+paper's scene).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--file", default=str(ROOT / "run/progress/streamers-coarse.h5"))
+    ap.add_argument("--tols", default="1e-5,1e-4,1e-3,1e-2")
+    a = ap.parse_args()
+    from pbem.bem.pointsums import PointSums
+    from pbem.bem.solver import build_green
+    from pbem.cells import model as C
+    from pbem.output.runfile import read_checkpoint, read_root_attrs
+    from pbem.scene import parse_scene
+
+    arr, _ = read_checkpoint(a.file)
+    raw = json.loads(read_root_attrs(a.file)["scene_toml"])
+    scene = parse_scene(raw, ROOT)
+    box = np.asarray(scene.box, float)
+    cells = C.CellSet(arr["ids"], arr["pos"], arr["state"], int(arr["ids"].max()) + 1)
+    bonds = C.BondSet(arr["pairs"], arr["rest"], arr["damper"])
+    rows = cells.rows(bonds.pairs)
+    F = C.bond_forces(cells.pos, rows, bonds.rest, bonds.damper, scene.adhesion.k, box)[0]
+    car = np.flatnonzero(cells.state == C.BONDED)
+    where = np.full(cells.n, -1, np.int64)
+    where[car] = np.arange(len(car))
+    src, Fc, tgt = cells.pos[car], F[car], cells.pos
+    green = build_green(scene)
+    ref = PointSums(green, 1e-8)(len(src), len(tgt)).evaluate(src, Fc, tgt, where) / (8 * np.pi)
+    print(f"# {a.file}: {cells.n} cells, {len(car)} carrying force, max|F| {np.abs(Fc).max():.3g}, "
+          f"max|u| of the sum {np.abs(ref).max():.3g} U")
+    print(f"{'tol':>8} {'ms':>8} {'err/max|u|':>11} {'err/U':>9} {'time ratio':>10}")
+    t_first = None
+    for tol in [float(x) for x in a.tols.split(",")]:
+        s = PointSums(green, tol)(len(src), len(tgt))
+        s.evaluate(src, Fc, tgt, where)
+        ts = []
+        for _ in range(5):
+            t0 = time.perf_counter()
+            u = s.evaluate(src, Fc, tgt, where) / (8 * np.pi)
+            ts.append(time.perf_counter() - t0)
+        t = statistics.median(ts)
+        t_first = t_first or t
+        err = float(np.abs(u - ref).max())
+        print(f"{tol:8.0e} {1e3 * t:8.1f} {err / np.abs(ref).max():11.2e} {err:9.2e} {t / t_first:10.2f}")
+
+
+if __name__ == "__main__":
+    main()
