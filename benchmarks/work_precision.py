@@ -76,11 +76,14 @@ def unbounded_flow(scene):
 
 def time_keys(name: str) -> dict:
     """Return the [time] keys of a scheme label: "rk2-rkc" is rk2 with its local part by RKC2,
-    "rk2-rkcN" the same with at most N stages per RKC2 step (time.local_stages)."""
+    "rk2-rkcN" the same with at most N stages per RKC2 step (time.local_stages); a suffix
+    "+crR" sets time.cluster_radius = R (e.g. "rk2-rkc64+cr8")."""
+    name, _, cr = name.partition("+cr")
+    extra = {"cluster_radius": float(cr)} if cr else {}
     if name.startswith("rk2-rkc"):
-        keys = {"scheme": "rk2", "local": "rkc"}
+        keys = {"scheme": "rk2", "local": "rkc", **extra}
         return {**keys, "local_stages": int(name[7:])} if name[7:] else keys
-    return {"scheme": name}
+    return {"scheme": name, **extra}
 
 
 def sweep(make, ref_fn, dts, tols, dt_adapt, schemes=("rk2", "rk2-rkc", "ros2", "imex2", "rosw3")):
@@ -241,7 +244,8 @@ def main() -> None:
     ap.add_argument("--problems", default="bond,cluster")
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "work_precision")
     ap.add_argument("--schemes", default="", help="paper problems: only these (comma-separated; "
-                    "rk2, rk2-rkc, ros2, imex2, rosw3; rk2-rkcN: N stages at most, first dt only)")
+                    "rk2, rk2-rkc, ros2, imex2, rosw3; rk2-rkcN: N stages at most, first dt only; "
+                    "+crR: with time.cluster_radius R)")
     ap.add_argument("--dts", default="", help="paper problems: these fixed steps for every scheme run "
                     "(comma-separated)")
     args = ap.parse_args()
