@@ -77,9 +77,12 @@ def unbounded_flow(scene):
 def time_keys(name: str) -> dict:
     """Return the [time] keys of a scheme label: "rk2-rkc" is rk2 with its local part by RKC2,
     "rk2-rkcN" the same with at most N stages per RKC2 step (time.local_stages); a suffix
-    "+crR" sets time.cluster_radius = R (e.g. "rk2-rkc64+cr8")."""
+    "+crR" sets time.cluster_radius = R (e.g. "rk2-rkc64+cr8"), "+cmR" time.cluster_radius_max."""
+    name, _, cm = name.partition("+cm")
     name, _, cr = name.partition("+cr")
     extra = {"cluster_radius": float(cr)} if cr else {}
+    if cm:
+        extra["cluster_radius_max"] = float(cm)
     if name.startswith("rk2-rkc"):
         keys = {"scheme": "rk2", "local": "rkc", **extra}
         return {**keys, "local_stages": int(name[7:])} if name[7:] else keys
@@ -245,7 +248,7 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results" / "work_precision")
     ap.add_argument("--schemes", default="", help="paper problems: only these (comma-separated; "
                     "rk2, rk2-rkc, ros2, imex2, rosw3; rk2-rkcN: N stages at most, first dt only; "
-                    "+crR: with time.cluster_radius R)")
+                    "+crR: with time.cluster_radius R; +cmR: time.cluster_radius_max R)")
     ap.add_argument("--dts", default="", help="paper problems: these fixed steps for every scheme run "
                     "(comma-separated)")
     args = ap.parse_args()

@@ -35,7 +35,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "locate_events", "speed_limit",
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -126,6 +126,9 @@ class TimeSpec:
     scheme: str = "rk2"
     tol: float = 0.2  # rk2: largest error indicator per sub-step, a; 0 = fixed steps dt
     cluster_radius: float = 0.0  # rk2: cells within it set the local mobility gain, a; 0 = off
+    # a cell farther than cluster_radius from every analytic body sums its gain over its
+    # distance to the nearest body, up to this (a); None: cluster_radius everywhere
+    cluster_radius_max: float | None = None
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
     speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;
     # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)
@@ -353,6 +356,12 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     tol = _num(tm.get("tol", TimeSpec.tol), "time.tol", nonneg=True)
     crad = _num(tm.get("cluster_radius", TimeSpec.cluster_radius), "time.cluster_radius",
                 nonneg=True)
+    crmax = None
+    if "cluster_radius_max" in tm:
+        crmax = _num(tm["cluster_radius_max"], "time.cluster_radius_max", nonneg=True)
+        if crmax < crad:
+            raise InputError("time.cluster_radius_max",
+                             f"must be >= time.cluster_radius = {crad:g}, got {crmax:g}")
     locate = tm.get("locate_events", TimeSpec.locate_events)
     if not isinstance(locate, bool):
         raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
@@ -370,6 +379,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if not isinstance(tracers, bool):
         raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
+                         cluster_radius_max=crmax,
                          locate_events=locate, speed_limit=vlim, local=local, local_stages=stages,
                          tracer_substeps=tracers)
 

@@ -1057,16 +1057,53 @@ def test_cluster_gain_bound_is_the_pair_sum():
     L = np.array([30.0, 10.0, 12.0])
     p = rng.uniform(0.0, 1.0, (400, 3)) * L
     p[:40] = p[40:80] + rng.normal(0.0, 0.8, (40, 3))  # overlapping pairs (< 2a) too
-    rc, a = 4.0, 1.0
-    out = np.zeros(len(p))
-    _rpy_row_bound(p, a, rc, L[1], L[2], out)
+    a = 1.0
     d = p[None] - p[:, None]
     d[..., 1:] -= L[1:] * np.rint(d[..., 1:] / L[1:])
     r = np.sqrt(np.einsum("ijk,ijk->ij", d, d))
     with np.errstate(divide="ignore"):
         term = np.where(r < 2 * a, 1 - 3 * r / (16 * a), 0.75 * a / r * (2 - 4 * a * a / (3 * r * r)))
-    want = np.where((r < rc) & ~np.eye(len(p), dtype=bool), term, 0.0).sum(axis=1)
-    assert np.abs(out - want).max() < 1e-12 * want.max() and (r[:40, 40:80] < 2 * a).any()
+    # one radius for all rows, and a radius per row (time.cluster_radius_max)
+    for rcs in (np.full(len(p), 4.0), rng.uniform(2.0, 6.0, len(p))):
+        out = np.zeros(len(p))
+        _rpy_row_bound(p, a, rcs, L[1], L[2], out)
+        want = np.where((r < rcs[:, None]) & ~np.eye(len(p), dtype=bool), term, 0.0).sum(axis=1)
+        assert np.abs(out - want).max() < 1e-12 * want.max() and (r[:40, 40:80] < 2 * a).any()
+
+
+def test_cluster_radius_max_follows_the_wall_distance():
+    """time.cluster_radius_max: a bonded cell sums its gain within clip(distance to the nearest
+    pillar, cluster_radius, cluster_radius_max); equal to cluster_radius it changes nothing."""
+    from pbem.bem.solver import build_green
+    from pbem.cells.rpy import cluster_row_bound
+    from pbem.cells.state import RunState
+    from pbem.cells.walls import nearest_wall
+
+    def gain(extra):
+        raw = {"domain": {"box": [40.0, 10.0, 10.0], "flow": [1.0, 0.0, 0.0]}, "ewald": {"tol": 1e-4},
+               "bodies": [PILLAR], "cells": {"radius": 1.0},
+               "adhesion": {"k": 10.0, "c": 20.0, "r_ad": 2.5, "r_det": 12.0},
+               "time": {"t_end": 1.0, "dt": 0.1, "cluster_radius": 2.0, **extra}, "output": {"every": 1.0}}
+        sc = parse_scene(raw)
+        dyn = Dynamics(sc, CoupledFlow(sc, sums=PointSums(build_green(sc), 1e-4)))
+        return sc, dyn.integrator.cluster_gain(st)
+
+    rng = np.random.default_rng(5)
+    pos = np.column_stack([rng.uniform(13.0, 30.0, 120), rng.uniform(0, 10, 120), rng.uniform(0, 10, 120)])
+    n = len(pos)
+    cells = C.CellSet(np.arange(n), pos, np.full(n, C.BONDED, np.int8), n)
+    st = RunState(0, cells, C.BondSet(np.array([[0, 1]]), np.array([2.0]), np.zeros(1)),
+                  np.random.default_rng(0))
+    sc, g0 = gain({})
+    assert np.array_equal(gain({"cluster_radius_max": 2.0})[1], g0)
+    _, g = gain({"cluster_radius_max": 6.0})
+    dist = nearest_wall(sc.bodies, pos, sc.box)[0]
+    row = np.zeros(n)
+    cluster_row_bound(pos, 1.0, np.clip(dist, 2.0, 6.0), 10.0, 10.0, row)
+    assert np.array_equal(g, np.maximum(1.0, 0.6 * (1.0 + row)))
+    near = dist <= 2.0
+    assert near.any() and (~near).any()
+    assert np.array_equal(g[near], g0[near]) and (g[~near] >= g0[~near]).all() and (g > g0).any()
 
 
 def test_ros2_stiff_limit_stability_bound():

@@ -134,6 +134,7 @@ def dyn(**kw):
     (lambda s: s["time"].update(tol=-0.1), "time.tol"),
     (lambda s: s["time"].update(tol="big"), "time.tol"),
     (lambda s: s["time"].update(cluster_radius=-1.0), "time.cluster_radius"),
+    (lambda s: s["time"].update(cluster_radius=4.0, cluster_radius_max=3.0), "time.cluster_radius_max"),
     (lambda s: s["time"].update(scheme="implicit"), "time.scheme"),
     (lambda s: s["time"].update(local="rk4"), "time.local"),
     (lambda s: s["time"].update(local_stages=1), "time.local_stages"),

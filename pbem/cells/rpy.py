@@ -22,16 +22,17 @@ drop_stale(__file__, "periodic.py")  # the kernels compile periodic.wrap into th
 
 
 @njit(cache=True, parallel=True)
-def cluster_row_bound(p, a, rc, Ly, Lz, out):
-    """Fill out (n,) with sum over j != i within rc of |M_ij| 6 pi a for RPY (free space).
+def cluster_row_bound(p, a, rcs, Ly, Lz, out):
+    """Fill out (n,) with sum over j != i within rcs[i] of |M_ij| 6 pi a for RPY (free space).
 
-    Candidates come from a window of width 2 rc in x (p sorted by x); each row is summed in
-    ascending j, as a double loop would.
+    rcs (n,): each row's radius. Candidates come from a window of width 2 rcs[i] in x (p
+    sorted by x); each row is summed in ascending j, as a double loop would.
     """
     n = p.shape[0]
     order = np.argsort(p[:, 0])
     xs = p[order, 0]
     for i in prange(n):
+        rc = rcs[i]
         lo = np.searchsorted(xs, p[i, 0] - rc, side="left")
         hi = np.searchsorted(xs, p[i, 0] + rc, side="right")
         js = np.empty(hi - lo, np.int64)

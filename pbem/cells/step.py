@@ -157,17 +157,26 @@ class Integrator:
         the self-mobility are: a dense cluster moved by its own flow is not. g is Gershgorin's
         bound on RPY's M over the bonded cells within time.cluster_radius, times margin (0.6
         over the 1/2): g_i = max(1, margin (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
-        "Cluster gain"). time.cluster_radius = 0: g = 1.
+        "Cluster gain"). time.cluster_radius = 0: g = 1. With time.cluster_radius_max, a cell
+        farther than cluster_radius from every body sums over its distance to the nearest one,
+        up to cluster_radius_max: a wall screens the cells' flow beyond about that distance, so
+        a cluster in open flow moves collectively over a larger extent than one on a pillar.
         """
         g = np.ones(st.cells.n)
-        rc = self.scene.time.cluster_radius
+        tm = self.scene.time
+        rc = tm.cluster_radius
         car = np.flatnonzero(st.cells.state == C.BONDED)
         if rc <= 0 or len(car) < 2:
             return g
         t0 = time.perf_counter()
         Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
         row = np.zeros(len(car))
-        cluster_row_bound(np.ascontiguousarray(st.cells.pos[car]), self.radius, rc, Ly, Lz, row)
+        pos = np.ascontiguousarray(st.cells.pos[car])
+        rcs = np.full(len(car), float(rc))
+        if tm.cluster_radius_max is not None and tm.cluster_radius_max > rc and self.bodies.any:
+            d = self.bodies.distance(pos, tm.cluster_radius_max)
+            rcs = np.clip(d, rc, tm.cluster_radius_max)
+        cluster_row_bound(pos, self.radius, rcs, Ly, Lz, row)
         g[car] = np.maximum(1.0, margin * (1.0 + row))
         self.timers["bonds_s"] += time.perf_counter() - t0
         return g

@@ -30,7 +30,7 @@ RUN_FILE = "run.h5"
 # what a restart may change: the end time, and the step control (a new trajectory from the
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
 # (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
-RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius",
+RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius", "time.cluster_radius_max",
                       "time.locate_events", "time.local", "time.local_stages",
                       "time.tracer_substeps",
                       "quadrature.cell_reuse")
