@@ -276,3 +276,19 @@ def test_fixed_sources_parameters_meet_tol():
     assert m.params.rc < ps.EwaldMeshSum(box, tol, n_src_hint=30000, n_tgt_hint=1000).params.rc
     assert _err(u, ref) <= tol, f"fixed-sources mesh error {_err(u, ref):.2e} > tol {tol:g}"
     assert np.array_equal(u, m.evaluate(src, F, tgt))
+
+
+def test_large_given_xi_meets_tol():
+    """A given xi far above the cost model's (0.7 in the paper box at tol 1e-4) still meets tol:
+    the window's width is bounded by the rounding its deconvolution amplifies (ewald._window_choice)."""
+    from pbem.bem.spectral import EwaldMeshSum
+
+    box = np.array([175.0, 50.0, 50.0])
+    rng = np.random.default_rng(0)
+    src = rng.uniform(0, 1, (300, 3)) * box
+    F = rng.normal(size=src.shape)
+    si = np.arange(len(src))
+    ref = EwaldMeshSum(box, 1e-8, n_src_hint=300, n_tgt_hint=300).evaluate(src, F, src, si)
+    for xi in (0.6, 0.7):
+        u = EwaldMeshSum(box, 1e-4, xi, n_src_hint=300, n_tgt_hint=300).evaluate(src, F, src, si)
+        assert np.abs(u - ref).max() < 1e-4 * np.abs(ref).max(), xi

@@ -259,16 +259,25 @@ def _alias_exponent(a: np.ndarray, h: np.ndarray, xi: float, kc: float) -> np.nd
     return out
 
 
+def _rounding_exponent(a: np.ndarray, xi: float, kc: float) -> np.ndarray:
+    """Return -ln of the rounding error after deconvolution: the k-space weight holds
+    exp(k^2/(2a) - k^2/(4 xi^2)) at |k| <= kc, which amplifies the grid's rounding (~1e-16)."""
+    return -math.log(1e-16) - kc * kc * np.maximum(0.0, 0.5 / a - 0.25 / (xi * xi))
+
+
 def _window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
                    support: int | None = None) -> tuple[int, float, float]:
     """Return (P, a, E): the smallest support P (or the given one) with (P + 2) exp(-E) <= eps.
 
-    E(P, a) = min(a (P h_min/2)^2, aliasing exponent(a)) is the window error exponent (see
-    the model above); a is the maximiser of E for that P on a 1% grid.
+    E(P, a) = min(a (P h_min/2)^2, aliasing exponent(a), rounding exponent(a)) is the window
+    error exponent (see the model above); a is the maximiser of E for that P on a 1% grid.
+    The rounding term matters only for a large given xi: a wide window (small a) with
+    a < 2 xi^2 turns the grid's rounding into an error of exp(kc^2 (1/2a - 1/4xi^2)) 1e-16
+    (xi = 0.7 at tol 1e-4 in the paper box gave 1e3 of max|u| without it).
     """
     hmin = float(h.min())
     a = _A_GRID / hmin ** 2
-    alias = _alias_exponent(a, h, xi, kc)
+    alias = np.minimum(_alias_exponent(a, h, xi, kc), _rounding_exponent(a, xi, kc))
     Ps = np.arange(3, _MAX_SUPPORT + 1) if support is None else np.array([int(support)])
     E = np.minimum(a[None, :] * (Ps[:, None] * hmin / 2) ** 2, alias[None, :])
     j = np.argmax(E, axis=1)
