@@ -1,7 +1,7 @@
 """The cells' own point sums (eq. 2.12's Stokeslets at the other cells) against their tolerance, on a run's state.
 
 Usage: .venv/bin/python benchmarks/cell_sum_tol.py [--file run/progress/streamers-coarse.h5]
-           [--tols 1e-5,1e-4,1e-3,1e-2]
+           [--tols 1e-5,1e-4,1e-3,1e-2] [--xis 0.3,0.4,0.5]
 
 Takes the file's checkpoint (positions; the bonded cells as sources, every cell as a
 target, the bonds' forces as in a run) and evaluates the periodic Stokeslet sum with the
@@ -9,7 +9,8 @@ sum pbem would choose at each `quadrature.cell_sum_tol` (PointSums), against the
 at 1e-8. Prints the time per evaluation (median of 5, after a warm-up), the error as a
 fraction of max|u| of the sum and of the flow speed |v_inf| = 1, and the ratio to the
 time at the first tolerance. Quadrature.cell_sum_tol unset is ewald.tol (1e-4 in the
-paper's scene).
+paper's scene). --xis: the same sum at each tolerance with these Ewald splits instead of
+the cost model's (EwaldMeshSum(box, tol, xi)), to check its choice on this clustered state.
 """
 
 from __future__ import annotations
@@ -31,6 +32,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--file", default=str(ROOT / "run/progress/streamers-coarse.h5"))
     ap.add_argument("--tols", default="1e-5,1e-4,1e-3,1e-2")
+    ap.add_argument("--xis", default="", help="comma-separated xi to try beside the cost model's")
     a = ap.parse_args()
     from pbem.bem.pointsums import PointSums
     from pbem.bem.solver import build_green
@@ -54,10 +56,15 @@ def main() -> None:
     ref = PointSums(green, 1e-8)(len(src), len(tgt)).evaluate(src, Fc, tgt, where) / (8 * np.pi)
     print(f"# {a.file}: {cells.n} cells, {len(car)} carrying force, max|F| {np.abs(Fc).max():.3g}, "
           f"max|u| of the sum {np.abs(ref).max():.3g} U")
-    print(f"{'tol':>8} {'ms':>8} {'err/max|u|':>11} {'err/U':>9} {'time ratio':>10}")
+    from pbem.bem.spectral import EwaldMeshSum
+
+    print(f"{'tol':>8} {'xi':>6} {'ms':>8} {'err/max|u|':>11} {'err/U':>9} {'time ratio':>10}")
     t_first = None
-    for tol in [float(x) for x in a.tols.split(",")]:
-        s = PointSums(green, tol)(len(src), len(tgt))
+    xis = [None] + [float(x) for x in a.xis.split(",") if x]
+    for tol, xi in [(float(t), x) for t in a.tols.split(",") for x in xis]:
+        s = (PointSums(green, tol)(len(src), len(tgt)) if xi is None
+             else EwaldMeshSum(box, tol, xi, n_src_hint=len(src), n_tgt_hint=len(tgt)))
+        shown = getattr(s, "params", None)
         s.evaluate(src, Fc, tgt, where)
         ts = []
         for _ in range(5):
@@ -67,7 +74,8 @@ def main() -> None:
         t = statistics.median(ts)
         t_first = t_first or t
         err = float(np.abs(u - ref).max())
-        print(f"{tol:8.0e} {1e3 * t:8.1f} {err / np.abs(ref).max():11.2e} {err:9.2e} {t / t_first:10.2f}")
+        xs = f"{shown.xi:.3f}" if shown is not None else "direct"
+        print(f"{tol:8.0e} {xs:>6} {1e3 * t:8.1f} {err / np.abs(ref).max():11.2e} {err:9.2e} {t / t_first:10.2f}")
 
 
 if __name__ == "__main__":
