@@ -35,7 +35,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "speed_limit",
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "swept_bonds", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -130,6 +130,9 @@ class TimeSpec:
     # distance to the nearest body, up to this (a); None: cluster_radius everywhere
     cluster_radius_max: float | None = None
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
+    # bonds also form, at the step's end, for pairs whose straight paths over the step came
+    # within r_ad, at rest length r_ad (cells.model.new_bonds): formation independent of dt
+    swept_bonds: bool = False
     speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;
     # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)
     local: str = "heun"  # rk2's local part (bonds, dashpots): Heun sub-steps, or RKC2 steps
@@ -365,6 +368,9 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     locate = tm.get("locate_events", TimeSpec.locate_events)
     if not isinstance(locate, bool):
         raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
+    swept = tm.get("swept_bonds", TimeSpec.swept_bonds)
+    if not isinstance(swept, bool):
+        raise InputError("time.swept_bonds", f"must be true or false, got {swept!r}")
     vlim = None
     if "speed_limit" in tm:
         vlim = _num(tm["speed_limit"], "time.speed_limit", positive=True)
@@ -380,7 +386,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
                          cluster_radius_max=crmax,
-                         locate_events=locate, speed_limit=vlim, local=local, local_stages=stages,
+                         locate_events=locate, swept_bonds=swept, speed_limit=vlim, local=local, local_stages=stages,
                          tracer_substeps=tracers)
 
     out = _table(raw.get("output", {}), "output")

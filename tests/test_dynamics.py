@@ -326,6 +326,64 @@ class TestLocatedEvents:
         assert st.bonds.rest[0] < 3.0 - 1e-3  # found at the end of the step past r_ad
 
 
+class TestSweptBonds:
+    """time.swept_bonds: a pair whose straight paths over a step came within r_ad bonds.
+
+    References: the closest approach of two straight paths (elementary), a brute-force search
+    over all pairs, and a free cell carried at U past a wall cell at 2.9a, which the
+    continuous law bonds and steps of 3 t* straddle.
+    """
+
+    def test_closest_approach_is_elementary(self):
+        d0 = np.array([[-5.0, 1.0, 0.0], [4.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+        d1 = np.array([[5.0, 1.0, 0.0], [5.0, 0.0, 0.0], [0.0, 2.0, 0.0]])
+        assert C.closest_approach(d0, d1) == pytest.approx([1.0, 4.0, 2.0], abs=1e-15)
+
+    def test_swept_pairs_are_the_brute_force_set(self):
+        rng = np.random.default_rng(11)
+        box = np.array([30.0, 10.0, 10.0])
+        n = 300
+        pos = rng.uniform([0, 0, 0], box, (n, 3))
+        disp = rng.normal(0.0, 0.1, (n, 3))
+        fast = rng.random(n) < 0.2
+        disp[fast] = rng.normal(0.0, 2.0, (fast.sum(), 3))  # both of swept_pairs' searches
+        got = {tuple(p) for p in C.swept_pairs(pos, disp, 3.0, box)}
+        i, j = np.triu_indices(n, 1)
+        d1 = C.separation(pos[i], pos[j], box)
+        d0 = d1 - (disp[j] - disp[i])
+        want = (np.linalg.norm(d1, axis=1) > 3.0) & (C.closest_approach(d0, d1) < 3.0)
+        assert want.sum() > 20
+        assert got == set(zip(i[want].tolist(), j[want].tolist()))
+
+    @pytest.mark.parametrize("swept", [False, True])
+    def test_a_grazing_pass_bonds_at_any_step_when_swept(self, swept):
+        def run(dt):
+            sc = override(bond_scene(r0=50.0, dt=dt, t_end=6.0), "time.swept_bonds", swept)
+            dyn, st = make(sc)
+            st.cells.pos[1] = [-4.5, 2.9, 0.0]  # free, at U = 1: nearest the wall cell at t = 4.5
+            run_steps(dyn, st, int(round(6.0 / dt)))
+            return st
+
+        fine = run(0.05)  # the continuous law: bonded
+        assert fine.bonds.m == 1
+        coarse = run(3.0)  # at t = 3 and 6 the cell is 3.26a off: both ends beyond r_ad
+        assert coarse.bonds.m == (1 if swept else 0)
+        if swept:  # unstressed at its length at the step's end, as every new bond
+            assert coarse.bonds.rest[0] == pytest.approx(math.hypot(1.5, 2.9), abs=1e-12)
+
+    def test_a_pair_found_within_r_ad_bonds_as_without_the_sweep(self):
+        """A cell that drifts onto a wall cell (r_ad crossed at t = 3.03): the same bond either way."""
+        got = []
+        for swept in (False, True):
+            sc = override(bond_scene(r0=-6.03, dt=0.2, t_end=5.0), "time.swept_bonds", swept)
+            dyn, st = make(sc)
+            run_steps(dyn, st, 25)
+            assert st.bonds.m == 1
+            got.append((st.bonds.rest[0], st.cells.pos[1].copy()))
+        assert got[0][0] == got[1][0] and np.array_equal(got[0][1], got[1][1])
+        assert got[0][0] < 3.0 - 0.1  # found at the end of the step past r_ad, 0.17a closer
+
+
 class TestThresholds:
     """Bonds form within r_ad (one of the pair producing EPS) and break beyond r_det."""
 
@@ -397,14 +455,14 @@ class TestThresholds:
 
 
 def box_scene(t_end=20.0, rate=4.0, dt=0.1, bodies=(), place=(), seed=3, box=(20.0, 10.0, 10.0),
-              locate=False, quadrature=None, scheme="rk2", k=10.0):
+              locate=False, quadrature=None, scheme="rk2", k=10.0, swept=False):
     """A periodic box with influx; scheme "rk2-rkc" is rk2 with time.local = "rkc"."""
     tm = {"scheme": "rk2", "local": "rkc"} if scheme == "rk2-rkc" else {"scheme": scheme}
     raw = {"domain": {"box": list(box), "flow": [1.0, 0.0, 0.0]},
            "ewald": {"tol": 1e-5},
            "cells": {"radius": 1.0, "influx_rate": rate, "seed": seed, "place": list(place)},
            "adhesion": {"k": k, "c": 50.0, "r_ad": 3.0, "r_det": 6.0},
-           "time": {"t_end": t_end, "dt": dt, "locate_events": locate, **tm},
+           "time": {"t_end": t_end, "dt": dt, "locate_events": locate, "swept_bonds": swept, **tm},
            "output": {"every": 1.0, "checkpoint_every": 5.0}}
     if quadrature:
         raw["quadrature"] = dict(quadrature)
@@ -487,16 +545,17 @@ def _assert_same_run(full, half):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("locate", [False, True])
-def test_restart_is_bit_for_bit(tmp_path, locate):
+@pytest.mark.parametrize("locate, swept", [(False, False), (True, False), (False, True)])
+def test_restart_is_bit_for_bit(tmp_path, locate, swept):
     """Stop at t = 10, restart to 20: identical snapshots and series to a run never stopped."""
     place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
              {"position": [8.0, 3.0, 4.0], "state": "wall"}]
     full = tmp_path / "full"
     half = tmp_path / "half"
-    run_dynamic(box_scene(t_end=20.0, place=place, locate=locate), full, progress=lambda m: None)
-    run_dynamic(box_scene(t_end=10.0, place=place, locate=locate), half, progress=lambda m: None)
-    run_dynamic(box_scene(t_end=20.0, place=place, locate=locate), half, restart=half / "run.h5",
+    kw = {"place": place, "locate": locate, "swept": swept}
+    run_dynamic(box_scene(t_end=20.0, **kw), full, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=10.0, **kw), half, progress=lambda m: None)
+    run_dynamic(box_scene(t_end=20.0, **kw), half, restart=half / "run.h5",
                 progress=lambda m: None)
     sa = _assert_same_run(full, half)
     assert sa["n_bonds"].max() > 0  # the run did exercise bonds

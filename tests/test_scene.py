@@ -150,6 +150,7 @@ def dyn(**kw):
     (lambda s: (s["time"].update(scheme="ros2"), s["cells"].update(contact=1e3, contact_distance=0.0)),
      "cells.contact_distance"),
     (lambda s: s["time"].update(locate_events="yes"), "time.locate_events"),
+    (lambda s: s["time"].update(swept_bonds=1), "time.swept_bonds"),
     (lambda s: s["adhesion"].update(pairs="all"), "adhesion.pairs"),
     (lambda s: s["adhesion"].update(wall_capture=1), "adhesion.wall_capture"),
     (lambda s: s["cells"]["place"][0].update(position=[25.0, 25.0, 3.0]), "cells.place[0].position"),

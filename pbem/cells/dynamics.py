@@ -47,8 +47,11 @@ class Dynamics:
 
     def events(self, st: RunState) -> dict:
         """Apply the between-step events at the new time; return their counts."""
-        ev = self.step_events.apply(st, self.integrator.take_pending())
         it = self.integrator
+        disp = None
+        if self.scene.time.swept_bonds and not it.wall_adhesion:
+            disp = it.velocity_of(st.cells.ids) * it.dt
+        ev = self.step_events.apply(st, it.take_pending(), disp)
         if ev.get("upstream") and it.warn is not None and not self.upstream_warned:
             self.upstream_warned = True
             cid, p = self.step_events.first_upstream

@@ -99,10 +99,12 @@ class Events:
         self.timers: dict[str, float] = defaultdict(float)
         self.first_upstream = None  # (id, position) of the first cell that left through x = 0
 
-    def apply(self, st: RunState, located: dict | None = None) -> dict:
+    def apply(self, st: RunState, located: dict | None = None, disp: np.ndarray | None = None) -> dict:
         """Apply the between-step events at the state's time; return their counts.
 
-        located: the counts of the bond events already applied within the step (Integrator.take_pending).
+        located: the counts of the bond events already applied within the step (Integrator.take_pending);
+        disp: each cell's displacement (n, 3) over the step (time.swept_bonds: bonds also form
+        for pairs whose paths came within r_ad, model.new_bonds).
         """
         t0 = time.perf_counter()
         cells, bonds, box = st.cells, st.bonds, self.box
@@ -112,11 +114,15 @@ class Events:
         mob = cells.state != C.WALL
         if analytic and mob.any():
             p, k = push_out(analytic, cells.pos[mob], box, self.radius)
+            if disp is not None:
+                disp[mob] += p - cells.pos[mob]
             cells.pos[mob] = p
             ev["pushed"] = k
             st.n_pushed += k
         if meshed is not None and mob.any():
             p, k = push_out_mesh(meshed, cells.pos[mob], box, self.radius)
+            if disp is not None:
+                disp[mob] += p - cells.pos[mob]
             cells.pos[mob] = p
             ev["pushed"] += k
             st.n_pushed += k
@@ -134,6 +140,8 @@ class Events:
             if gone.any():
                 gone_ids = cells.ids[gone]
                 cells.keep(~gone)
+                if disp is not None:
+                    disp = disp[~gone]
                 if bonds.m:
                     bonds.keep(~np.isin(bonds.pairs, gone_ids).any(axis=1))
                 ev["left"] = int(gone.sum())
@@ -151,7 +159,7 @@ class Events:
             C.update_states(cells, bonds)
             if self.ad.wall_capture:
                 ev["captured"] = self.capture(cells, np.flatnonzero(cells.state != C.WALL))
-            pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs)
+            pairs, rest = C.new_bonds(cells, bonds, self.ad.r_ad, box, self.ad.pairs, disp)
             if len(pairs):
                 bonds.add(pairs, rest)
                 ev["formed"] += len(pairs)

@@ -200,10 +200,19 @@ def drop_pairs(ids: np.ndarray, other: np.ndarray, next_id: int) -> np.ndarray:
 
 
 def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
-              pairs: str = "eps") -> tuple[np.ndarray, np.ndarray]:
+              pairs: str = "eps", disp: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Return (ids (k, 2), rest (k,)) of the bonds that form now (§2.3): pairs within r_ad
-    that are not bonded yet and may bond (may_bond)."""
+    that are not bonded yet and may bond (may_bond).
+
+    disp: each cell's displacement (n, 3) over the step just taken (time.swept_bonds). Then a
+    pair whose straight paths over the step came within r_ad bonds too (swept_pairs). The
+    rest length is the distance now for every new bond, so that a bond forms unstressed:
+    rest r_ad for a pair that crossed within the step would be the continuous law's, but
+    its kick at the next step doubles the sub-steps of a streamer run (docs/journal.md).
+    """
     p = candidate_pairs(cells.pos, r_ad, box)
+    if disp is not None:
+        p = np.unique(np.concatenate([p, swept_pairs(cells.pos, disp, r_ad, box)]), axis=0)
     if len(p) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs)]
@@ -213,6 +222,58 @@ def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
         ids, p = ids[new], p[new]
     _, r = bond_geometry(cells.pos, p, box)
     return ids, r
+
+
+def closest_approach(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
+    """Return the least length (k,) of d0 + s (d1 - d0) over s in [0, 1], for vectors d0, d1 (k, 3)."""
+    e = d1 - d0
+    ee = np.einsum("ij,ij->i", e, e)
+    s = np.clip(-np.einsum("ij,ij->i", d0, e) / np.where(ee > 0, ee, 1.0), 0.0, 1.0)
+    c = d0 + s[:, None] * e
+    return np.sqrt(np.einsum("ij,ij->i", c, c))
+
+
+def swept_pairs(pos: np.ndarray, disp: np.ndarray, r_ad: float, box,
+                slow: float = 0.25) -> np.ndarray:
+    """Return the row pairs (p, 2) beyond r_ad now whose straight paths over the step came within it.
+
+    pos (n, 3) are the step's end positions and disp (n, 3) each cell's displacement over it,
+    so a pair's separation went linearly from d1 - (disp_j - disp_i) to d1. The candidates
+    are found about the paths' midpoints m: a pair's least distance is at least |m_j - m_i|
+    - (h_i + h_j), h the half displacements; cells with h <= slow (a) among themselves within
+    r_ad + 2 slow, each faster cell against all within r_ad + h_i + max h.
+    """
+    from scipy.spatial import cKDTree
+
+    n = len(pos)
+    if n < 2:
+        return np.zeros((0, 2), np.int64)
+    h = 0.5 * np.sqrt(np.einsum("ij,ij->i", disp, disp))
+    mid = pos - 0.5 * disp
+    p = [candidate_pairs(mid, r_ad + 2.0 * slow, box)]
+    fast = np.flatnonzero(h > slow)
+    if len(fast):
+        if box is None:
+            q, size = mid, None
+        else:  # as candidate_pairs: y, z periodic, x's period beyond any separation
+            lx = 4.0 * (box[0] + np.ptp(mid[:, 0]) + r_ad + 4.0 * float(h.max()))
+            q = np.column_stack([np.mod(mid[:, 0] - mid[:, 0].min(), lx),
+                                 np.mod(mid[:, 1], box[1]), np.mod(mid[:, 2], box[2])])
+            q[:, 1] = np.where(q[:, 1] >= box[1], 0.0, q[:, 1])
+            q[:, 2] = np.where(q[:, 2] >= box[2], 0.0, q[:, 2])
+            size = [lx, box[1], box[2]]
+        tree = cKDTree(q, boxsize=size)
+        hits = tree.query_ball_point(q[fast], r_ad + h[fast] + float(h.max()))
+        i = np.repeat(fast, [len(x) for x in hits])
+        j = np.concatenate([np.asarray(x, np.int64) for x in hits]) if len(i) else np.zeros(0, np.int64)
+        f = np.column_stack([np.minimum(i, j), np.maximum(i, j)])
+        p.append(f[f[:, 0] != f[:, 1]])
+    p = np.unique(np.concatenate(p).astype(np.int64), axis=0)
+    if len(p) == 0:
+        return np.zeros((0, 2), np.int64)
+    d1, r1 = bond_geometry(pos, p, box)
+    d0 = d1 - (disp[p[:, 1]] - disp[p[:, 0]])
+    return p[(r1 > r_ad) & (closest_approach(d0, d1) < r_ad)]
 
 
 def update_states(cells: CellSet, bonds: BondSet) -> None:
