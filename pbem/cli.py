@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
                    help="pillar rows staggered by half a pitch (default) or aligned")
     s.add_argument("--variant", default="coarse", choices=["coarse", "full"],
                    help="coarse (quick) or full (the paper's resolution)")
+    s.add_argument("--step", default="record", choices=["record", "fast"],
+                   help="the cells' time stepping: the run of record's (rk2, dt 0.05) or the "
+                        "fast one (rk2 with RKC2 bonds at dt 0.5 under time.tol; docs/dynamics.md)")
     s.add_argument("--no-cells", action="store_true",
                    help="the pillars and the flow only, without §3.1's cells, bonds and time "
                         "(a static solve)")
@@ -159,7 +162,7 @@ def main(argv: list[str] | None = None) -> int:
 
             try:
                 sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant,
-                                                  cells=not args.no_cells))
+                                                  cells=not args.no_cells, step=args.step))
                 sys.stdout.flush()
             except BrokenPipeError:  # e.g. `pbem scene paper | head`
                 sys.stderr.close()

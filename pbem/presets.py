@@ -64,14 +64,35 @@ def paper_bodies(layout: str = "staggered") -> list[dict[str, Any]]:
     return out
 
 
-def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: bool = True) -> str:
+# the time stepping of the §3.1 scene (`pbem scene paper --step`): "record" is the run of
+# record's (rk2, dt 0.05); "fast" is rk2 with RKC2 bond steps at dt 0.5 under time.tol, the
+# cluster gain over the wall distance, bonds along the step's paths and the near-wall and
+# blob memo, ~13x the record's rate at its statistics (docs/journal.md, 2026-12-22)
+PAPER_STEPS = {
+    "record": ["[time]", "t_end = 1600.0", "dt = 0.05", 'scheme = "rk2"',
+               "cluster_radius = 4.0          # the clogged gaps' dense clusters (docs/dynamics.md)"],
+    "fast": ["[quadrature]", "cell_reuse = 0.1              # near-wall and blob rows kept per 0.1a cube",
+             "", "[time]", "t_end = 1600.0",
+             "dt = 0.5                      # the largest step; time.tol halves it where needed",
+             'scheme = "rk2"', 'local = "rkc"                 # the bonds by RKC2 steps',
+             "local_stages = 64", "tol = 0.5",
+             "cluster_radius = 4.0          # the clogged gaps' dense clusters (docs/dynamics.md)",
+             "cluster_radius_max = 8.0      # over the wall distance for cells in open flow",
+             "swept_bonds = true            # bonds along the step's paths, not only at its end"],
+}
+
+
+def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: bool = True,
+                     step: str = "record") -> str:
     """Return the paper's scene (§2.1, with §3.1's cells unless cells=False) as TOML text.
 
-    variant 'full' is the paper's resolution.
+    variant 'full' is the paper's resolution; step: PAPER_STEPS' time stepping of the cells.
     """
 
     if variant not in ("coarse", "full"):
         raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")
+    if step not in PAPER_STEPS:
+        raise InputError("step", f"must be one of {', '.join(PAPER_STEPS)}, got {step!r}")
     size, tol = (PAPER_MESH_SIZE, EWALD_TOL) if variant == "full" else (3.0, 1e-4)
     lines = [
         f"# The paper's pillar array (seed paper §2.1, Fig. 1), layout = {layout!r}, variant = {variant!r}.",
@@ -111,11 +132,7 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: 
         "r_det = 12.0",
         "r_ad_wall = 1.0               # Appendix A.1",
         "",
-        "[time]",
-        "t_end = 1600.0",
-        "dt = 0.05",
-        'scheme = "rk2"',
-        "cluster_radius = 4.0          # the clogged gaps' dense clusters (docs/dynamics.md)",
+        *PAPER_STEPS[step],
         "",
         "[output]",
         "every = 1.0                   # snapshot and series interval (t*)",

@@ -89,6 +89,13 @@ def test_scene_paper_roundtrip(tmp_path):
     a, t, c = sc.adhesion, sc.time, sc.cells
     assert (a.k, a.c, a.r_ad, a.r_det, t.t_end) == (100.0, 1000.0, 3.0, 12.0, 1600.0)
     assert c.wall_adherent == 100 and c.influx_rate == 4.0
+    assert (t.dt, t.scheme, t.local, t.tol, t.swept_bonds) == (0.05, "rk2", "heun", 0.2, False)
+    r = run("scene", "paper", "--step", "fast")
+    p.write_text(r.stdout)
+    f = load_scene(p)  # the same scene but its step: rk2-rkc at dt 0.5 (docs/dynamics.md)
+    assert (f.time.dt, f.time.local, f.time.tol, f.time.swept_bonds) == (0.5, "rkc", 0.5, True)
+    assert (f.time.cluster_radius_max, f.quad.cell_reuse) == (8.0, 0.1)
+    assert (f.adhesion, f.cells, f.bodies, f.time.t_end) == (a, c, sc.bodies, t.t_end)
     r = run("scene", "paper", "--no-cells")
     p.write_text(r.stdout)
     assert r.returncode == 0 and not load_scene(p).dynamic

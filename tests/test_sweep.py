@@ -120,7 +120,7 @@ def test_paper_scene_and_toml_round_trip(tmp_path):
     p.write_text('scene = "paper"\nvariant = "coarse"\nseeds = [1]\n'
                  '[vary]\n"adhesion.r_det" = [6.0, 18.0]\n[override]\n"time.t_end" = 40.0\n')
     sw = S.load_sweep(p)
-    assert sw.source == "paper (coarse, staggered)" and len(sw.runs) == 2
+    assert sw.source == "paper (coarse, staggered, step record)" and len(sw.runs) == 2
     for r in sw.runs:
         assert tomllib.loads(dump_toml(r.raw, "a header\nin two lines")) == r.raw
     assert len(sw.runs[0].scene.bodies) == 6
@@ -131,6 +131,8 @@ BAD = {  # SWEEP.toml text -> the key its one-line error names
     "no_scene": ('seeds = [1]\n', "scene"),
     "scene_missing": ('scene = "nope.toml"\n', "scene"),
     "variant_without_paper": ('scene = "base.toml"\nvariant = "full"\n', "variant"),
+    "step_without_paper": ('scene = "base.toml"\nstep = "fast"\n', "step"),
+    "step_unknown": ('scene = "paper"\nstep = "quick"\n', "step"),
     "seeds_empty": ('scene = "base.toml"\nseeds = []\n', "seeds"),
     "seeds_repeat": ('scene = "base.toml"\nseeds = [1, 1]\n', "seeds"),
     "seeds_float": ('scene = "base.toml"\nseeds = [1.5]\n', "seeds"),

@@ -24,7 +24,7 @@ from typing import Any, Callable, Iterator
 from pbem.errors import BlowUp, InputError, SolverError
 from pbem.scene import Scene, dump_toml, override, parse_scene
 
-SWEEP_KEYS = {"scene", "variant", "layout", "seeds", "vary", "case", "override", "cluster"}
+SWEEP_KEYS = {"scene", "variant", "layout", "step", "seeds", "vary", "case", "override", "cluster"}
 CLUSTER_KINDS = ("local", "slurm", "pbs")
 CLUSTER_KEYS = {"kind", "workers", "jobs", "cores", "processes", "memory", "walltime", "queue",
                 "account", "interface", "prologue"}
@@ -55,7 +55,7 @@ class Sweep:
     """A parsed SWEEP.toml: the base scene (after [override]), the result columns and the runs."""
 
     path: Path
-    source: str                  # the scene file, or "paper (variant, layout)"
+    source: str                  # the scene file, or "paper (variant, layout, step S)"
     base: Scene
     keys: list[str]              # the varied keys: one results column each
     runs: list[RunSpec]
@@ -110,7 +110,7 @@ def _flat(d: dict, what: str) -> dict[str, Any]:
 
 def _base_scene(raw: dict, base_dir: Path) -> tuple[dict, str, Path]:
     """Return (the base scene's TOML dict, its description, the folder its paths are relative to)."""
-    from pbem.presets import paper_scene_toml
+    from pbem.presets import PAPER_STEPS, paper_scene_toml
 
     if "scene" not in raw:
         raise InputError("scene", 'missing: a scene file (relative to SWEEP.toml) or "paper"')
@@ -124,9 +124,12 @@ def _base_scene(raw: dict, base_dir: Path) -> tuple[dict, str, Path]:
             raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")
         if layout not in ("staggered", "aligned"):
             raise InputError("layout", f"must be 'staggered' or 'aligned', got {layout!r}")
-        return (tomllib.loads(paper_scene_toml(layout=layout, variant=variant)),
-                f"paper ({variant}, {layout})", base_dir)
-    for k in ("variant", "layout"):
+        step = raw.get("step", "record")
+        if step not in PAPER_STEPS:
+            raise InputError("step", f"must be one of {', '.join(PAPER_STEPS)}, got {step!r}")
+        return (tomllib.loads(paper_scene_toml(layout=layout, variant=variant, step=step)),
+                f"paper ({variant}, {layout}, step {step})", base_dir)
+    for k in ("variant", "layout", "step"):
         if k in raw:
             raise InputError(k, 'only with scene = "paper"')
     p = Path(name) if Path(name).is_absolute() else base_dir / name
