@@ -131,7 +131,8 @@ class TimeSpec:
     cluster_radius_max: float | None = None
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
     # bonds also form, at the step's end, for pairs whose straight paths over the step came
-    # within r_ad, at rest length r_ad (cells.model.new_bonds): formation independent of dt
+    # within r_ad, unstressed at their length then (cells.model.new_bonds): formation
+    # that does not depend on how often it is looked for
     swept_bonds: bool = False
     speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;
     # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)

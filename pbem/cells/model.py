@@ -150,23 +150,27 @@ def contact_forces(pos: np.ndarray, rows: np.ndarray, dist: float, k: float, box
     return net_forces(len(pos), rows, d, r, contact_tension(r, dist, k))
 
 
-def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
-    """Return all row pairs (p, 2), p[:, 0] < p[:, 1], closer than r_max (y, z periodic)."""
+def cell_tree(pos: np.ndarray, reach: float, box):
+    """Return (cKDTree of pos (n, 3) with y, z periodic, its coordinates (n, 3)) for searches up to reach."""
     from scipy.spatial import cKDTree
 
+    if box is None:
+        return cKDTree(pos), pos
+    # x is not periodic for cells: a period far beyond any separation disables its wrap
+    lx = 4.0 * (box[0] + np.ptp(pos[:, 0]) + reach)
+    q = np.column_stack([np.mod(pos[:, 0] - pos[:, 0].min(), lx),
+                         np.mod(pos[:, 1], box[1]), np.mod(pos[:, 2], box[2])])
+    # cKDTree needs coordinates strictly below the period
+    q[:, 1] = np.where(q[:, 1] >= box[1], 0.0, q[:, 1])
+    q[:, 2] = np.where(q[:, 2] >= box[2], 0.0, q[:, 2])
+    return cKDTree(q, boxsize=[lx, box[1], box[2]]), q
+
+
+def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
+    """Return all row pairs (p, 2), p[:, 0] < p[:, 1], closer than r_max (y, z periodic)."""
     if len(pos) < 2:
         return np.zeros((0, 2), np.int64)
-    if box is None:
-        tree = cKDTree(pos)
-    else:
-        # x is not periodic for cells: a period far beyond any separation disables its wrap
-        lx = 4.0 * (box[0] + np.ptp(pos[:, 0]) + r_max)
-        q = np.column_stack([np.mod(pos[:, 0] - pos[:, 0].min(), lx),
-                             np.mod(pos[:, 1], box[1]), np.mod(pos[:, 2], box[2])])
-        # cKDTree needs coordinates strictly below the period
-        q[:, 1] = np.where(q[:, 1] >= box[1], 0.0, q[:, 1])
-        q[:, 2] = np.where(q[:, 2] >= box[2], 0.0, q[:, 2])
-        tree = cKDTree(q, boxsize=[lx, box[1], box[2]])
+    tree, _ = cell_tree(pos, r_max, box)
     p = tree.query_pairs(r_max, output_type="ndarray").astype(np.int64)
     if len(p) == 0:
         return np.zeros((0, 2), np.int64)
@@ -243,8 +247,6 @@ def swept_pairs(pos: np.ndarray, disp: np.ndarray, r_ad: float, box,
     - (h_i + h_j), h the half displacements; cells with h <= slow (a) among themselves within
     r_ad + 2 slow, each faster cell against all within r_ad + h_i + max h.
     """
-    from scipy.spatial import cKDTree
-
     n = len(pos)
     if n < 2:
         return np.zeros((0, 2), np.int64)
@@ -253,16 +255,7 @@ def swept_pairs(pos: np.ndarray, disp: np.ndarray, r_ad: float, box,
     p = [candidate_pairs(mid, r_ad + 2.0 * slow, box)]
     fast = np.flatnonzero(h > slow)
     if len(fast):
-        if box is None:
-            q, size = mid, None
-        else:  # as candidate_pairs: y, z periodic, x's period beyond any separation
-            lx = 4.0 * (box[0] + np.ptp(mid[:, 0]) + r_ad + 4.0 * float(h.max()))
-            q = np.column_stack([np.mod(mid[:, 0] - mid[:, 0].min(), lx),
-                                 np.mod(mid[:, 1], box[1]), np.mod(mid[:, 2], box[2])])
-            q[:, 1] = np.where(q[:, 1] >= box[1], 0.0, q[:, 1])
-            q[:, 2] = np.where(q[:, 2] >= box[2], 0.0, q[:, 2])
-            size = [lx, box[1], box[2]]
-        tree = cKDTree(q, boxsize=size)
+        tree, q = cell_tree(mid, r_ad + 4.0 * float(h.max()), box)
         hits = tree.query_ball_point(q[fast], r_ad + h[fast] + float(h.max()))
         i = np.repeat(fast, [len(x) for x in hits])
         j = np.concatenate([np.asarray(x, np.int64) for x in hits]) if len(i) else np.zeros(0, np.int64)
