@@ -34,7 +34,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
                "wall_adherent_dt", "place"}
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
-BOND_PAIRS = ("eps", "free-eps")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
+BOND_PAIRS = ("eps", "free-eps", "wall-path")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
 _TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "swept_bonds", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
@@ -112,7 +112,8 @@ class AdhesionSpec:
     r_det: float = 12.0                 # and break beyond this one (a)
     r_ad_wall: float = 1.0              # Appendix A.1: a flowing cell this close to a wall sticks
     pairs: str = "eps"                  # "eps": any pair with a wall or bonded cell bonds;
-                                        # "free-eps": only a free cell with one (capture only)
+                                        # "free-eps": only a free cell with one (capture only);
+                                        # "wall-path": any pair with a cell joined to a wall
     wall_capture: bool = False          # Fig. 8a: any cell within r_ad_wall of a wall sticks to it
                                         # during the run too (not only in the A.1 pre-run)
 

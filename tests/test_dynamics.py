@@ -411,9 +411,11 @@ class TestThresholds:
         assert [tuple(p) for p in st.bonds.pairs] == [(0, 1), (1, 2)]
         assert np.isin(st.connected, [1, 2]).all() and len(st.connected) == 2
 
-    @pytest.mark.parametrize("pairs, bonded_pair_bonds", [("eps", True), ("free-eps", False)])
+    @pytest.mark.parametrize("pairs, bonded_pair_bonds",
+                             [("eps", True), ("free-eps", False), ("wall-path", True)])
     def test_which_pairs_bond(self, pairs, bonded_pair_bonds):
-        """Two bonded cells that come within r_ad bond under "eps" only; capture under both."""
+        """Two bonded cells that come within r_ad bond under "eps" and "wall-path" (both are
+        joined to a wall), not "free-eps"; capture under all three."""
         from pbem.scene import override
 
         # wall cells at y = 0 and y = 6, each holding one cell (2.5a and 2.2a off), 5a apart
@@ -430,6 +432,26 @@ class TestThresholds:
         dyn.events(st)
         got = {tuple(p) for p in st.bonds.pairs}
         assert {(1, 4), (3, 4)} <= got and (0, 4) in got  # captured by everything within r_ad
+
+    @pytest.mark.parametrize("pairs, piece_recruits", [("eps", True), ("wall-path", False)])
+    def test_a_broken_off_piece_recruits(self, pairs, piece_recruits):
+        """A piece that lost its wall (two cells bonded to each other only) captures a free cell
+        under "eps" and not under "wall-path"; a wall-connected cell captures under both."""
+        from pbem.scene import override
+
+        # wall - 0: cell 1 2.5a off; cells 2, 3 a free pair 40a away, bonded to each other
+        extra = [{"position": [40.0, 0.0, 0.0], "state": "free"},
+                 {"position": [42.0, 0.0, 0.0], "state": "free"}]
+        dyn, st = make(override(bond_scene(r0=2.5, extra_cells=extra), "adhesion.pairs", pairs))
+        st.bonds.add(np.array([[2, 3]]), np.array([2.0]))
+        C.update_states(st.cells, st.bonds)
+        assert list(st.cells.state) == [C.WALL, C.BONDED, C.BONDED, C.BONDED]
+        assert list(C.recruiters(st.cells, st.bonds)) == [True, True, False, False]
+        st.cells.add(np.array([[41.0, 2.0, 0.0], [2.5, 1.0, 1.0]]), C.FREE)  # ids 4 and 5
+        dyn.events(st)
+        got = {tuple(p) for p in st.bonds.pairs}
+        assert ((2, 4) in got and (3, 4) in got) == piece_recruits
+        assert (1, 5) in got and (0, 5) in got
 
     def test_drop_pairs_is_the_set_difference(self):
         """drop_pairs keeps, in order, exactly the pairs not in the other list (keys distinct)."""

@@ -39,8 +39,9 @@ def bond_events(st: RunState, brk: np.ndarray, form: np.ndarray, ad, box) -> tup
     if len(form):  # the located pairs, a rounding away from r_ad; still allowed to bond
         extra = C.drop_pairs(C.drop_pairs(form, pairs, cells.next_id), bonds.pairs,
                              cells.next_id)
-        si, sj = cells.state[cells.rows(extra[:, 0])], cells.state[cells.rows(extra[:, 1])]
-        extra = extra[C.may_bond(si, sj, ad.pairs)]
+        ri, rj = cells.rows(extra[:, 0]), cells.rows(extra[:, 1])
+        c = C.recruiters(cells, bonds) if ad.pairs == "wall-path" else np.zeros(cells.n, bool)
+        extra = extra[C.may_bond(cells.state[ri], cells.state[rj], ad.pairs, c[ri], c[rj])]
         if len(extra):
             _, r = C.bond_geometry(cells.pos, cells.rows(extra), box)
             pairs, rest = np.concatenate([pairs, extra]), np.concatenate([rest, r])

@@ -178,16 +178,27 @@ def candidate_pairs(pos: np.ndarray, r_max: float, box) -> np.ndarray:
     return p[np.lexsort((p[:, 1], p[:, 0]))]  # deterministic order
 
 
-def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps") -> np.ndarray:
+def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps",
+             ci: np.ndarray | None = None, cj: np.ndarray | None = None) -> np.ndarray:
     """Return which pairs of states (k,), (k,) may form a bond under [adhesion] pairs.
 
     "eps": at least one of the two is wall-adherent or bonded (they produce EPS), so two
     bonded cells that come close bond too; "free-eps": one is free and the other produces
-    EPS, so a cell bonds only when it is captured. Wall-wall pairs never bond (both fixed).
+    EPS, so a cell bonds only when it is captured; "wall-path": at least one of the two is
+    joined to a wall (ci, cj (k,): wall cells and the cells with a bond path to one,
+    recruiters), so a piece that broke off no longer recruits. Wall-wall pairs never bond
+    (both fixed).
     """
     if pairs == "free-eps":
         return (si == FREE) != (sj == FREE)
+    if pairs == "wall-path":
+        return (ci | cj) & ~((si == WALL) & (sj == WALL))
     return ((si != FREE) | (sj != FREE)) & ~((si == WALL) & (sj == WALL))
+
+
+def recruiters(cells: CellSet, bonds: BondSet) -> np.ndarray:
+    """Return a mask (n,) of the cells joined to a wall: wall cells and wall_connected ones."""
+    return (cells.state == WALL) | wall_connected(cells, bonds)
 
 
 def pair_keys(ids: np.ndarray, next_id: int) -> np.ndarray:
@@ -219,7 +230,8 @@ def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
         p = np.unique(np.concatenate([p, swept_pairs(cells.pos, disp, r_ad, box)]), axis=0)
     if len(p) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
-    p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs)]
+    c = recruiters(cells, bonds) if pairs == "wall-path" else np.zeros(cells.n, bool)
+    p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs, c[p[:, 0]], c[p[:, 1]])]
     ids = cells.ids[p]  # rows are id-sorted, so ids[:, 0] < ids[:, 1]
     if bonds.m and len(ids):
         new = ~np.isin(pair_keys(ids, cells.next_id), pair_keys(bonds.pairs, cells.next_id))
