@@ -125,7 +125,7 @@ def main() -> None:
     print(f"# {args.steps} {scene.time.scheme} steps (dt {scene.time.dt:g}) per row after one warm-up "
           f"step; times per step in ms{'; ' + ', '.join(args.set) if args.set else ''}")
     hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'(nodes':>6} {'local':>5} {'far)':>5} {'blob':>6} "
-           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'substeps':>8} {'step/2LU':>8}")
+           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'bondsub':>8} {'tries':>5} {'step/2LU':>8}")
     print(hdr)
     rows = []
     for n in [int(v) for v in args.cells.split(",")]:
@@ -141,6 +141,7 @@ def main() -> None:
         flow.timers.clear()
         dyn.integrator.timers.clear()  # (dyn.timers is a merged copy)
         dyn.step_events.timers.clear()
+        tries0 = dyn.integrator.counts.get("steps", 0)
         ta = time.perf_counter()
         for _ in range(args.steps):
             dyn.integrator.advance(st)
@@ -148,7 +149,11 @@ def main() -> None:
             dyn.events(st)
         per = (time.perf_counter() - ta) / args.steps
         tm = {k: v / args.steps for k, v in {**flow.timers, **dyn.timers}.items()}
-        subs = tm.pop("substeps", 1.0)  # a count, not a time
+        # counts, not times: the bond sub-steps, and the local part's evaluations and the
+        # tracers' sub-steps (time.local = "rkc")
+        counts = {k: tm.pop(k) for k in list(tm) if not k.endswith("_s")}
+        subs = counts.get("substeps", 1.0)
+        tries = (dyn.integrator.counts.get("steps", tries0 + args.steps) - tries0) / args.steps
         # cell_wall_{nodes,local,far}_s split cell_wall_s (cells -> nodes; the wall flow's local
         # correction and its far part), so they stay out of the sum
         sub = {k: tm.pop(k, 0.0) for k in ("cell_wall_nodes_s", "cell_wall_local_s", "cell_wall_far_s")}
@@ -156,6 +161,7 @@ def main() -> None:
         tm.update(sub)
         row = {"cells": n, "bonded": int((cs.state == C.BONDED).sum()), "bonds": st.bonds.m,
                "step_s": per, "lu_solve_s": t_lu, **tm, "other_s": other, "substeps": subs,
+               "flow_substeps": tries, **{f"count_{k}": v for k, v in counts.items()},
                "ratio_to_2lu": per / (2 * t_lu)}
         rows.append(row)
         print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
@@ -164,7 +170,7 @@ def main() -> None:
               f"{tm['cell_wall_far_s'] * 1e3:5.1f}) "
               f"{tm.get('cell_wall_blob_s', 0) * 1e3:6.1f} "
               f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {(tm.get('bonds_s', 0) + tm.get('implicit_s', 0)) * 1e3:7.1f} "
-              f"{other * 1e3:7.1f} {subs:8.1f} {row['ratio_to_2lu']:8.2f}", flush=True)
+              f"{other * 1e3:7.1f} {subs:8.1f} {tries:5.2f} {row['ratio_to_2lu']:8.2f}", flush=True)
     solver.destroy()
     if args.json:
         Path(args.json).write_text(json.dumps({"variant": args.variant, "rows": rows,
