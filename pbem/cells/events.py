@@ -40,7 +40,7 @@ def bond_events(st: RunState, brk: np.ndarray, form: np.ndarray, ad, box) -> tup
         extra = C.drop_pairs(C.drop_pairs(form, pairs, cells.next_id), bonds.pairs,
                              cells.next_id)
         ri, rj = cells.rows(extra[:, 0]), cells.rows(extra[:, 1])
-        c = C.recruiters(cells, bonds) if ad.pairs == "wall-path" else np.zeros(cells.n, bool)
+        c = C.recruiters(cells, bonds, ad.pairs)
         extra = extra[C.may_bond(cells.state[ri], cells.state[rj], ad.pairs, c[ri], c[rj])]
         if len(extra):
             _, r = C.bond_geometry(cells.pos, cells.rows(extra), box)

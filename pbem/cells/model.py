@@ -196,8 +196,11 @@ def may_bond(si: np.ndarray, sj: np.ndarray, pairs: str = "eps",
     return ((si != FREE) | (sj != FREE)) & ~((si == WALL) & (sj == WALL))
 
 
-def recruiters(cells: CellSet, bonds: BondSet) -> np.ndarray:
-    """Return a mask (n,) of the cells joined to a wall: wall cells and wall_connected ones."""
+def recruiters(cells: CellSet, bonds: BondSet, pairs: str = "wall-path") -> np.ndarray:
+    """Return may_bond's mask (n,) of the cells joined to a wall (wall cells and wall_connected
+    ones) under "wall-path"; all False under the other rules, which do not read it."""
+    if pairs != "wall-path":
+        return np.zeros(cells.n, bool)
     return (cells.state == WALL) | wall_connected(cells, bonds)
 
 
@@ -230,7 +233,7 @@ def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
         p = np.unique(np.concatenate([p, swept_pairs(cells.pos, disp, r_ad, box)]), axis=0)
     if len(p) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
-    c = recruiters(cells, bonds) if pairs == "wall-path" else np.zeros(cells.n, bool)
+    c = recruiters(cells, bonds, pairs)
     p = p[may_bond(cells.state[p[:, 0]], cells.state[p[:, 1]], pairs, c[p[:, 0]], c[p[:, 1]])]
     ids = cells.ids[p]  # rows are id-sorted, so ids[:, 0] < ids[:, 1]
     if bonds.m and len(ids):
