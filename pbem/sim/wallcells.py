@@ -28,6 +28,20 @@ def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
         return p, str(cs.wall_adherent_file)
     if not cs.wall_adherent:
         return None, "none"
+    path = cache_path(scene, cache_dir)
+    if path.is_file():
+        progress(f"wall-adherent cells: {path} (cached)")
+        return read_cell_file(path), str(path)
+    p = generate_wall_cells(scene, flow, progress)
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    write_cell_file(path, p, f"{cs.wall_adherent} wall-adherent cells (Appendix A.1), scene "
+                             f"hash {path.stem.split('-', 1)[1]}")
+    return p, str(path)
+
+
+def cache_path(scene: Scene, cache_dir: Path) -> Path:
+    """Return the file cache_dir/wallcells-HASH.csv of the scene's A.1 pre-run (the hash of what it depends on)."""
+    cs = scene.cells
     key = {k: scene.raw.get(k) for k in ("domain", "ewald", "mesh", "quadrature", "bodies")}
     # the pre-run's tracers do not memoise the near-wall correction (Integrator.hydro)
     quad = {k: v for k, v in (key["quadrature"] or {}).items() if k != "cell_reuse"}
@@ -37,15 +51,7 @@ def wall_cells(scene: Scene, flow: CoupledFlow, progress: Callable[[str], None],
     key["r_ad_wall"] = scene.adhesion.r_ad_wall
     key["time"] = [cs.wall_adherent_dt or scene.time.dt, scene.time.scheme]
     h = hashlib.sha256(json.dumps(key, sort_keys=True, default=str).encode()).hexdigest()[:20]
-    path = cache_dir / f"wallcells-{h}.csv"
-    if path.is_file():
-        progress(f"wall-adherent cells: {path} (cached)")
-        return read_cell_file(path), str(path)
-    p = generate_wall_cells(scene, flow, progress)
-    cache_dir.mkdir(parents=True, exist_ok=True)
-    write_cell_file(path, p, f"{cs.wall_adherent} wall-adherent cells (Appendix A.1), scene "
-                             f"hash {h}")
-    return p, str(path)
+    return cache_dir / f"wallcells-{h}.csv"
 
 
 def generate_wall_cells(scene: Scene, flow: CoupledFlow, progress) -> np.ndarray:
