@@ -72,6 +72,11 @@ def _parser() -> argparse.ArgumentParser:
     pl.add_argument("--snapshots", default=None, metavar="T1,T2,...",
                     help="also draw the snapshots nearest these times (Fig. 2: side and top "
                          "view) into DIR/snapshot_t<T>.png")
+    pl.add_argument("--scatter", default=None, metavar="COLUMN=SD,...",
+                    help="a sweep only: the seed scatter (sample s.d. of one run's value) of "
+                         "results.csv columns such as l_st_mean=16.4,N_mean=89, for the "
+                         "statements' verdicts (DIR/statements.md) where the sweep itself has "
+                         "no point with two seeds")
 
     rh = sub.add_parser("rheology", help="the streamer's E* and mu_s* from stress-strain fits",
                         description="Fit the mean stress of DIR/run.h5's streamer cubes against "
@@ -176,7 +181,7 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "plot":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
-            return commands.plot(args.dir, args.snapshots)
+            return commands.plot(args.dir, args.snapshots, args.scatter)
         if args.cmd == "rheology":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")

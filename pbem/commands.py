@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 import sys
 import json
 from pathlib import Path
@@ -132,7 +133,7 @@ def streamer_line(h5: Path) -> str:
             f"t* = {reached:g} of {scene.time.t_end:g}")
 
 
-def plot(run_dir: str, snapshots: str | None = None) -> int:
+def plot(run_dir: str, snapshots: str | None = None, scatter: str | None = None) -> int:
     """Draw DIR/streamer.png from DIR/run.h5 (and snapshot pictures at the given times); a
     sweep's folder (sweep.json or results.csv): its figures (plot_sweep)."""
     from pbem.bem.solver import log
@@ -143,7 +144,9 @@ def plot(run_dir: str, snapshots: str | None = None) -> int:
     if not (d / "run.h5").is_file() and is_sweep_dir(d):
         if snapshots:
             raise InputError("--snapshots", f"only for a cell run's folder; {d} is a sweep's")
-        return plot_sweep(d)
+        return plot_sweep(d, parse_scatter(scatter))
+    if scatter:
+        raise InputError("--scatter", "only for a sweep's folder (its statements)")
     if not (d / "run.h5").is_file():
         raise InputError("DIR", f"{d / 'run.h5'} not found (not the output folder of a cell run, "
                                 "nor of a sweep: no sweep.json or results.csv)")
@@ -473,7 +476,51 @@ def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
     write_json(out / "summary.json", s)
 
 
-def plot_sweep(d: Path) -> int:
+def parse_scatter(text: str | None) -> dict[str, float]:
+    """Return {column: s.d.} from 'l_st_mean=16.4,N_mean=89' (InputError naming --scatter)."""
+    from pbem.output.statements import COLUMNS
+
+    out: dict[str, float] = {}
+    for part in (text or "").split(","):
+        if not part.strip():
+            continue
+        col, eq, val = part.partition("=")
+        col = col.strip()
+        if not eq or col not in COLUMNS:
+            raise InputError("--scatter", f"want COLUMN=SD with COLUMN one of {', '.join(COLUMNS)}, "
+                                          f"got {part.strip()!r}")
+        try:
+            sd = float(val)
+        except ValueError:
+            raise InputError("--scatter", f"{col}: not a number: {val!r}") from None
+        if not (sd > 0 and math.isfinite(sd)):
+            raise InputError("--scatter", f"{col}: want a positive s.d., got {val!r}")
+        out[col] = sd
+    return out
+
+
+def statements(d: Path, t, base: dict, ph: dict, scatter: dict | None = None) -> None:
+    """Write DIR/statements.md: the paper's statements on the sweep's trends, checked (pbem.output.statements)."""
+    import time
+
+    from pbem.bem.solver import log
+    from pbem.output import statements as S
+
+    verdicts = S.check(t, base, scatter)
+    tv = S.threshold_verdict(ph)
+    if tv is not None:
+        verdicts.append(tv)
+    if not verdicts:
+        return  # none of the paper's statements is about what this sweep varies
+    (d / "statements.md").write_text(S.markdown(verdicts, time.strftime("%Y-%m-%d")))
+    count: dict[str, int] = {}
+    for v in verdicts:
+        count[v.verdict] = count.get(v.verdict, 0) + 1
+    log(f"wrote {d / 'statements.md'} (the paper's statements on these trends: "
+        + ", ".join(f"{n} {k}" for k, n in count.items()) + ")")
+
+
+def plot_sweep(d: Path, scatter: dict | None = None) -> int:
     """Draw a sweep folder's figures (Figs 4-6, 7a with DIR/phase.json) from DIR/results.csv;
     one line per file written and per figure skipped."""
     from pbem.bem.solver import log
@@ -501,6 +548,7 @@ def plot_sweep(d: Path) -> int:
     ph = W.phase(t, base)
     if "skip" in ph:
         log(f"skipped {figure} ({stem}.png, phase.json): {ph['skip']}")
+        statements(d, t, base, ph, scatter)
         return 0
     p = plot_phase(ph, d / f"{stem}.png")
     write_json(d / "phase.json", ph)
@@ -510,4 +558,5 @@ def plot_sweep(d: Path) -> int:
     log(f"wrote {p} and {d / 'phase.json'} ({figure}: {len(ph['points'])} (c*, influx) points, "
         f"{len(ph['boundary'])} boundary point(s), {len(ph['skipped'])} c* value(s) without a "
         f"crossing of l_st* = {ph['threshold']:g}; {fit})")
+    statements(d, t, base, ph, scatter)
     return 0

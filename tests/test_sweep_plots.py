@@ -186,7 +186,8 @@ def test_plot_kc_sweep_writes_figs_5_and_6_and_skips_the_rest(tmp_path, capsys):
     skipped = [ln for ln in err if ln.startswith("pbem: skipped ")]
     assert len(err) == 1 + len(wrote) + len(skipped)
     assert [ln.split()[2] for ln in wrote] == [str(out / f"{s}.png") for s in
-                                              ("fig5_k", "fig5_c", "fig6a_E", "fig6b_mu_s")]
+                                              ("fig5_k", "fig5_c", "fig6a_E", "fig6b_mu_s")] + [
+        str(out / "statements.md")]
     assert skipped == ["pbem: skipped Fig. 4a,c (fig4_r_ad.png): adhesion.r_ad is not varied in this sweep",
                        "pbem: skipped Fig. 4b,d (fig4_r_det.png): adhesion.r_det is not varied in this sweep",
                        "pbem: skipped Fig. 7a (fig7a_phase.png, phase.json): cells.influx_rate is not "
@@ -257,12 +258,13 @@ def test_plot_families_writes_figs_4a_5b_6b_7a(tmp_path, capsys):
     err = capsys.readouterr().err.splitlines()
     print("\n".join(err))
     wrote = [ln.split()[2] for ln in err if ln.startswith("pbem: wrote ")]
-    assert wrote == [str(out / f"{s}.png") for s in ("fig4_r_ad", "fig5_c", "fig6b_mu_s", "fig7a_phase")]
-    assert sum(ln.startswith("pbem: skipped ") for ln in err) == 3 and len(err) == 7
+    assert wrote == [str(out / f"{s}.png") for s in ("fig4_r_ad", "fig5_c", "fig6b_mu_s", "fig7a_phase")] + [
+        str(out / "statements.md")]
+    assert sum(ln.startswith("pbem: skipped ") for ln in err) == 3 and len(err) == 8
     assert any("fig4_r_det.png): adhesion.r_det is not varied" in ln for ln in err)
     assert any("fig5_k.png): adhesion.k is not varied" in ln for ln in err)
     assert "at adhesion.c = 50, cells.influx_rate = 4; 6 runs" in err[0]
-    for s in wrote:
+    for s in wrote[:-1]:
         assert Path(s).read_bytes()[:8] == PNG
     ph = json.loads((out / "phase.json").read_text())
     assert ph["fixed"] == {"adhesion.r_ad": "3"} and ph["threshold"] == 20.0
@@ -272,7 +274,7 @@ def test_plot_families_writes_figs_4a_5b_6b_7a(tmp_path, capsys):
     # l = 20 (q c / 2.3)^0.4 (+-0.5 by seed: the mean is the law): q* = 2.3 / c
     assert [b["c"] for b in ph["boundary"]] == [5.0, 50.0, 500.0]
     assert ph["p"] == pytest.approx(-1.0, abs=0.05)
-    assert "fig7a_phase.png and" in err[-1] and f"p = {ph['p']:.3f} ± " in err[-1]
+    assert "fig7a_phase.png and" in err[-2] and f"p = {ph['p']:.3f} ± " in err[-2]
 
 
 def test_bad_sweep_input_is_one_line_exit_2(tmp_path, capsys):
@@ -319,7 +321,8 @@ def test_plot_a_real_sweep_folder(tmp_path, capsys):
     print("\n".join(err))
     assert err[0].startswith(f"pbem: wrote {out / 'fig4_r_ad.png'} (Fig. 4a,c: l_st_mean, N_mean "
                              "against adhesion.r_ad; 4 runs)")
-    assert len(err) == 7 and sum(ln.startswith("pbem: skipped ") for ln in err) == 6
+    assert len(err) == 8 and sum(ln.startswith("pbem: skipped ") for ln in err) == 6
+    assert err[-1].startswith(f"pbem: wrote {out / 'statements.md'} (the paper's statements")
     assert (out / "fig4_r_ad.png").read_bytes()[:8] == PNG
     t = W.read_results(out)
     (panel, _) = W.plan(t, W.read_base(out), W.FIGURES[0]).panels

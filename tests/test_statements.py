@@ -1,0 +1,113 @@
+"""The paper's statements checked against a sweep's table (pbem.output.statements, issue 21).
+
+Hand-written sweep folders with synthetic numbers of a known law and a known seed scatter
+(as tests/test_sweep_plots.py makes them): a trend several standard errors beyond the scatter
+holds, the reverse does not, one within it is not resolved, one seed without a given scatter
+says so; proportionality and independence from the fitted exponent and the spread across
+lines; `pbem plot DIR` writes DIR/statements.md; bad --scatter is one line and status 2.
+"""
+
+from __future__ import annotations
+
+import pytest
+
+from pbem.cli import main
+from pbem.output import statements as S
+from pbem.output import sweeps as W
+from test_sweep_plots import SWEEP_KC, make_folder
+
+SWEEP_RAD = """\
+scene = "base.toml"
+seeds = [1, 2]
+[vary]
+"adhesion.r_ad" = [2.75, 3.0, 3.25, 3.5, 3.75, 4.0]
+"""
+
+
+def by(verdicts, sid, column):
+    return [v for v in verdicts if v.id == sid and v.column == column]
+
+
+def rad_numbers(v, seed):
+    """l_st = 40 min(r_ad, 3.5) (levels off above 3.5), N = 1000 - 100 r_ad; seeds +-1 and +-2."""
+    r = v["adhesion.r_ad"]
+    d = 1.0 if seed == 1 else -1.0
+    return {"l_st_mean": 40.0 * min(r, 3.5) + d, "N_mean": 1000.0 - 100.0 * r + 2.0 * d,
+            "E": None, "mu_s": None}
+
+
+def test_trends_beyond_the_scatter(tmp_path):
+    """Seeds +-1 about the law: pooled s.d. sqrt(2); l_st rises 30 (~21 s.e.): holds; N falls
+    125: the statement that it grows does not hold; the plateau above 3.5 holds."""
+    out = make_folder(tmp_path, SWEEP_RAD, rad_numbers)
+    t = W.read_results(out)
+    assert S.pooled_sd(t, "l_st_mean") == pytest.approx(2 ** 0.5)
+    vs = S.check(t, W.read_base(out))
+    (g,) = by(vs, "4-r_ad", "l_st_mean")
+    assert g.verdict == "holds" and g.x == [2.75, 3.0, 3.25, 3.5, 3.75, 4.0]
+    assert g.mean[0] == pytest.approx(110.0) and g.n == [2] * 6
+    assert "+21.2 s.e." in g.detail  # 30 / (sqrt(2) sqrt(1/2 + 1/2))
+    assert by(vs, "4-r_ad", "N_mean")[0].verdict == "does not hold"
+    assert by(vs, "4-plateau", "l_st_mean")[0].verdict == "holds"
+
+
+def test_one_seed_needs_a_given_scatter(tmp_path):
+    """One seed: no scatter in the table, verdict 'no scatter'; with a scatter given, the
+    change of 30 is 30 / (10 sqrt 2) = 2.1 s.e. (holds) at s = 10 and 0.4 s.e. at s = 50."""
+    out = make_folder(tmp_path, SWEEP_RAD.replace("[1, 2]", "[1]"), rad_numbers)
+    t, base = W.read_results(out), W.read_base(out)
+    assert by(S.check(t, base), "4-r_ad", "l_st_mean")[0].verdict == "no scatter"
+    (g,) = by(S.check(t, base, {"l_st_mean": 10.0}), "4-r_ad", "l_st_mean")
+    assert g.verdict == "holds" and "+2.1 s.e." in g.detail and "given" in g.detail
+    (g,) = by(S.check(t, base, {"l_st_mean": 50.0}), "4-r_ad", "l_st_mean")
+    assert g.verdict == "not resolved"
+
+
+def test_monotone_fails_on_a_dip_beyond_the_scatter(tmp_path):
+    """r_det: l_st 10 r_det with a dip of 20 at r_det 12 (s.d. sqrt 2): grows overall but not
+    monotonically."""
+    text = SWEEP_RAD.replace('"adhesion.r_ad" = [2.75, 3.0, 3.25, 3.5, 3.75, 4.0]',
+                             '"adhesion.r_det" = [6.0, 9.0, 12.0, 15.0, 18.0]')
+
+    def numbers(v, seed):
+        r = v["adhesion.r_det"]
+        d = 1.0 if seed == 1 else -1.0
+        return {"l_st_mean": 10.0 * r - (50.0 if r == 12.0 else 0.0) + d, "N_mean": 5.0 * r + d,
+                "E": None, "mu_s": None}
+
+    out = make_folder(tmp_path, text, numbers)
+    vs = S.check(W.read_results(out), W.read_base(out))
+    assert by(vs, "4-r_det", "l_st_mean")[0].verdict == "does not hold"
+    assert by(vs, "4-r_det", "N_mean")[0].verdict == "holds"
+
+
+def test_proportional_and_independent_on_figure_6_laws(tmp_path):
+    """E = 0.3 k^0.98 (+-2 % by seed): p = 0.98 with a tiny s.e., so 'E ∝ k' does not hold at
+    this precision; E does not depend on c (spread 0 across c): holds; mu_s = 0.5 c: ∝ c
+    holds (p = 1 exactly), independent of k holds."""
+    out = make_folder(tmp_path, SWEEP_KC, lambda v, s: {
+        "l_st_mean": 5.0, "N_mean": 40.0, "E": (1.02 if s == 1 else 0.98) * 0.3 * v["adhesion.k"] ** 0.98,
+        "mu_s": (1.02 if s == 1 else 0.98) * 0.5 * v["adhesion.c"]})
+    vs = S.check(W.read_results(out), W.read_base(out))
+    e = by(vs, "6-E-k", "E")
+    assert len(e) == 3  # a line per c
+    assert all(v.extra["fit"]["p"] == pytest.approx(0.98) for v in e)
+    assert all(v.verdict == "does not hold" for v in e)  # 0.98 is many s.e. from 1 (exact data)
+    assert all(v.verdict == "holds" for v in by(vs, "6-E-c", "E"))
+    assert len(by(vs, "6-E-c", "E")) == 3  # at each k, across c
+    assert all(v.verdict == "holds" for v in by(vs, "6-mu-c", "mu_s"))
+    assert all(v.verdict == "holds" for v in by(vs, "6-mu-k", "mu_s"))
+
+
+def test_plot_writes_the_statements_and_refuses_bad_scatter(tmp_path, capsys):
+    out = make_folder(tmp_path, SWEEP_RAD, rad_numbers)
+    assert main(["plot", str(out)]) == 0
+    text = (out / "statements.md").read_text()
+    assert "| l̄_st and N̄ grow with r_ad* | l_st_mean |" in text and "**holds**" in text
+    before = text
+    for arg, word in (("l_st=3", "COLUMN=SD"), ("N_mean=-1", "positive"), ("N_mean=x", "number")):
+        capsys.readouterr()
+        assert main(["plot", str(out), "--scatter", arg]) == 2
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "--scatter" in err[0] and word in err[0]
+    assert (out / "statements.md").read_text() == before  # nothing rewritten
