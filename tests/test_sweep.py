@@ -197,6 +197,25 @@ def test_dry_run_lists_runs_and_cost_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_dry_run_calibrates_the_cost_on_finished_runs(tmp_path, capsys):
+    """Two runs finished in one piece at 3x the estimate (and one continued run at 10x, left
+    out of the calibration but done): the one run still to do is estimated at 3 x 4.9 s = 15 s."""
+    p = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    sw = S.load_sweep(p)
+    S.prepare(sw, out)
+    for r, wall, restarted in zip(sw.runs[:3], (3.0, 3.0, 10.0), (False, False, True)):
+        d = S.run_dir(out, r)
+        est = S.estimate(r.scene)["seconds"]
+        (d / S.RESULT_FILE).write_text(json.dumps({"status": "ok", "scene": S.canonical(r.raw),
+                                                   "wall_time_s": wall * est, "restarted": restarted}))
+        (d / "summary.json").write_text("{}")
+    assert main(["sweep", str(p), "--out", str(out), "--dry-run", "--workers", "1"]) == 0
+    last = capsys.readouterr().out.splitlines()[-1]
+    assert "15 s still to run" in last, last
+    assert "3 x the constant of scenes without bodies" in last and "2 finished one-piece run(s)" in last
+
+
 def test_a_folder_holding_another_sweep_is_refused(tmp_path, capsys):
     """DIR prepared for one base scene refuses a sweep of another (k changed by [override]);
     a t_end change is the same sweep (continued)."""

@@ -15,6 +15,7 @@ import json
 import math
 import os
 import re
+import statistics
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -668,20 +669,34 @@ def dry_run_text(sweep: Sweep, out: Path, workers: int) -> str:
              + (f" ({sweep.merged} repeated case(s) merged)" if sweep.merged else "")
              + f", into {out}/runs/",
              f"  {'run':<{w}}  {'steps':>9}  {'cells~':>7}  {'cost~':>8}  state"]
+    est = {r.name: estimate(r.scene) for r in sweep.runs}
+    states = {r.name: run_state(out, r) for r in sweep.runs}
+    # the constant calibrated on this sweep's own finished runs (one-piece runs only: a
+    # continued run's wall time is its last piece's), when there are any
+    ratios = []
+    for r in sweep.runs:
+        res = finished(run_dir(out, r), r.raw) if states[r.name] == "done" else None
+        if res and not res.get("restarted") and (res.get("wall_time_s") or 0) > 0:
+            ratios.append(float(res["wall_time_s"]) / est[r.name]["seconds"])
+    scale = float(statistics.median(ratios)) if ratios else 1.0
     total, todo = 0.0, 0.0
     for r in sweep.runs:
-        e = estimate(r.scene)
-        st = run_state(out, r)
-        total += e["seconds"]
-        todo += 0.0 if st == "done" else e["seconds"]
+        e, st = est[r.name], states[r.name]
+        sec = e["seconds"] * scale
+        total += sec
+        todo += 0.0 if st == "done" else sec
         lines.append(f"  {r.name:<{w}}  {e['steps']:>9}  {e['cells']:>7.0f}  "
-                     f"{duration(e['seconds']):>8}  {st}")
+                     f"{duration(sec):>8}  {st}")
     bodies = bool(sweep.base.bodies)
+    k = COST_PER_CELL_STEP[bodies]
+    how = (f"steps x cells x {k * scale:.3g} s: {scale:.2g} x the constant of scenes "
+           f"{'with' if bodies else 'without'} bodies, the median over this sweep's "
+           f"{len(ratios)} finished one-piece run(s) (from {min(ratios):.2g} to {max(ratios):.2g} x)"
+           if ratios else
+           f"steps x cells x {k:g} s, the constant of scenes {'with' if bodies else 'without'} "
+           "bodies; rough: within a factor ~3, an underestimate for growing streamers")
     lines.append(f"estimated cost: {duration(total)} of one core in all, {duration(todo)} still to "
-                 f"run; ~{duration(todo / max(workers, 1))} on {workers} worker(s) "
-                 f"(steps x cells x {COST_PER_CELL_STEP[bodies]:g} s, the constant of scenes "
-                 f"{'with' if bodies else 'without'} bodies; rough: within a factor ~3, an "
-                 "underestimate for growing streamers)")
+                 f"run; ~{duration(todo / max(workers, 1))} on {workers} worker(s) ({how})")
     return "\n".join(lines)
 
 
