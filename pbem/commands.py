@@ -505,6 +505,7 @@ def statements(d: Path, t, base: dict, ph: dict, scatter: dict | None = None) ->
 
     from pbem.bem.solver import log
     from pbem.output import statements as S
+    from pbem.output.files import write_text
 
     verdicts = S.check(t, base, scatter)
     tv = S.threshold_verdict(ph)
@@ -512,7 +513,7 @@ def statements(d: Path, t, base: dict, ph: dict, scatter: dict | None = None) ->
         verdicts.append(tv)
     if not verdicts:
         return  # none of the paper's statements is about what this sweep varies
-    (d / "statements.md").write_text(S.markdown(verdicts, time.strftime("%Y-%m-%d")))
+    write_text(d / "statements.md", S.markdown(verdicts, time.strftime("%Y-%m-%d")))  # atomic
     count: dict[str, int] = {}
     for v in verdicts:
         count[v.verdict] = count.get(v.verdict, 0) + 1

@@ -8,7 +8,8 @@ change with its size in units of the seed scatter, and one of
   "holds", "does not hold", "not resolved" (the change is within twice the scatter),
 or "no scatter" when no point of the table has two seeds (the signs are then given alone).
 The scatter is the pooled sample s.d. of the column over every point of the table with two or
-more seeds, else one given (pbem plot --scatter); a mean of n seeds carries s / sqrt(n). Plain numpy on pbem.output.sweeps' Table.
+more seeds, else one given (pbem plot --scatter); a mean of n seeds carries s / sqrt(n).
+Plain numpy on pbem.output.sweeps' Table.
 """
 
 from __future__ import annotations
