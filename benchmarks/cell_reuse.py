@@ -3,7 +3,7 @@
 Usage: NUMBA_NUM_THREADS=1 .venv/bin/python benchmarks/cell_reuse.py [--t 1600] [--span 3]
                       [--reuse 0.02,0.05,0.1] [--dt 0.2] [--time "scheme=rk2 local=rkc ..."]
 
-From the snapshot of run/progress/streamers-coarse.h5 nearest --t, the step of --time (default
+From the snapshot of run/progress/streamers-coarse-influx4.h5 nearest --t, the step of --time (default
 `./run/streamers --rkc`'s: rk2 with RKC2 local steps of up to 64 stages, tol 0.5; "scheme=ros2"
 for the first measurement of 2026-12-18) at --dt continues --span t* (bond events, influx and
 outflow as in a run) once with cell_reuse = 0 and once per value of --reuse, in this one
@@ -45,7 +45,7 @@ def main() -> None:
     from pbem.output.runfile import nearest_snapshot, read_snapshot, scene_of
     from pbem.scene import override, parse_value
 
-    src = ROOT / "run" / "progress" / "streamers-coarse.h5"
+    src = ROOT / "run" / "progress" / "streamers-coarse-influx4.h5"
     base = scene_of(src)
     snap = read_snapshot(src, nearest_snapshot(src, args.t))
     L = snap.extra_bonds["length"] - snap.extra_bonds["tension"] / base.adhesion.k

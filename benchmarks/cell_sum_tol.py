@@ -1,6 +1,6 @@
 """The cells' own point sums (eq. 2.12's Stokeslets at the other cells) against their tolerance, on a run's state.
 
-Usage: .venv/bin/python benchmarks/cell_sum_tol.py [--file run/progress/streamers-coarse.h5]
+Usage: .venv/bin/python benchmarks/cell_sum_tol.py [--file run/progress/streamers-coarse-influx4.h5]
            [--tols 1e-5,1e-4,1e-3,1e-2] [--xis 0.3,0.4,0.5]
 
 Takes the file's checkpoint (positions; the bonded cells as sources, every cell as a
@@ -30,7 +30,7 @@ sys.path.insert(0, str(ROOT))
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--file", default=str(ROOT / "run/progress/streamers-coarse.h5"))
+    ap.add_argument("--file", default=str(ROOT / "run/progress/streamers-coarse-influx4.h5"))
     ap.add_argument("--tols", default="1e-5,1e-4,1e-3,1e-2")
     ap.add_argument("--xis", default="", help="comma-separated xi to try beside the cost model's")
     a = ap.parse_args()

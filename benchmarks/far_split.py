@@ -1,6 +1,6 @@
 """The far part of the wall flow at the cells, split into the base grid and the response sum, per xi.
 
-Usage: .venv/bin/python benchmarks/far_split.py [--src run/progress/streamers-coarse.h5] [--t 1600]
+Usage: .venv/bin/python benchmarks/far_split.py [--src run/progress/streamers-coarse-influx4.h5] [--t 1600]
            [--span 1] [--xi auto,0.45,0.6] [--set "time.local=rkc time.tol=0.5 time.local_stages=64 quadrature.cell_reuse=0.05"]
 
 Continues the run file's snapshot nearest --t by --span t* at dt 0.2 (tools/from_snapshot, in a
@@ -58,7 +58,7 @@ runpy.run_path({script!r}, run_name="__main__")
 
 def main() -> None:
     ap = argparse.ArgumentParser()
-    ap.add_argument("--src", default=str(ROOT / "run/progress/streamers-coarse.h5"))
+    ap.add_argument("--src", default=str(ROOT / "run/progress/streamers-coarse-influx4.h5"))
     ap.add_argument("--t", type=float, default=1600.0)
     ap.add_argument("--span", type=float, default=1.0)
     ap.add_argument("--xi", default="auto,0.45,0.6")

@@ -5,7 +5,7 @@ Usage: .venv/bin/python benchmarks/rate_vs_base.py --base ../base [--t 400,800,1
 
 --base: a `git worktree` of the older commit (e.g. `git worktree add ../base 3eabbb9`, issue 19's
 baseline); it is imported in a child process of its own. For each --t, the snapshot of
-run/progress/streamers-coarse.h5 nearest it is continued --span t* by each code (this one with
+run/progress/streamers-coarse-influx4.h5 nearest it is continued --span t* by each code (this one with
 the --new overrides, the old one with --old; bond events, influx and outflow as in a run), in
 alternating child processes, --repeat times each. Prints the seconds of stepping per unit t*
 (set-up excluded) and their ratio old / new, with l_st-like counts at the end (cells, bonds).
@@ -76,7 +76,7 @@ if solver is not None:
 
 
 def child(path: Path, new: bool, t: float, span: float, sets: list[str]) -> dict:
-    code = CHILD.format(path=str(path), new=new, src=str(ROOT / "run" / "progress" / "streamers-coarse.h5"),
+    code = CHILD.format(path=str(path), new=new, src=str(ROOT / "run" / "progress" / "streamers-coarse-influx4.h5"),
                         t=t, span=span, sets=sets)
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     if out.returncode:

@@ -3,8 +3,8 @@
 Usage: .venv/bin/python benchmarks/record_restart.py --base ../base [--span 3] [--repeat 2]
            [--new "time.dt=0.2 time.local=rkc time.tol=0.5 time.local_stages=64 quadrature.cell_reuse=0.05"]
 
-Issue 19's second target: run/progress/streamers-coarse.h5 (the record's file, today's
-checkpoint format) restarted with the record's own scene (out/streamers-coarse.toml, or the
+Issue 19's second target: run/progress/streamers-coarse-influx4.h5 (the record's file, today's
+checkpoint format) restarted with the record's own scene (out/streamers-coarse-influx4.toml, or the
 scene stored in that file) at t_end = 1600 + span, once by this code with the --new
 overrides and once by the --base worktree's code (e.g. `git worktree add ../base 3eabbb9`)
 as recorded, alternating, --repeat times each, each in its own output folder under
@@ -65,7 +65,7 @@ def one(code: Path, scene: Path, src: Path, out: Path) -> dict:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--base", required=True)
-    ap.add_argument("--src", default=str(ROOT / "run/progress/streamers-coarse.h5"))
+    ap.add_argument("--src", default=str(ROOT / "run/progress/streamers-coarse-influx4.h5"))
     ap.add_argument("--span", type=float, default=3.0)
     ap.add_argument("--repeat", type=int, default=2)
     ap.add_argument("--new", default="time.dt=0.2 time.local=rkc time.tol=0.5 time.local_stages=64 "

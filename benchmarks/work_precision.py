@@ -13,7 +13,7 @@ Problems (issue 19), each run in this one process after a warm-up, timing only t
 - cluster: presets.cluster_scene_raw, 40 cells within 1.5a of a wall cell, all pairs bonded,
   k* = 100, t* in [0, 2], cluster gain within 4a (as the paper scene); error = largest
   position error against ros2 at fixed dt = 0.05/64 (rk2 at that step agrees to 3e-7 a).
-- paper: the paper run of record's t* = 800 snapshot (run/progress/streamers-coarse.h5),
+- paper: the paper run of record's t* = 800 snapshot (run/progress/streamers-coarse-influx4.h5),
   continued 10 t* (coarse mesh, 2 LU solves per step); error = median and largest position
   error over the cells present in both runs at t* = 810 against ros2 at 1/8 the smallest
   step. Bond events that differ between two runs make the largest error O(a) whatever the
@@ -167,7 +167,7 @@ def paper_problem(span=10.0, events=True, schemes=None, steps=None):
     from pbem.scene import override
     from pbem.sim.converge import position_error
 
-    src = ROOT / "run" / "progress" / "streamers-coarse.h5"
+    src = ROOT / "run" / "progress" / "streamers-coarse-influx4.h5"
     base = scene_of(src)
     snap = read_snapshot(src, nearest_snapshot(src, 800.0))
     L = snap.extra_bonds["length"] - snap.extra_bonds["tension"] / base.adhesion.k

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 
 from pbem.errors import InputError
@@ -57,6 +58,9 @@ def _parser() -> argparse.ArgumentParser:
     s.add_argument("--step", default="record", choices=["record", "fast"],
                    help="the cells' time stepping: the run of record's (rk2, dt 0.05) or the "
                         "fast one (rk2 with RKC2 bonds at dt 0.5 under time.tol; docs/dynamics.md)")
+    s.add_argument("--influx", type=float, default=None, metavar="R",
+                   help="cells per unit time through the inlet, for the run and its A.1 pre-run "
+                        "(default 2, the reading that reproduces Fig. 3b; the run of record's was 4)")
     s.add_argument("--no-cells", action="store_true",
                    help="the pillars and the flow only, without §3.1's cells, bonds and time "
                         "(a static solve)")
@@ -163,11 +167,17 @@ def main(argv: list[str] | None = None) -> int:
         if args.cmd == "scene":
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
-            from pbem.presets import paper_scene_toml
+            from pbem.presets import PAPER_INFLUX, paper_scene_toml
 
+            if args.influx is not None and args.no_cells:
+                raise InputError("--influx", "sets the cells' influx: not with --no-cells")
+            influx = PAPER_INFLUX if args.influx is None else args.influx
+            if not (math.isfinite(influx) and influx > 0):
+                raise InputError("--influx", f"must be a positive number of cells per unit time, got {influx:g}")
+            text = paper_scene_toml(layout=args.layout, variant=args.variant,
+                                    cells=not args.no_cells, step=args.step, influx=influx)
             try:
-                sys.stdout.write(paper_scene_toml(layout=args.layout, variant=args.variant,
-                                                  cells=not args.no_cells, step=args.step))
+                sys.stdout.write(text)
                 sys.stdout.flush()
             except BrokenPipeError:  # e.g. `pbem scene paper | head`
                 sys.stderr.close()

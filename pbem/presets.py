@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
@@ -82,17 +83,26 @@ PAPER_STEPS = {
 }
 
 
+# cells per unit time through the whole inlet: the reading under which the streamer grows,
+# reaches the outlet and dissociates again and again (Fig. 3b); at 4, the run of record's,
+# the network clogs the gaps after t* ~750 (issue 22; docs/journal.md, 2026-12-23)
+PAPER_INFLUX = 2.0
+
+
 def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: bool = True,
-                     step: str = "record") -> str:
+                     step: str = "record", influx: float = PAPER_INFLUX) -> str:
     """Return the paper's scene (§2.1, with §3.1's cells unless cells=False) as TOML text.
 
-    variant 'full' is the paper's resolution; step: PAPER_STEPS' time stepping of the cells.
+    variant 'full' is the paper's resolution; step: PAPER_STEPS' time stepping of the cells;
+    influx: cells per unit time through the inlet (the A.1 pre-run's too, as in the paper).
     """
 
     if variant not in ("coarse", "full"):
         raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")
     if step not in PAPER_STEPS:
         raise InputError("step", f"must be one of {', '.join(PAPER_STEPS)}, got {step!r}")
+    if not (isinstance(influx, (int, float)) and math.isfinite(influx) and influx > 0):
+        raise InputError("influx", f"must be a positive number of cells per unit time, got {influx!r}")
     size, tol = (PAPER_MESH_SIZE, EWALD_TOL) if variant == "full" else (3.0, 1e-4)
     lines = [
         f"# The paper's pillar array (seed paper §2.1, Fig. 1), layout = {layout!r}, variant = {variant!r}.",
@@ -120,9 +130,10 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: 
         "# §3.1: the run of Figs 2-3 (docs/dynamics.md gives our readings of the paper)",
         "[cells]",
         "radius = 1.0",
-        "influx_rate = 4.0             # cells per unit time through the whole inlet x = 0",
+        f"influx_rate = {float(influx)!r}" + " " * max(1, 16 - len(repr(float(influx))))
+        + "# cells per unit time through the whole inlet x = 0 (docs/dynamics.md)",
         "seed = 1",
-        "wall_adherent = 100           # Appendix A.1 pre-run, cached in the mesh folder",
+        "wall_adherent = 100           # Appendix A.1 pre-run at the same influx, cached in the mesh folder",
         "wall_adherent_dt = 0.25       # its time step: tracers in the steady base flow",
         "",
         "[adhesion]",

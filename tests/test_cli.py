@@ -88,7 +88,8 @@ def test_scene_paper_roundtrip(tmp_path):
     # §3.1's run: k* = 100, c* = 1000, r_ad* = 3, r_det* = 12, t* in [0, 1600], 100 wall cells
     a, t, c = sc.adhesion, sc.time, sc.cells
     assert (a.k, a.c, a.r_ad, a.r_det, t.t_end) == (100.0, 1000.0, 3.0, 12.0, 1600.0)
-    assert c.wall_adherent == 100 and c.influx_rate == 4.0
+    # influx 2 through the inlet: the reading that reproduces Fig. 3b (issue 22, docs/dynamics.md)
+    assert c.wall_adherent == 100 and c.influx_rate == 2.0
     assert (t.dt, t.scheme, t.local, t.tol, t.swept_bonds) == (0.05, "rk2", "heun", 0.2, False)
     r = run("scene", "paper", "--step", "fast")
     p.write_text(r.stdout)
@@ -96,6 +97,15 @@ def test_scene_paper_roundtrip(tmp_path):
     assert (f.time.dt, f.time.local, f.time.tol, f.time.swept_bonds) == (0.5, "rkc", 0.5, True)
     assert (f.time.cluster_radius_max, f.quad.cell_reuse) == (8.0, 0.1)
     assert (f.adhesion, f.cells, f.bodies, f.time.t_end) == (a, c, sc.bodies, t.t_end)
+    r = run("scene", "paper", "--influx", "4")  # the run of record's reading, all else equal
+    p.write_text(r.stdout)
+    r4 = load_scene(p)
+    assert r4.cells.influx_rate == 4.0 and r4.raw["cells"] == {**sc.raw["cells"], "influx_rate": 4.0}
+    assert (r4.adhesion, r4.time, r4.bodies) == (a, t, sc.bodies)
+    for bad in ("0", "-1", "nan", "inf"):
+        r = run("scene", "paper", f"--influx={bad}")
+        assert r.returncode == 2 and r.stdout == "" and r.stderr.count("\n") == 1, r.stderr
+        assert "--influx" in r.stderr and "positive" in r.stderr and "Traceback" not in r.stderr
     r = run("scene", "paper", "--no-cells")
     p.write_text(r.stdout)
     assert r.returncode == 0 and not load_scene(p).dynamic
@@ -375,7 +385,7 @@ def test_rheology_bad_input(tmp_path):
 
     rc, err = pbem(str(tmp_path))
     assert rc == 2 and err.count("\n") == 0 and "DIR" in err and "run.h5" in err, err
-    src = Path(__file__).resolve().parent.parent / "run" / "progress" / "streamers-coarse.h5"
+    src = Path(__file__).resolve().parent.parent / "run" / "progress" / "streamers-coarse-influx4.h5"
     d = tmp_path / "run"
     d.mkdir()
     (d / "run.h5").symlink_to(src)
