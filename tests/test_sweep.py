@@ -446,3 +446,37 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
     restarts = json.loads(read_root_attrs(out / "runs" / victim[0] / RUN_FILE)["restarts"])
     assert len(restarts) == 1 and restarts[0]["changed"] == {}
     print(f"killed the worker of {victim[0]}; it continued from t = {restarts[0]['t']}")
+
+
+@pytest.mark.slow
+def test_sigterm_stops_the_driver_as_ctrl_c_and_a_rerun_finishes(tmp_path, direct):
+    """SIGTERM to `pbem sweep` (kill, a batch job's end) while a run steps: one line, status
+    130, the cluster closed; the same command again continues that run from its checkpoint and
+    every run ends with the undisturbed numbers."""
+    import subprocess
+    import sys
+
+    from pbem.sim.run import RUN_FILE
+
+    p = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pbem.cli", "sweep", str(p), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        time.sleep(0.2)
+        if any((d / RUN_FILE).exists() and (d / "run.log").exists()
+               and "stepping t =" in (d / "run.log").read_text() for d in out.glob("runs/*")):
+            break
+    else:
+        proc.kill()
+        pytest.fail("no run started stepping within 120 s")
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=60)
+    lines = [ln for ln in err.splitlines() if ln.startswith("pbem:")]
+    assert proc.returncode == 130 and lines[-1] == "pbem: interrupted", err
+    assert "Traceback" not in err, err
+    r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert "4/4 runs done, 0 failed" in r.stderr, r.stderr  # the lock was let go
+    assert_same_as_direct(read_csv(out / "results.csv"), direct)

@@ -15,7 +15,9 @@ import json
 import math
 import os
 import re
+import signal
 import statistics
+import threading
 import time
 import tomllib
 from dataclasses import dataclass, field
@@ -451,6 +453,23 @@ def check_out(sweep: Sweep, out: Path) -> None:
 
 
 @contextlib.contextmanager
+def sigterm_as_interrupt() -> Iterator[None]:
+    """Let SIGTERM (kill, a batch job's end) stop the sweep as Ctrl-C does (the cluster closed, each run at its checkpoint)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield  # signal handlers belong to the main thread; a driver in a thread keeps its own
+        return
+
+    def on_term(signum, frame):
+        raise KeyboardInterrupt
+
+    before = signal.signal(signal.SIGTERM, on_term)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, before)
+
+
+@contextlib.contextmanager
 def folder_lock(out: Path) -> Iterator[None]:
     """Hold DIR/.sweep.lock (flock) while a sweep works in DIR; a second pbem sweep there is refused.
 
@@ -710,7 +729,7 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
     log = log or default_log
     out = Path(out)
     check_out(sweep, out)
-    with folder_lock(out):
+    with sigterm_as_interrupt(), folder_lock(out):
         states = {r.name: run_state(out, r) for r in sweep.runs}  # read only; raises on a conflict
         todo = [r for r in sweep.runs if states[r.name] != "done"]
         if not todo:
