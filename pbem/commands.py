@@ -539,7 +539,7 @@ def plot_sweep(d: Path, scatter: dict | None = None) -> int:
         if pl.skip:
             log(f"skipped {pl.figure} ({pl.stem}.png): {pl.skip}")
             continue
-        p = plot_sweep_figure(pl, d / f"{pl.stem}.png")
+        p = plot_sweep_figure(pl, d / f"{pl.stem}.png", scatter)
         held = f"{',' if pl.line else ''} at {W.describe(pl.fixed)}" if pl.fixed else ""
         log(f"wrote {p} ({pl.figure}: {', '.join(x.column for x in pl.panels)} against {pl.x}"
             + (f", a line per {pl.line}" if pl.line else "") + f"{held}; {pl.runs} runs"

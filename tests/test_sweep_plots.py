@@ -329,3 +329,16 @@ def test_plot_a_real_sweep_folder(tmp_path, capsys):
     summ = read_csv(out / "summary.csv")
     assert panel.lines[0].mean.tolist() == pytest.approx([float(s["l_st_mean"]) for s in summ], rel=1e-14)
     assert MINIMAL in (out / "sweep.toml").read_text()
+
+
+def test_seed_bars_own_sd_where_seeds_else_the_given_one():
+    """A point with several seeds keeps its own s.d.; a single-seed point gets the s.d. given by
+    --scatter, or no bar (NaN) without one; the two never overlap."""
+    from pbem.output.matplotlib import seed_bars
+
+    n, sd = np.array([1, 3, 1, 2]), np.array([0.0, 1.5, 0.0, 0.25])
+    own, lent = seed_bars(n, sd, 6.0)
+    assert np.array_equal(own, [np.nan, 1.5, np.nan, 0.25], equal_nan=True)
+    assert np.array_equal(lent, [6.0, np.nan, 6.0, np.nan], equal_nan=True)
+    own2, lent2 = seed_bars(n, sd)
+    assert np.array_equal(own2, own, equal_nan=True) and np.isnan(lent2).all()

@@ -359,10 +359,19 @@ def _fit_text(fit: dict) -> str:
     return f"power law, slope {fit['p']:.3g}{se}"
 
 
-def plot_sweep_figure(pl, path: Path) -> Path:
+def seed_bars(n: np.ndarray, sd: np.ndarray, given: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Return (the seeds' own s.d. where n > 1 else NaN, the given s.d. where n == 1 else NaN) per point."""
+    n, sd = np.asarray(n), np.asarray(sd, float)
+    own = np.where(n > 1, sd, np.nan)
+    lent = np.where(n == 1, np.nan if given is None else float(given), np.nan)
+    return own, lent
+
+
+def plot_sweep_figure(pl, path: Path, scatter: dict | None = None) -> Path:
     """Draw one of Figs 4-6 from a pbem.output.sweeps.Plan: a panel per column, a line per value
-    of pl.line, seed means with ±1 s.d. bars (none on single-seed points), fitted power laws
-    dashed with their slope in the legend; return path."""
+    of pl.line, seed means with ±1 s.d. bars, fitted power laws dashed with their slope in the
+    legend; a single-seed point gets the bar of scatter[column] (`pbem plot --scatter`), drawn
+    lighter, or none; return path."""
     from matplotlib.figure import Figure
 
     from pbem.output.sweeps import show
@@ -379,9 +388,13 @@ def plot_sweep_figure(pl, path: Path) -> Path:
                      else "mean ± s.d. over seeds")
             if ln.fit:
                 label += f": {_fit_text(ln.fit)}"
-            yerr = np.where(ln.n > 1, ln.sd, np.nan)  # no bar on a single seed
-            ax.errorbar(ln.x, ln.mean, yerr=yerr, fmt="o-", color=colour, ms=5, capsize=3,
+            own, lent = seed_bars(ln.n, ln.sd, (scatter or {}).get(panel.column))
+            ax.errorbar(ln.x, ln.mean, yerr=own, fmt="o-", color=colour, ms=5, capsize=3,
                         lw=1.2, label=label)
+            if np.isfinite(lent).any():  # the seed scatter measured elsewhere (--scatter)
+                ax.errorbar(ln.x, ln.mean, yerr=lent, fmt="none", ecolor=colour, alpha=0.45,
+                            capsize=2, lw=0.9, label=f"± {show(scatter[panel.column])}: the "
+                            "seed s.d. given (--scatter)" if i == 0 else None)
             if ln.fit:
                 xx = np.geomspace(ln.x.min(), ln.x.max(), 50)
                 ax.plot(xx, ln.fit["prefactor"] * xx ** ln.fit["p"], "--", color=colour, lw=0.9)
@@ -396,7 +409,9 @@ def plot_sweep_figure(pl, path: Path) -> Path:
         ax.legend(fontsize=7, frameon=False)
     held = _held_text(pl.fixed)
     fig.suptitle(f"{pl.figure}" + (f" at {held}" if held else "") + f"\n{pl.runs} ok runs; "
-                 f"mean ± s.d. over up to {seeds} seed(s), no bar on a single seed", fontsize=9)
+                 f"mean ± s.d. over up to {seeds} seed(s); "
+                 + ("a single seed's bar is the s.d. given by --scatter" if scatter else
+                    "no bar on a single seed"), fontsize=9)
     fig.tight_layout()
     return _save_figure(fig, path)
 
