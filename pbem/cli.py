@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 
 from pbem.errors import InputError
@@ -171,11 +170,12 @@ def main(argv: list[str] | None = None) -> int:
 
             if args.influx is not None and args.no_cells:
                 raise InputError("--influx", "sets the cells' influx: not with --no-cells")
-            influx = PAPER_INFLUX if args.influx is None else args.influx
-            if not (math.isfinite(influx) and influx > 0):
-                raise InputError("--influx", f"must be a positive number of cells per unit time, got {influx:g}")
-            text = paper_scene_toml(layout=args.layout, variant=args.variant,
-                                    cells=not args.no_cells, step=args.step, influx=influx)
+            try:
+                text = paper_scene_toml(layout=args.layout, variant=args.variant,
+                                        cells=not args.no_cells, step=args.step,
+                                        influx=PAPER_INFLUX if args.influx is None else args.influx)
+            except InputError as e:  # the preset's key is the option's name
+                raise InputError(f"--{e.key}", e.message) from None
             try:
                 sys.stdout.write(text)
                 sys.stdout.flush()
