@@ -101,7 +101,7 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: 
         raise InputError("variant", f"must be 'coarse' or 'full', got {variant!r}")
     if step not in PAPER_STEPS:
         raise InputError("step", f"must be one of {', '.join(PAPER_STEPS)}, got {step!r}")
-    if not (isinstance(influx, (int, float)) and math.isfinite(influx) and influx > 0):
+    if isinstance(influx, bool) or not (isinstance(influx, (int, float)) and math.isfinite(influx) and influx > 0):
         raise InputError("influx", f"must be a positive number of cells per unit time, got {influx!r}")
     size, tol = (PAPER_MESH_SIZE, EWALD_TOL) if variant == "full" else (3.0, 1e-4)
     lines = [
