@@ -73,6 +73,20 @@ def place_cells(scene, n_cells: int, frac_bonded: float, rng) -> tuple[np.ndarra
     return np.array(pos), np.array(st, np.int8)
 
 
+def paper_scene(variant: str, tag: str, sets: list[str] = ()):
+    """Return the paper's scene (`pbem scene paper --variant`) with KEY=VALUE overrides, via /tmp/pbem_bench_TAG.toml."""
+    from pbem.presets import paper_scene_toml
+    from pbem.scene import load_scene, override, parse_value
+
+    tmp = Path(f"/tmp/pbem_bench_{tag}.toml")
+    tmp.write_text(paper_scene_toml(variant=variant))
+    scene = load_scene(tmp)
+    for kv in sets:
+        k, v = kv.split("=", 1)
+        scene = override(scene, k, parse_value(v))
+    return scene
+
+
 def _unit(rng):
     v = rng.standard_normal(3)
     return v / np.linalg.norm(v)
@@ -92,17 +106,10 @@ def main() -> None:
     from pbem.cells.dynamics import Dynamics
     from pbem.cells.state import RunState
     from pbem.bem.petsc import init_petsc
-    from pbem.scene import load_scene, override, parse_value
-    from pbem.presets import paper_scene_toml
     from pbem.cells.flow import build_flow
 
     init_petsc([])
-    tmp = Path("/tmp/pbem_bench_dyn.toml")
-    tmp.write_text(paper_scene_toml(variant=args.variant))
-    scene = load_scene(tmp)
-    for kv in args.set:
-        k, v = kv.split("=", 1)
-        scene = override(scene, k, parse_value(v))
+    scene = paper_scene(args.variant, "dyn", args.set)
     t0 = time.perf_counter()
     solver, flow = build_flow(scene, progress=lambda m: None)
     setup = time.perf_counter() - t0

@@ -33,17 +33,13 @@ def main() -> None:
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
 
-    from dynamics_step import place_cells
+    from dynamics_step import paper_scene, place_cells
     from pbem.bem.petsc import init_petsc
     from pbem.cells import model as C
     from pbem.cells.flow import build_flow
-    from pbem.presets import paper_scene_toml
-    from pbem.scene import load_scene
 
     init_petsc([])
-    tmp = Path(f"/tmp/pbem_flow_eval_{args.variant}.toml")
-    tmp.write_text(paper_scene_toml(variant=args.variant))
-    scene = load_scene(tmp)
+    scene = paper_scene(args.variant, f"flow_eval_{args.variant}")
     t0 = time.perf_counter()
     solver, flow = build_flow(scene, progress=lambda m: None)
     print(f"# flow_eval_split.py {time.strftime('%Y-%m-%d %H:%M')}: paper scene {args.variant}, "

@@ -40,20 +40,16 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=3)
     args = ap.parse_args()
 
-    from dynamics_step import place_cells
+    from dynamics_step import paper_scene, place_cells
 
     from pbem.cells import model as C
     from pbem.bem.petsc import init_petsc
     from pbem.bem.spectral import EwaldMeshSum
-    from pbem.scene import load_scene
-    from pbem.presets import paper_scene_toml
     from pbem.bem.pointsums import PointSums
     from pbem.cells.flow import build_flow
 
     init_petsc([])
-    tmp = Path("/tmp/pbem_bench_resp.toml")
-    tmp.write_text(paper_scene_toml(variant=args.variant))
-    scene = load_scene(tmp)
+    scene = paper_scene(args.variant, "resp")
     solver, flow = build_flow(scene, progress=lambda m: None)
     try:
         rng = np.random.default_rng(7)
