@@ -143,6 +143,9 @@ def _parser() -> argparse.ArgumentParser:
                          "of starting one")
     sw.add_argument("--workers", type=int, default=None, metavar="N",
                     help="worker processes of the local cluster (default: one per core)")
+    sw.add_argument("--only", action="append", default=None, metavar="GLOB",
+                    help="run only the runs whose names match this shell pattern (e.g. "
+                         "'r_ad=*,seed=2'; again for more); the others are left as they are")
     return p
 
 
@@ -209,7 +212,7 @@ def main(argv: list[str] | None = None) -> int:
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
             return commands.sweep(args.sweep, args.out, dry_run=args.dry_run,
-                                  scheduler=args.scheduler, workers=args.workers)
+                                  scheduler=args.scheduler, workers=args.workers, only=args.only)
         if args.cmd == "converge":
             return commands.converge(args.scene, args.vary, args.out, petsc_args,
                                      reference=args.reference)

@@ -197,6 +197,26 @@ def test_dry_run_lists_runs_and_cost_and_writes_nothing(tmp_path, capsys):
     assert not out.exists()
 
 
+def test_only_selects_runs_by_name_and_a_pattern_matching_none_is_one_line(tmp_path, capsys):
+    """--only 'r_ad=3.5,*': --dry-run costs the two runs it selects and lists the others as
+    not selected; a pattern that matches no run name is one line naming --only, exit 2."""
+    p = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", str(p), "--out", str(out), "--dry-run", "--workers", "1",
+                 "--only", "r_ad=3.5,*"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    states = {ln.split()[0]: ln.rsplit("  ", 1)[1] for ln in lines[2:6]}  # the last column
+    assert states == {"r_ad=2.5,seed=1": "new, not selected (--only)",
+                      "r_ad=2.5,seed=2": "new, not selected (--only)",
+                      "r_ad=3.5,seed=1": "new", "r_ad=3.5,seed=2": "new"}, lines
+    # 2 runs x 4.9 s to run, of 19.7 s in all
+    assert "20 s of one core in all, 10 s still to run" in lines[6], lines[6]
+    assert main(["sweep", str(p), "--out", str(out), "--only", "r_ad=3,*"]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("pbem: error: --only: 'r_ad=3,*' matches none") and err.count("\n") == 1
+    assert not out.exists()
+
+
 def test_dry_run_calibrates_the_cost_on_finished_runs(tmp_path, capsys):
     """Two runs finished in one piece at 3x the estimate (and one continued run at 10x, left
     out of the calibration but done): the one run still to do is estimated at 3 x 4.9 s = 15 s."""
@@ -366,6 +386,23 @@ def test_local_cluster_end_to_end_then_rerun_skips(tmp_path, direct, capsys):
     assert len(err) == 2 and all("cannot be continued" in e and "time.t_end" in e for e in err), err
     assert {f: f.stat().st_mtime_ns for f in out.glob("runs/*/*")} == mtimes
     print(f"end to end: {took:.1f} s")
+
+
+@pytest.mark.slow
+def test_only_runs_the_selected_run_and_leaves_the_others_pending(tmp_path, direct, capsys):
+    """--only one run name: that run finishes with the direct run's numbers, the other three
+    are 'pending' in results.csv with nothing of theirs run (no run.h5)."""
+    p = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    assert main(["sweep", str(p), "--out", str(out), "--workers", "1",
+                 "--only", "r_ad=2.5,seed=2"]) == 0
+    err = capsys.readouterr().err
+    assert "1/1 runs done" in err and "3 unfinished run(s) not selected by --only" in err
+    rows = {r["run"]: r for r in read_csv(out / "results.csv")}
+    for c in S.NUMBER_COLUMNS:
+        assert rows["r_ad=2.5,seed=2"][c] == S._cell(direct["r_ad=2.5,seed=2"][c]), c
+    assert [rows[n]["status"] for n in sorted(rows)] == ["pending", "ok", "pending", "pending"]
+    assert sorted(x.parent.name for x in out.glob("runs/*/run.h5")) == ["r_ad=2.5,seed=2"]
 
 
 @pytest.mark.slow

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import csv
+import fnmatch
 import io
 import itertools
 import json
@@ -376,6 +377,22 @@ def estimate(scene: Scene) -> dict[str, float]:
 
 
 # ----------------------------------------------------------------------------- the folder
+def select(sweep: Sweep, patterns: list[str] | None) -> set[str] | None:
+    """Return the names of the runs matching one of the --only patterns (shell globs on the
+    run names, e.g. "r_ad=*,seed=2"), or None (every run) without patterns."""
+    if not patterns:
+        return None
+    names = [r.name for r in sweep.runs]
+    chosen: set[str] = set()
+    for pat in patterns:
+        hit = fnmatch.filter(names, pat)
+        if not hit:
+            raise InputError("--only", f"{pat!r} matches none of the sweep's {len(names)} run "
+                                       f"names (e.g. {names[0]!r})")
+        chosen.update(hit)
+    return chosen
+
+
 def run_dir(out: Path, run: RunSpec) -> Path:
     """Return DIR/runs/<name>/."""
     return out / "runs" / run.name
@@ -678,8 +695,9 @@ def write_tables(sweep: Sweep, out: Path, results: dict[str, dict]) -> None:
 
 
 # ----------------------------------------------------------------------------- the campaign
-def dry_run_text(sweep: Sweep, out: Path, workers: int) -> str:
-    """Return --dry-run's listing: each run with its steps, cells, estimated cost and state."""
+def dry_run_text(sweep: Sweep, out: Path, workers: int, only: set[str] | None = None) -> str:
+    """Return --dry-run's listing: each run with its steps, cells, estimated cost and state
+    (an unfinished run that --only leaves out is listed as 'not selected', not costed)."""
     from pbem.sim.progress import duration
 
     check_out(sweep, out)  # a folder holding another sweep is refused here too
@@ -703,7 +721,10 @@ def dry_run_text(sweep: Sweep, out: Path, workers: int) -> str:
         e, st = est[r.name], states[r.name]
         sec = e["seconds"] * scale
         total += sec
-        todo += 0.0 if st == "done" else sec
+        if st != "done" and only is not None and r.name not in only:
+            st = f"{st}, not selected (--only)"
+        else:
+            todo += 0.0 if st == "done" else sec
         lines.append(f"  {r.name:<{w}}  {e['steps']:>9}  {e['cells']:>7.0f}  "
                      f"{duration(sec):>8}  {st}")
     bodies = bool(sweep.base.bodies)
@@ -720,9 +741,10 @@ def dry_run_text(sweep: Sweep, out: Path, workers: int) -> str:
 
 
 def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: int | None = None,
-              log: Callable[[str], None] | None = None) -> dict[str, dict]:
-    """Run every unfinished run of the sweep on Dask; write results.csv and summary.csv as runs
-    finish; return {run name: result}."""
+              log: Callable[[str], None] | None = None, only: set[str] | None = None) -> dict[str, dict]:
+    """Run every unfinished run of the sweep (of `only`'s names, when given) on Dask; write
+    results.csv and summary.csv as runs finish (a run left out is 'pending'); return
+    {run name: result} of the finished and the run ones."""
     from pbem.bem.solver import default_mesh_dir, log as default_log
     from pbem.sim import cluster
 
@@ -731,12 +753,20 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
     check_out(sweep, out)
     with sigterm_as_interrupt(), folder_lock(out):
         states = {r.name: run_state(out, r) for r in sweep.runs}  # read only; raises on a conflict
-        todo = [r for r in sweep.runs if states[r.name] != "done"]
+
+        def wanted(r: RunSpec) -> bool:
+            return states[r.name] != "done" and (only is None or r.name in only)
+
+        todo = [r for r in sweep.runs if wanted(r)]
+        left = sum(states[r.name] != "done" for r in sweep.runs) - len(todo)
+        left_note = f"; {left} unfinished run(s) not selected by --only" if left else ""
         if not todo:
             prepare(sweep, out)
-            results = {r.name: {**finished(run_dir(out, r), r.raw), "skipped": True} for r in sweep.runs}
+            results = {r.name: {**finished(run_dir(out, r), r.raw), "skipped": True}
+                       for r in sweep.runs if states[r.name] == "done"}
             write_tables(sweep, out, results)
-            log(f"sweep: all {len(sweep.runs)} run(s) finished before (skipped); wrote "
+            log(f"sweep: all {len(sweep.runs) - left} {'selected ' if only is not None else ''}"
+                f"run(s) finished before (skipped){left_note}; wrote "
                 f"{out / 'results.csv'} and {out / 'summary.csv'}")
             return results
         # the cluster first: a scheduler that cannot be reached leaves DIR as it was
@@ -747,11 +777,11 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
             for r in sweep.runs:
                 if states[r.name] == "done":
                     results[r.name] = {**finished(run_dir(out, r), r.raw), "skipped": True}
-            todo = [r for r in sweep.runs if states[r.name] != "done"]
+            todo = [r for r in sweep.runs if wanted(r)]
             write_tables(sweep, out, results)
             log(f"sweep: {len(sweep.runs)} run(s): {len(results)} finished before (skipped), "
                 f"{sum(states[r.name] == 'continue' for r in todo)} to continue from their "
-                f"checkpoints, {sum(states[r.name] == 'new' for r in todo)} new")
+                f"checkpoints, {sum(states[r.name] == 'new' for r in todo)} new{left_note}")
             mesh_dir = default_mesh_dir()
             tasks = [(r.name, task_of(out, r, mesh_dir), estimate(r.scene)["seconds"]) for r in todo]
             t0 = time.perf_counter()
@@ -765,7 +795,7 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
                     failed[0] += 1
                 write_tables(sweep, out, results)
                 took = res.get("wall_time_s")
-                log(f"sweep: {len(results)}/{len(sweep.runs)} runs done, {failed[0]} failed, "
+                log(f"sweep: {len(results)}/{len(sweep.runs) - left} runs done, {failed[0]} failed, "
                     f"{time.perf_counter() - t0:.0f} s; {name}: {res['status']}"
                     + (f" in {took:.1f} s" if took is not None else "")
                     + (" (continued from its checkpoint)" if res.get("restarted") else ""))
