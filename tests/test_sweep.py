@@ -320,6 +320,39 @@ print(json.dumps({r.name: S.numbers_of(run_dynamic(r.scene, sys.argv[2] / __impo
 """
 
 
+def test_tasks_are_submitted_costliest_first(monkeypatch):
+    """run_tasks submits in order of falling cost (a worker takes its first two tasks as they
+    arrive, before priorities count) and gives each its cost as Dask priority."""
+    import distributed
+
+    from pbem.sim import cluster
+
+    class Future:
+        def __init__(self, key, payload):
+            self.key, self.payload, self.status = key, payload, "finished"
+
+        def result(self):
+            return {"got": self.payload}
+
+        def release(self):
+            pass
+
+    class Client:
+        submitted: list = []
+
+        def submit(self, fn, payload, key, pure, retries, priority):
+            self.submitted.append((payload["name"], priority))
+            return Future(key, payload)
+
+    monkeypatch.setattr(distributed, "as_completed", lambda fs: iter(fs))
+    client, done = Client(), []
+    tasks = [(n, {"name": n}, cost) for n, cost in (("a", 5.0), ("b", 300.0), ("c", 40.0), ("d", 300.5))]
+    cluster.run_tasks(client, lambda p: p, tasks, lambda n, r, e: done.append((n, r, e)))
+    assert client.submitted == [("d", 300), ("b", 300), ("c", 40), ("a", 5)]
+    assert sorted(n for n, _, _ in done) == ["a", "b", "c", "d"]
+    assert all(r == {"got": {"name": n}} and e is None for n, r, e in done)
+
+
 @pytest.fixture(scope="module")
 def direct(tmp_path_factory):
     """The 4 runs of the minimal sweep made directly with run_dynamic, one after the other, in a

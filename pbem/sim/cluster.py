@@ -145,7 +145,9 @@ def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, f
     futures = []
     tag = uuid.uuid4().hex[:8]  # keys unique on a shared scheduler
     names = {}
-    for name, payload, cost in tasks:
+    # submitted in that order too: a worker takes its first tasks (Dask's worker-saturation,
+    # two per single-threaded worker) as they arrive, before a later task's priority counts
+    for name, payload, cost in sorted(tasks, key=lambda t: -t[2]):
         f = client.submit(fn, payload, key=f"pbem-run-{name}-{tag}", pure=False,
                           retries=RETRIES, priority=int(min(cost, 1e9)))
         names[f.key] = name
