@@ -81,6 +81,28 @@ def test_monotone_fails_on_a_dip_beyond_the_scatter(tmp_path):
     assert by(vs, "4-r_det", "N_mean")[0].verdict == "holds"
 
 
+def test_a_rise_then_a_fall_beyond_the_scatter_is_not_growth(tmp_path):
+    """l_st = 10, 40, 40, 40, 40, 12 along r_ad (seeds +-1: s.e. of a difference sqrt 2): the ends
+    differ by +2 (1.4 s.e., not resolved alone), but it falls by 28 (19.8 s.e.) from 40 at 3
+    to 12 at 4: 'grows' does not hold; with the last point at 45 it grows and the fall is none."""
+    def numbers(last):
+        def f(v, seed):
+            r = v["adhesion.r_ad"]
+            y = {2.75: 10.0, 4.0: last}.get(r, 40.0)
+            return {"l_st_mean": y + (1.0 if seed == 1 else -1.0), "N_mean": 100.0 * r,
+                    "E": None, "mu_s": None}
+        return f
+
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    out = make_folder(tmp_path / "a", SWEEP_RAD, numbers(12.0))
+    (g,) = by(S.check(W.read_results(out), W.read_base(out)), "4-r_ad", "l_st_mean")
+    assert g.verdict == "does not hold", g.detail
+    assert "+1.4 s.e." in g.detail and "falls from 40 at 3 to 12 at 4 (-28, 19.8 s.e.)" in g.detail
+    out = make_folder(tmp_path / "b", SWEEP_RAD, numbers(45.0))
+    (g,) = by(S.check(W.read_results(out), W.read_base(out)), "4-r_ad", "l_st_mean")
+    assert g.verdict == "holds" and "falls" not in g.detail, g.detail
+
+
 def test_proportional_and_independent_on_figure_6_laws(tmp_path):
     """E = 0.3 k^0.98 (+-2 % by seed): p = 0.98 with a tiny s.e., so 'E ∝ k' does not hold at
     this precision; E does not depend on c (spread 0 across c): holds; mu_s = 0.5 c: ∝ c

@@ -118,6 +118,21 @@ def _steps(x, y, n, s) -> tuple[int, int, str]:
     return down_sig, down, "steps " + ", ".join(parts)
 
 
+def _fall(x, y, n, s) -> tuple[float, float, str]:
+    """Return the largest fall from an earlier point to a later one (>= 0), its size in
+    standard errors (NaN without scatter) and the two points as text."""
+    best, z_best, txt = 0.0, float("nan"), ""
+    for i in range(len(x) - 1):
+        for j in range(i + 1, len(x)):
+            d = float(y[i] - y[j])
+            if d > best:
+                se = _se(s, int(n[i]), int(n[j])) if np.isfinite(s) else float("nan")
+                best, z_best = d, _ratio(d, se)
+                zs = f", {z_best:.1f} s.e." if np.isfinite(z_best) else ""
+                txt = f"it falls from {y[i]:.4g} at {x[i]:g} to {y[j]:.4g} at {x[j]:g} ({-d:+.4g}{zs})"
+    return best, z_best, txt
+
+
 def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verdict:
     """Return the verdict of one statement on one line (x ascending, y seed means, n seeds)."""
     base = dict(id=sid, words=words, column=col, held=held, x=[float(v) for v in x],
@@ -134,7 +149,14 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
             v = "does not hold" if down_sig else _judge(z, True, s)
             txt += f"; {steps}, {down_sig} down beyond the scatter"
         else:
+            # a rise and then a fall beyond the scatter is not growth, though its ends may be
+            # within the scatter of each other
             v = _judge(z, True, s)
+            fall, zf, ftxt = _fall(x, y, n, s)
+            if zf >= Z:
+                txt += f"; but {ftxt}"
+                if v != "holds":
+                    v = "does not hold"
         return Verdict(**base, verdict=v, detail=txt + scat)
     if kind == "plateau":
         lo, hi = x <= arg, x >= arg
