@@ -409,7 +409,7 @@ def plot_sweep_figure(pl, path: Path, scatter: dict | None = None) -> Path:
         ax.legend(fontsize=7, frameon=False)
     held = _held_text(pl.fixed)
     fig.suptitle(f"{pl.figure}" + (f" at {held}" if held else "") + f"\n{pl.runs} ok runs; "
-                 f"mean ± s.d. over up to {seeds} seed(s); "
+                 f"mean ± s.d. over up to {seeds} seed(s);\n"   # a line of its own: fits one panel
                  + ("a single seed's bar is the s.d. given by --scatter" if scatter else
                     "no bar on a single seed"), fontsize=9)
     fig.tight_layout()
