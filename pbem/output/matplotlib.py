@@ -489,6 +489,8 @@ def plot_phase(ph: dict, path: Path) -> Path:
             bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"})
     ax.set_xscale("log")
     ax.set_yscale("log")
+    # room above and below the points for the legend and the fit's box
+    ax.set_ylim(float(q.min()) / 2.2, float(q.max()) * 2.2)
     ax.set_xlabel(SWEEP_LABELS["adhesion.c"])
     ax.set_ylabel(SWEEP_LABELS["influx_density"])
     ax.grid(True, which="both", alpha=0.3)
