@@ -277,7 +277,7 @@ def test_tables_mean_and_sd_over_seeds(tmp_path):
     rows = read_csv(tmp_path / "results.csv")
     assert list(rows[0]) == ["run", "adhesion.r_ad", "seed", "l_st_mean", "N_mean", "E", "mu_s",
                              "dissociations", "breakoffs", "breakoff_cells",
-                             "breakoff_max_cells", "status", "wall_time_s"]
+                             "breakoff_max_cells", "status", "wall_time_s", "peak_rss_mib"]
     assert rows[0]["breakoffs"] == "2" and rows[0]["breakoff_max_cells"] == "4"
     assert rows[5]["status"] == "failed: blow-up" and rows[5]["l_st_mean"] == ""
     summ = read_csv(tmp_path / "summary.csv")
@@ -435,6 +435,8 @@ def test_only_runs_the_selected_run_and_leaves_the_others_pending(tmp_path, dire
     for c in S.NUMBER_COLUMNS:
         assert rows["r_ad=2.5,seed=2"][c] == S._cell(direct["r_ad=2.5,seed=2"][c]), c
     assert [rows[n]["status"] for n in sorted(rows)] == ["pending", "ok", "pending", "pending"]
+    # the worker's peak memory, MiB: numpy, numba and the run's arrays, well under the machine's
+    assert 50.0 < float(rows["r_ad=2.5,seed=2"]["peak_rss_mib"]) < 4096.0
     assert sorted(x.parent.name for x in out.glob("runs/*/run.h5")) == ["r_ad=2.5,seed=2"]
 
 

@@ -112,6 +112,13 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
     return target, in_place, arrays, attrs
 
 
+def peak_rss_mib() -> float:
+    """Return this process's peak resident set size so far, in MiB (Linux: ru_maxrss in KiB)."""
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix: str = "",
                 progress: Callable[[str], None] | None = None, built=None) -> dict:
     """Run the cells of a scene to time.t_end; write run.h5/.xdmf, summary.json, streamer.png.
@@ -338,6 +345,8 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
     s["dynamics"] = {
         "scheme": scene.time.scheme, "dt": scene.time.dt, "t_end": scene.time.t_end,
         "steps_this_run": loop["steps"], "loop_s": loop["loop_s"], "setup_s": setup_s,
+        # the process's peak resident memory so far (MiB; in a sweep's worker, over its runs)
+        "peak_rss_mib": peak_rss_mib(),
         "per_step_s": loop["loop_s"] / steps,
         "per_step_breakdown_s": {k: v / steps for k, v in sorted(tm.items())},
         "mean_bond_substeps": substeps / steps,  # > 1: the multirate rk2 step was active

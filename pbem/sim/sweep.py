@@ -560,7 +560,8 @@ def numbers_of(summary: dict) -> dict[str, Any]:
             "E": rh.get("E"), "mu_s": rh.get("mu_s"),
             "dissociations": (st.get("dissociations") or {}).get("count"),
             "breakoffs": bo.get("count"), "breakoff_cells": bo.get("cells"),
-            "breakoff_max_cells": bo.get("max_cells")}
+            "breakoff_max_cells": bo.get("max_cells"),
+            "peak_rss_mib": (summary.get("dynamics") or {}).get("peak_rss_mib")}
 
 
 def run_one(task: dict[str, Any]) -> dict[str, Any]:
@@ -648,13 +649,13 @@ def _cell(v: Any) -> str:
 
 def results_rows(sweep: Sweep, results: dict[str, dict]) -> tuple[list[str], list[list[str]]]:
     """Return (header, rows) of results.csv: one row per run, in the sweep's order."""
-    header = ["run", *sweep.keys, "seed", *NUMBER_COLUMNS, "status", "wall_time_s"]
+    header = ["run", *sweep.keys, "seed", *NUMBER_COLUMNS, "status", "wall_time_s", "peak_rss_mib"]
     rows = []
     for r in sweep.runs:
         res = results.get(r.name, {"status": "pending"})
         rows.append([r.name, *(_cell(sweep.value(r, k)) for k in sweep.keys), str(r.seed),
                      *(_cell(res.get(c)) for c in NUMBER_COLUMNS), res.get("status", "pending"),
-                     _cell(res.get("wall_time_s"))])
+                     _cell(res.get("wall_time_s")), _cell(res.get("peak_rss_mib"))])
     return header, rows
 
 
