@@ -149,6 +149,30 @@ def test_threshold_boundary_exact_on_grid_points(tmp_path):
     assert ph["p_se"] < 1e-10 and ph["skipped"] == [] and ph["fit_points"] == 4
 
 
+def test_two_boundary_points_bound_the_exponent_by_their_brackets():
+    """Fig. 7a at influx 2's grid: c* 100 between influx 4 and 8, c* 1000 between 1 and 2. Two
+    points give no standard error, but the brackets allow only p in [log10(1/8), log10(2/4)]
+    = [-0.903, -0.301]: -1 is excluded ('does not hold'); with brackets [1, 8] and [0.5, 2]
+    p may be -1 ('not resolved'). Influx given as densities (any common factor cancels)."""
+    from pbem.output import statements as S
+
+    def ph(b100, b1000):
+        pts = [{"c": 100.0, "influx": 5.0, "below": [b100[0], 18.0], "above": [b100[1], 50.0]},
+               {"c": 1000.0, "influx": 1.2, "below": [b1000[0], 10.0], "above": [b1000[1], 45.0]}]
+        f = W.power_law([100.0, 1000.0], [5.0, 1.2])
+        return {"boundary": pts, "p": f["p"], "p_se": f["p_se"], "p_range": W.bracket_range(pts),
+                "fixed": {}}
+
+    a = ph((4.0, 8.0), (1.0, 2.0))
+    assert a["p_range"] == pytest.approx([math.log10(1 / 8), math.log10(2 / 4)], abs=1e-12)
+    v = S.threshold_verdict(a)
+    assert v.verdict == "does not hold" and "[-0.903, -0.301], which excludes -1" in v.detail
+    b = ph((1.0, 8.0), (0.5, 2.0))
+    assert b["p_range"][0] < -1.0 < b["p_range"][1]
+    assert S.threshold_verdict(b).verdict == "not resolved"
+    assert W.bracket_range(a["boundary"][:1]) is None
+
+
 # ------------------------------------------------------------------------- the command
 SWEEP_KC = """\
 scene = "base.toml"

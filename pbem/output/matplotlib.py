@@ -481,6 +481,8 @@ def plot_phase(ph: dict, path: Path) -> Path:
                 label="fitted threshold: influx $\\propto c^{*p}$")
         text = (f"threshold influx = {ph['prefactor']:.3g} $c^{{*p}}$\n"
                 f"p = {ph['p']:.3f}{se} ({ph['fit_points']} values of $c^*$)")
+        if ph.get("p_range"):
+            text += f"\nthe brackets allow p in [{ph['p_range'][0]:.2f}, {ph['p_range'][1]:.2f}]"
     else:
         text = f"{len(b)} boundary point(s): no power-law fit (needs 2)"
     if ph["skipped"]:

@@ -266,12 +266,20 @@ def threshold_verdict(ph: dict) -> Verdict | None:
     p, se = ph["p"], ph.get("p_se")
     cs = [b["c"] for b in ph["boundary"]]
     qs = [b["influx"] for b in ph["boundary"]]
+    rng = ph.get("p_range")
     if se is None:
         v, det = "no scatter", f"influx ∝ c*^p with p = {p:.3f} (2 boundary points, no standard error)"
+        if rng is not None:
+            # the brackets bound p: -1 outside them is excluded by the grid itself
+            v = "does not hold" if not rng[0] <= -1.0 <= rng[1] else "not resolved"
+            det += (f"; the brackets allow p in [{rng[0]:.3f}, {rng[1]:.3f}], "
+                    f"{'which excludes' if v == 'does not hold' else 'which holds'} -1")
     else:
         z = (p + 1.0) / se if se > 0 else (0.0 if p == -1.0 else math.inf)
         v = "holds" if abs(z) < Z else "does not hold"
         det = f"influx ∝ c*^p with p = {p:.3f} ± {se:.2g} ({z:+.1f} s.e. from -1)"
+        if rng is not None:
+            det += f"; the brackets allow p in [{rng[0]:.3f}, {rng[1]:.3f}]"
     return Verdict("7a", "the threshold boundary ∝ c*^-1", "l_st_mean", W.describe(
         {k: v for k, v in ph.get("fixed", {}).items()}), cs, qs, [0] * len(cs), v, det)
 

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import csv
 import io
+import itertools
 import json
 import math
 from dataclasses import dataclass, field
@@ -42,7 +43,8 @@ PHASE_METHOD = (
     "log(influx density) between the last run below it and the first at/above it; a c* whose "
     "runs are all below or all at/above is skipped; fit: least squares of log(influx) = "
     "log(prefactor) + p log(c*) over the boundary points, p_se the slope's standard error "
-    "(n - 2 degrees of freedom; none with 2 points)")
+    "(n - 2 degrees of freedom; none with 2 points); p_range: p's extremes over the fits "
+    "through every choice of the boundary points' bracket ends")
 
 
 @dataclass
@@ -426,6 +428,24 @@ def inlet_area(box: str | None) -> float | None:
     return v[1] * v[2] if len(v) == 3 else None
 
 
+def bracket_range(points: list[dict]) -> list[float] | None:
+    """Return [p_min, p_max]: the fitted exponent's extremes when each boundary point may lie
+    anywhere in its bracket (the influx of the run below and above the threshold), i.e. over
+    the fits through every choice of bracket ends (2^m; None with fewer than 2 points or m > 12).
+    Without seed scatter this bounds p where a standard error cannot (2 points)."""
+    m = len(points)
+    if m < 2 or m > 12 or len({p["c"] for p in points}) < 2:
+        return None
+    c = [p["c"] for p in points]
+    ends = [(p["below"][0], p["above"][0]) for p in points]
+    ps = []
+    for pick in itertools.product((0, 1), repeat=m):
+        f = power_law(c, [e[k] for e, k in zip(ends, pick)])
+        if f is not None:
+            ps.append(f["p"])
+    return [min(ps), max(ps)] if ps else None
+
+
 def phase(t: Table, base: dict, threshold: float = THRESHOLD) -> dict:
     """Return Fig. 7a's numbers (phase.json): the seed-mean l_st* over (c*, influx density =
     cells.influx_rate / (L_y L_z), cells per a^2 per a/U), the boundary, the fit; {"skip": why}
@@ -451,6 +471,7 @@ def phase(t: Table, base: dict, threshold: float = THRESHOLD) -> dict:
         return {"skip": "no l_st_mean values in the ok runs" + (f" at {describe(fixed)}" if fixed else "")}
     points, skipped = threshold_boundary(cs, qs, mean, threshold)
     fit = power_law([p["c"] for p in points], [p["influx"] for p in points])
+    p_range = bracket_range(points)
     return {
         "figure": PHASE_FIGURE[1], "threshold": threshold, "fixed": {k: show(v) for k, v in fixed.items()},
         "box": show(box), "inlet_area": area,
@@ -462,5 +483,6 @@ def phase(t: Table, base: dict, threshold: float = THRESHOLD) -> dict:
         "boundary": points, "skipped": skipped,
         "p": fit["p"] if fit else None, "p_se": fit["p_se"] if fit else None,
         "prefactor": fit["prefactor"] if fit else None, "fit_points": fit["n"] if fit else len(points),
+        "p_range": p_range,
         "method": PHASE_METHOD,
     }
