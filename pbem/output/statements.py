@@ -273,7 +273,7 @@ def threshold_verdict(ph: dict) -> Verdict | None:
             # the brackets bound p: -1 outside them is excluded by the grid itself
             v = "does not hold" if not rng[0] <= -1.0 <= rng[1] else "not resolved"
             det += (f"; the brackets allow p in [{rng[0]:.3f}, {rng[1]:.3f}], "
-                    f"{'which excludes' if v == 'does not hold' else 'which holds'} -1")
+                    f"{'which excludes' if v == 'does not hold' else 'which includes'} -1")
     else:
         z = (p + 1.0) / se if se > 0 else (0.0 if p == -1.0 else math.inf)
         v = "holds" if abs(z) < Z else "does not hold"

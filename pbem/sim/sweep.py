@@ -551,8 +551,9 @@ def _one_line(e: BaseException) -> str:
 
 def numbers_of(summary: dict) -> dict[str, Any]:
     """Return a run's results columns from its summary.json: l_st_mean (a), N_mean, E, mu_s
-    (None when the rheology fit had no data), dissociations (count of l_st's falls), and the
-    break-offs: their count, cells in all and largest piece (cells)."""
+    (None when the rheology fit had no data), dissociations (count of l_st's falls), the
+    break-offs: their count, cells in all and largest piece (cells), and the process's peak
+    memory peak_rss_mib (MiB; not a NUMBER_COLUMN: it is not a result of the physics)."""
     st = summary.get("streamer", {})
     rh = summary.get("rheology", {}) or {}
     bo = st.get("breakoff_stats") or {}
