@@ -479,20 +479,27 @@ def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
 
 
 def parse_scatter(text: str | None) -> dict[str, float]:
-    """Return {column: s.d.} from 'l_st_mean=16.4,N_mean=89' (InputError naming --scatter)."""
-    from pbem.output.statements import COLUMNS
+    """Return {column: s.d.} from 'l_st_mean=16.4,N_mean=89,E=33%' (InputError naming --scatter);
+    E and mu_s (statements.LOG_COLUMNS) take a relative s.d., returned as a fraction."""
+    from pbem.output.statements import COLUMNS, LOG_COLUMNS
 
     out: dict[str, float] = {}
     for part in (text or "").split(","):
         if not part.strip():
             continue
         col, eq, val = part.partition("=")
-        col = col.strip()
+        col, val = col.strip(), val.strip()
         if not eq or col not in COLUMNS:
             raise InputError("--scatter", f"want COLUMN=SD with COLUMN one of {', '.join(COLUMNS)}, "
                                           f"got {part.strip()!r}")
+        rel = val.endswith("%")
+        if rel != (col in LOG_COLUMNS):
+            raise InputError("--scatter", f"{col}: want " + (
+                f"a relative s.d. such as {col}=33% ({', '.join(LOG_COLUMNS)} are compared on a log "
+                f"scale), got {val!r}" if col in LOG_COLUMNS else
+                f"an s.d. in the column's units, not a percentage, got {val!r}"))
         try:
-            sd = float(val)
+            sd = float(val[:-1] if rel else val) / (100.0 if rel else 1.0)
         except ValueError:
             raise InputError("--scatter", f"{col}: not a number: {val!r}") from None
         if not (sd > 0 and math.isfinite(sd)):

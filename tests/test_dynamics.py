@@ -65,6 +65,40 @@ def cell_x(st, cid):
     return st.cells.pos[st.cells.rows(np.array([cid]))[0], 0]
 
 
+def test_a_fast_cell_is_called_unstable_only_when_it_reverses():
+    """The speed message at 20 |v_inf| (U = 1): a cell moving at 30 U in the same direction for
+    two sub-steps is motion ('note', cos +1); one that goes back at 30 U is an unstable step
+    ('warning', cos -1); each is said once; below 20 U nothing is said."""
+    from pbem.cells.step import direction_cosine
+
+    for second, word, cos in ((1.0, "note:", "cos +1.00"), (-1.0, "warning:", "cos -1.00")):
+        dyn, st = make(bond_scene())
+        it, said = dyn.integrator, []
+        it.warn = said.append
+        mob = np.array([1])
+        x0 = st.cells.pos.copy()
+        step = np.zeros_like(x0)
+        step[1] = [0.3, 0.0, 0.0]  # 30 a per unit time over h = 0.01
+        it._speed(x0, x0 + step, mob, st, 0.01)
+        assert said == []  # its previous sub-step is not known yet
+        it._speed(x0 + step, x0 + step + second * step, mob, st, 0.01)
+        assert len(said) == 1 and said[0].startswith(word) and cos in said[0], said
+        it._speed(x0, x0 + step, mob, st, 0.01)  # the same kind again (second * second = 1)
+        assert len(said) == 1  # once
+    dyn, st = make(bond_scene())
+    said = []
+    dyn.integrator.warn = said.append
+    x0 = st.cells.pos.copy()
+    slow = np.zeros_like(x0)
+    slow[1] = [0.03, 0.0, 0.0]  # 3 U
+    for j in range(3):
+        dyn.integrator._speed(x0, x0 + (-1) ** j * slow, np.array([1]), st, 0.01)
+    assert said == []
+    ids = np.array([5, 7])
+    assert direction_cosine(np.array([1.0, 0, 0]), (ids, np.array([[0, 0, 0], [0, 2.0, 0]])), 7) == 0.0
+    assert math.isnan(direction_cosine(np.array([1.0, 0, 0]), (ids, np.zeros((2, 3))), 9))
+
+
 class TestSingleBond:
     """A cell held by one bond to a wall cell: creep and break time from the two ODEs."""
 

@@ -9,6 +9,8 @@ lines; `pbem plot DIR` writes DIR/statements.md; bad --scatter is one line and s
 
 from __future__ import annotations
 
+import math
+
 import pytest
 
 from pbem.cli import main
@@ -121,13 +123,45 @@ def test_proportional_and_independent_on_figure_6_laws(tmp_path):
     assert all(v.verdict == "holds" for v in by(vs, "6-mu-k", "mu_s"))
 
 
+def test_E_and_mu_s_are_compared_on_a_log_scale(tmp_path):
+    """E = k (1 + c/1000)^q and mu_s = c, one seed: at k 10 E goes 10.1 -> 20 across c (q = 1, a
+    factor 1.98, ln 0.683) -- with a relative scatter of 0.2 that is 0.683 / (0.2 sqrt 2) =
+    2.4 s.e., so 'E independent of c' does not hold, though an absolute s.d. measured at E ~ 1000
+    would call it nothing; at q = 0.2 (a factor 1.15) it holds. Seeds x1.1 / x1.1^-1 give the
+    pooled s.d. of ln E, ln 1.1 sqrt 2, whatever E's size."""
+    def numbers(q, spread=1.0):
+        def f(v, seed):
+            k, c = v["adhesion.k"], v["adhesion.c"]
+            m = spread if seed == 1 else 1.0 / spread
+            return {"l_st_mean": 5.0, "N_mean": 40.0, "E": m * k * (1.0 + c / 1000.0) ** q,
+                    "mu_s": m * c}
+        return f
+
+    one = SWEEP_KC.replace("[1, 2]", "[1]")
+    for q, want, factor in ((1.0, "does not hold", "a factor 1.98 (ln 0.683), 2.4 s.e."),
+                            (0.2, "holds", "a factor 1.15 (ln 0.137), 0.5 s.e.")):
+        (tmp_path / str(q)).mkdir()
+        out = make_folder(tmp_path / str(q), one, numbers(q))
+        vs = by(S.check(W.read_results(out), W.read_base(out), {"E": 0.2, "mu_s": 0.2}), "6-E-c", "E")
+        assert len(vs) == 3 and all(v.verdict == want for v in vs), [v.detail for v in vs]
+        assert factor in vs[0].detail and "of ln E (given" in vs[0].detail, vs[0].detail
+    (tmp_path / "s").mkdir()
+    out = make_folder(tmp_path / "s", SWEEP_KC, numbers(1.0, 1.1))
+    t = W.read_results(out)
+    assert S.pooled_sd(t, "E") == pytest.approx(math.log(1.1) * 2 ** 0.5)
+    assert S.pooled_sd(t, "mu_s") == pytest.approx(math.log(1.1) * 2 ** 0.5)
+    (v,) = [v for v in by(S.check(t, W.read_base(out)), "6-E-c", "E") if v.held.endswith("x = 10")]
+    assert v.verdict == "does not hold" and "of ln E (pooled" in v.detail, v.detail
+
+
 def test_plot_writes_the_statements_and_refuses_bad_scatter(tmp_path, capsys):
     out = make_folder(tmp_path, SWEEP_RAD, rad_numbers)
     assert main(["plot", str(out)]) == 0
     text = (out / "statements.md").read_text()
     assert "| l̄_st and N̄ grow with r_ad* | l_st_mean |" in text and "**holds**" in text
     before = text
-    for arg, word in (("l_st=3", "COLUMN=SD"), ("N_mean=-1", "positive"), ("N_mean=x", "number")):
+    for arg, word in (("l_st=3", "COLUMN=SD"), ("N_mean=-1", "positive"), ("N_mean=x", "number"),
+                      ("E=24", "relative"), ("N_mean=10%", "percentage"), ("mu_s=-5%", "positive")):
         capsys.readouterr()
         assert main(["plot", str(out), "--scatter", arg]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -79,7 +79,8 @@ class Integrator:
         self.counts: dict[str, int] = defaultdict(int)  # steps (sub-steps taken), rejected, located
         self.pending = {"broken": 0, "formed": 0}  # bond events located within the last step
         self.timers: dict[str, float] = defaultdict(float)
-        self.tol_warned = self.fast_warned = self.stiff_warned = False
+        self.tol_warned = self.fast_warned = self.stiff_warned = self.moving_warned = False
+        self._last_moves = None  # (ids (m,), displacements (m, 3)) of the last taken sub-step
         vinf = float(np.linalg.norm(scene.flow))
         lim = scene.time.speed_limit
         self.speed_limit = float(lim) if lim is not None else (
@@ -455,19 +456,37 @@ class Integrator:
         return err
 
     def _speed(self, x0, x1, mob, st: RunState, h: float) -> None:
-        """Record the largest cell speed of a (sub-)step h; warn once when it is implausibly large.
+        """Record the largest cell speed of a (sub-)step h; say once when it is implausibly large.
 
-        Cells are carried by a flow of speed ~|v_inf|; bond forces add F/(6 pi a). Speeds of
-        20 |v_inf| and more have so far meant an unstable step (dense clusters, docs/dynamics.md).
+        Cells are carried by a flow of speed ~|v_inf|; bond forces add F/(6 pi a). At 20 |v_inf|
+        and more a cell that reverses its direction every sub-step is an unstable step (the
+        dense clusters of docs/dynamics.md); one that keeps its direction is motion (a clogged
+        gap's fast channel, a bond's recoil): the cosine with its previous sub-step tells them
+        apart, and each gets its own one-line message.
         """
-        v = float(np.sqrt(((x1[mob] - x0[mob]) ** 2).sum(axis=1)).max()) / h if len(mob) else 0.0
+        d = x1[mob] - x0[mob]
+        sp = np.sqrt((d * d).sum(axis=1))
+        v = float(sp.max()) / h if len(mob) else 0.0
         self.last_max_speed = max(self.last_max_speed, v)
+        prev, self._last_moves = self._last_moves, (st.cells.ids[mob], d)
         ref = max(float(np.linalg.norm(self.scene.flow)), 1e-12)
-        if v > 20.0 * ref and self.warn is not None and not self.fast_warned:
+        if v <= 20.0 * ref or self.warn is None or (self.fast_warned and self.moving_warned):
+            return
+        i = int(np.argmax(sp))
+        cid = int(st.cells.ids[mob[i]])
+        cos = direction_cosine(d[i], prev, cid)
+        if not np.isfinite(cos):
+            return  # its previous sub-step is not known (it has just entered, or a restart)
+        t = self.scene.time.at(st.step + 1)
+        what = f"at t = {t:g} cell {cid} moved at {v:.3g} a per unit time ({v / ref:.0f} |v_inf|)"
+        if cos < -0.5 and not self.fast_warned:
             self.fast_warned = True
-            self.warn(f"warning: at t = {self.scene.time.at(st.step + 1):g} a cell moved at {v:.3g} a per unit "
-                      f"time ({v / ref:.0f} |v_inf|): the step is probably unstable; reduce time.dt "
-                      f"or time.tol")
+            self.warn(f"warning: {what} and reversed its direction from its previous sub-step "
+                      f"(cos {cos:+.2f}): the step is unstable; reduce time.dt or time.tol")
+        elif cos >= -0.5 and not self.moving_warned:
+            self.moving_warned = True
+            self.warn(f"note: {what} in its previous sub-step's direction (cos {cos:+.2f}): a "
+                      f"fast flow or a bond's recoil that the step follows, not an instability")
 
     def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt, mob=None):
         """Integrate dX/dt = u(t) + gm F(X), dx2/dt = f/c over dt by n Heun sub-steps.
@@ -657,6 +676,19 @@ def _runaway(st: RunState, x1: np.ndarray, s1: np.ndarray) -> str:
     b = int(np.flatnonzero(~(np.abs(s1) < BLOWUP_BOUND))[0])
     i, j = (int(v) for v in st.bonds.pairs[b])
     return f"the dashpot extension of bond {i}-{j} became {float(s1[b])!r}"
+
+
+def direction_cosine(d: np.ndarray, prev, cid: int) -> float:
+    """Return the cosine between displacement d (3,) and cell cid's in prev = (ids (m,),
+    displacements (m, 3)) of the sub-step before; NaN when prev has no such cell or a zero move."""
+    if prev is None:
+        return float("nan")
+    j = np.flatnonzero(prev[0] == cid)
+    if not len(j):
+        return float("nan")
+    b = prev[1][j[0]]
+    nn = float(np.linalg.norm(d) * np.linalg.norm(b))
+    return float(d @ b) / nn if nn > 0 else float("nan")
 
 
 def _difference(x, xp, s, sp) -> float:

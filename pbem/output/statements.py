@@ -9,7 +9,9 @@ change with its size in units of the seed scatter, and one of
 or "no scatter" when no point of the table has two seeds (the signs are then given alone).
 The scatter is the pooled sample s.d. of the column over every point of the table with two or
 more seeds, else one given (pbem plot --scatter); a mean of n seeds carries s / sqrt(n).
-Plain numpy on pbem.output.sweeps' Table.
+E* and mu_s* (LOG_COLUMNS) span decades across a sweep, so their scatter is relative: the
+s.d. of ln(value), and their spread across a line is ln(max / min) (a given scatter is then
+a fraction, `--scatter E=33%`). Plain numpy on pbem.output.sweeps' Table.
 """
 
 from __future__ import annotations
@@ -23,6 +25,9 @@ from pbem.output import sweeps as W
 
 Z = 2.0  # a change is beyond the scatter when it exceeds Z standard errors
 COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s")  # the results.csv columns the statements are about
+# the columns compared on a log scale: the paper's power laws, values over decades, so one
+# absolute s.d. measured at one point would say nothing at a point ten times smaller
+LOG_COLUMNS = ("E", "mu_s")
 
 # (id, the paper's words, x key, columns, kind, held {key: value or (op, value)}, argument);
 # a held key is also the key of one line per value (">= 0": every value, a line each)
@@ -62,9 +67,14 @@ class Verdict:
 
 
 def pooled_sd(t: W.Table, column: str) -> float:
-    """Return the pooled sample s.d. of column over the table's points with >= 2 seeds (NaN if none)."""
+    """Return the pooled sample s.d. of column over the table's points with >= 2 seeds (NaN if
+    none); of ln(column) for LOG_COLUMNS (non-positive values left out)."""
     labels = [t.values[k] for k in t.keys]
-    _, _, sd, n = W.seed_stats(labels, t.numbers[column])
+    y = np.asarray(t.numbers[column], float)
+    if column in LOG_COLUMNS:
+        with np.errstate(invalid="ignore", divide="ignore"):
+            y = np.where(y > 0, np.log(np.where(y > 0, y, 1.0)), np.nan)
+    _, _, sd, n = W.seed_stats(labels, y)
     ok = (n > 1) & np.isfinite(sd)
     if not ok.any():
         return float("nan")
@@ -170,6 +180,17 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
         else:
             v = "holds" if z1 >= Z and abs(z2) < Z else ("not resolved" if abs(z1) < Z else "does not hold")
         return Verdict(**base, verdict=v, detail=f"below: {t1}; above: {t2}" + scat)
+    if kind == "invariant" and col in LOG_COLUMNS:
+        if not (y > 0).all():
+            return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
+        r = float(math.log(y.max() / y.min()))
+        se = _se(s, int(n[y.argmax()]), int(n[y.argmin()])) if np.isfinite(s) else float("nan")
+        z = _ratio(r, se)
+        v = "no scatter" if not np.isfinite(s) else ("holds" if z < Z else "does not hold")
+        zs = f", {z:.1f} s.e." if np.isfinite(z) else ""
+        return Verdict(**base, verdict=v,
+                       detail=f"{col} from {y.min():.4g} to {y.max():.4g} over {x[0]:g}–{x[-1]:g}: "
+                              f"a factor {y.max() / y.min():.3g} (ln {r:.3g}){zs}" + scat)
     if kind == "invariant":
         r = float(y.max() - y.min())
         se = _se(s, int(n[y.argmax()]), int(n[y.argmin()])) if np.isfinite(s) else float("nan")
@@ -205,7 +226,8 @@ def check(t: W.Table, base: dict, scatter: dict | None = None) -> list[Verdict]:
     """Return the verdicts of STATEMENTS that the table speaks to (x varied with >= 2 values).
 
     scatter: {column: s.d. of one run's value} to use where the table has no point with two
-    seeds (pbem plot --scatter; the table's own pooled s.d. wins when it has one)."""
+    seeds (pbem plot --scatter; the table's own pooled s.d. wins when it has one); for
+    LOG_COLUMNS the s.d. of ln(value), i.e. a fraction of it."""
     out: list[Verdict] = []
     for sid, words, xk, cols, kind, cond, arg in STATEMENTS:
         if xk not in t.keys or not W.varies(t, xk):
@@ -236,7 +258,8 @@ def check(t: W.Table, base: dict, scatter: dict | None = None) -> list[Verdict]:
                     new.append(_one(sid, words, kind, arg, col, h.lstrip(", "), ln.x, ln.mean, ln.n, s))
             if np.isfinite(s):
                 for v in new:
-                    v.detail = v.detail.replace(f"seed scatter s = {s:.3g}", f"seed scatter s = {s:.3g} ({src})")
+                    of = f" of ln {col}" if col in LOG_COLUMNS else ""  # a relative scatter
+                    v.detail = v.detail.replace(f"seed scatter s = {s:.3g}", f"seed scatter s = {s:.3g}{of} ({src})")
             out.extend(new)
     return out
 
