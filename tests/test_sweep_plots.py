@@ -120,7 +120,10 @@ def test_threshold_boundary_and_fit_on_a_known_law(tmp_path):
     ph = W.phase(W.read_results(out), W.read_base(out))
     assert ph["inlet_area"] == AREA and ph["runs"] == len(cs) * len(rates) * 2
     assert [p["c"] for p in ph["boundary"]] == cs[1:]
-    assert ph["skipped"] == [{"c": 0.01, "why": "l_st* < 20 up to the largest influx (1)"}]
+    assert ph["skipped"] == [{"c": 0.01, "why": "l_st* < 20 up to the largest influx (1)",
+                              "boundary_above": pytest.approx(1.0)}]
+    lo, hi = ph["inverse_law"]["A"]  # the law itself passes every bracket and bound
+    assert lo < a <= hi and hi / lo < 10 ** 0.5 + 1e-9
     assert ph["p"] == pytest.approx(-1.0, abs=1e-2) and 0 < ph["p_se"] < 1e-2
     assert ph["prefactor"] == pytest.approx(a, rel=0.05)
     for b in ph["boundary"]:  # each between its two bracketing runs
@@ -171,6 +174,42 @@ def test_two_boundary_points_bound_the_exponent_by_their_brackets():
     assert b["p_range"][0] < -1.0 < b["p_range"][1]
     assert S.threshold_verdict(b).verdict == "not resolved"
     assert W.bracket_range(a["boundary"][:1]) is None
+
+
+def test_a_column_all_below_the_threshold_bounds_the_boundary():
+    """Fig. 7a's grid at t* 800: c* 100 crosses between influx 4 and 8, c* 1000 between 1 and
+    2, and at c* 10 000 no run reaches 20 up to influx 4. influx = A/c* must then have A in
+    [100*4, 100*8] and [1000*1, 1000*2] -- already disjoint: no law -- and A > 10 000*4 for the
+    third column. With c* 100's bracket [4, 16] the two points allow A in [1000, 1600], but the
+    column at 10 000 needs A > 40 000: 'does not hold' from the bound alone, with the fit's
+    p_range including -1; without that column it is 'not resolved'."""
+    from pbem.output import statements as S
+
+    def ph(b100, with_column):
+        pts = [{"c": 100.0, "influx": 6.0, "below": [b100[0], 18.0], "above": [b100[1], 50.0]},
+               {"c": 1000.0, "influx": 1.4, "below": [1.0, 10.0], "above": [2.0, 45.0]}]
+        c = np.array([100.0] * 4 + [1000.0] * 4 + ([1e4] * 3 if with_column else []))
+        q = np.array([1.0, 2.0, b100[0], b100[1], 0.5, 1.0, 2.0, 4.0] + ([1.0, 2.0, 4.0] if with_column else []))
+        l = np.array([1.0, 2.0, 18.0, 50.0, 0.3, 10.0, 45.0, 47.0] + ([0.0, 4.2, 3.4] if with_column else []))
+        got, skipped = W.threshold_boundary(c, q, l)
+        assert [g["c"] for g in got] == [100.0, 1000.0]
+        assert [g["below"][0] for g in got] == [b100[0], 1.0]
+        f = W.power_law([100.0, 1000.0], [g["influx"] for g in got])
+        return {"boundary": got, "p": f["p"], "p_se": f["p_se"], "p_range": W.bracket_range(got),
+                "inverse_law": W.inverse_law(got, skipped), "fixed": {}, "skipped": skipped}
+
+    a = ph((4.0, 8.0), True)
+    assert a["skipped"] == [{"c": 1e4, "why": "l_st* < 20 up to the largest influx (4)", "boundary_above": 4.0}]
+    assert a["inverse_law"] == {"A": [40000.0, 800.0], "from": [1e4, 100.0]}
+    v = S.threshold_verdict(a)
+    assert v.verdict == "does not hold" and "needs A > 4e+04 (at c* 10000) and A <= 800 (at c* 100), 50× apart" in v.detail
+    b = ph((4.0, 16.0), True)
+    assert b["p_range"][0] < -1.0 < b["p_range"][1] and b["inverse_law"]["A"] == [40000.0, 1600.0]
+    assert S.threshold_verdict(b).verdict == "does not hold"
+    c = ph((4.0, 16.0), False)
+    assert c["inverse_law"]["A"] == [1000.0, 1600.0] and c["skipped"] == []
+    v = S.threshold_verdict(c)
+    assert v.verdict == "not resolved" and "A in (1e+03, 1.6e+03]" in v.detail, v.detail
 
 
 # ------------------------------------------------------------------------- the command

@@ -492,8 +492,18 @@ def plot_phase(ph: dict, path: Path) -> Path:
             text += f"\nthe brackets allow p in [{ph['p_range'][0]:.2f}, {ph['p_range'][1]:.2f}]"
     else:
         text = f"{len(b)} boundary point(s): no power-law fit (needs 2)"
+    ups = [s for s in ph["skipped"] if "boundary_above" in s]
+    if ups:  # all runs below: the boundary lies above the largest influx run there
+        ax.plot([s["c"] for s in ups], [s["boundary_above"] * 1.35 for s in ups], "^", mfc="none",
+                mec="k", ms=8, zorder=4, label="no crossing: the boundary lies above")
     if ph["skipped"]:
         text += "\nno crossing at $c^*$ = " + ", ".join(f"{s['c']:g}" for s in ph["skipped"])
+    inv = ph.get("inverse_law")
+    if inv is not None:
+        lo_a, hi_a = inv["A"]
+        text += ("\ninflux = A/$c^*$ fits every bracket and bound for A in "
+                 f"({lo_a:.3g}, {hi_a:.3g}]" if lo_a < hi_a else
+                 "\nno influx = A/$c^*$ passes every bracket and bound")
     ax.text(0.02, 0.02, text, transform=ax.transAxes, fontsize=8, va="bottom",
             bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"})
     ax.set_xscale("log")

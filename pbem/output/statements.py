@@ -283,14 +283,23 @@ def _independent(sid, words, col, held, lines, other, s) -> list[Verdict]:
 
 
 def threshold_verdict(ph: dict) -> Verdict | None:
-    """Return the verdict on Fig. 7a's 'the threshold boundary ∝ c*^-1' from sweeps.phase (None without a fit)."""
-    if "skip" in ph or ph.get("p") is None:
+    """Return the verdict on Fig. 7a's 'the threshold boundary ∝ c*^-1' from sweeps.phase (None
+    without a fit or a bound on it). No law influx = A / c* through every boundary point's
+    bracket and past every skipped column's bound (ph["inverse_law"]) is a 'does not hold'
+    that needs no scatter: the grid itself excludes it."""
+    if "skip" in ph:
         return None
-    p, se = ph["p"], ph.get("p_se")
+    p, se = ph.get("p"), ph.get("p_se")
+    inv = ph.get("inverse_law")
+    excluded = inv is not None and inv["A"][0] >= inv["A"][1]
+    if p is None and not excluded:
+        return None
     cs = [b["c"] for b in ph["boundary"]]
     qs = [b["influx"] for b in ph["boundary"]]
     rng = ph.get("p_range")
-    if se is None:
+    if p is None:
+        v, det = "does not hold", f"{len(cs)} boundary point(s), no fit"
+    elif se is None:
         v, det = "no scatter", f"influx ∝ c*^p with p = {p:.3f} (2 boundary points, no standard error)"
         if rng is not None:
             # the brackets bound p: -1 outside them is excluded by the grid itself
@@ -303,6 +312,14 @@ def threshold_verdict(ph: dict) -> Verdict | None:
         det = f"influx ∝ c*^p with p = {p:.3f} ± {se:.2g} ({z:+.1f} s.e. from -1)"
         if rng is not None:
             det += f"; the brackets allow p in [{rng[0]:.3f}, {rng[1]:.3f}]"
+    if inv is not None:
+        (lo, hi), (c_lo, c_hi) = inv["A"], inv["from"]
+        if excluded:
+            v = "does not hold"
+            det += (f"; no influx = A/c* fits the grid: it needs A > {lo:.3g} (at c* {c_lo:g}) "
+                    f"and A <= {hi:.3g} (at c* {c_hi:g}), {lo / hi:.3g}× apart")
+        else:
+            det += f"; influx = A/c* fits every bracket and bound for A in ({lo:.3g}, {hi:.3g}]"
     return Verdict("7a", "the threshold boundary ∝ c*^-1", "l_st_mean", W.describe(
         {k: v for k, v in ph.get("fixed", {}).items()}), cs, qs, [0] * len(cs), v, det)
 

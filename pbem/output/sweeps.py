@@ -41,10 +41,12 @@ PHASE_METHOD = (
     "per c*: the seed-mean l_st* of the runs at each influx density (ascending); the boundary "
     "is where l_st* first reaches the threshold, interpolated linearly in l_st* against "
     "log(influx density) between the last run below it and the first at/above it; a c* whose "
-    "runs are all below or all at/above is skipped; fit: least squares of log(influx) = "
+    "runs are all below or all at/above is skipped, and bounds the boundary (above its largest "
+    "influx, or at or below its smallest); fit: least squares of log(influx) = "
     "log(prefactor) + p log(c*) over the boundary points, p_se the slope's standard error "
     "(n - 2 degrees of freedom; none with 2 points); p_range: p's extremes over the fits "
-    "through every choice of the boundary points' bracket ends")
+    "through every choice of the boundary points' bracket ends; inverse_law: the prefactors A of "
+    "influx = A / c* that pass every bracket and every bound (A[0] >= A[1]: none)")
 
 
 @dataclass
@@ -343,7 +345,8 @@ def threshold_boundary(c: np.ndarray, q: np.ndarray, l: np.ndarray,
                        threshold: float = THRESHOLD) -> tuple[list[dict], list[dict]]:
     """Return Fig. 7a's boundary from seed-mean points (m,) of damping c*, influx density q and
     l_st* (a): per c with a crossing {c, influx, below: [q, l], above: [q, l]}, and the c values
-    without one [{c, why}], both by ascending c (see crossing; NaN l_st left out)."""
+    without one [{c, why, boundary_above: q_max} (all below) or {c, why, boundary_at_or_below:
+    q_min} (all at/above)], both by ascending c (see crossing; NaN l_st left out)."""
     c, q, l = (np.asarray(a, float) for a in (c, q, l))
     points, skipped = [], []
     for cv in np.unique(c[np.isfinite(c)]):
@@ -355,7 +358,11 @@ def threshold_boundary(c: np.ndarray, q: np.ndarray, l: np.ndarray,
             continue
         r = crossing(qs, ls, threshold)
         if isinstance(r, str):
-            skipped.append({"c": float(cv), "why": r})
+            # what the column still says: the boundary lies above its largest influx (all
+            # below) or at or below its smallest (all at/above)
+            bound = ({"boundary_above": float(qs[-1])} if (ls < threshold).all()
+                     else {"boundary_at_or_below": float(qs[0])})
+            skipped.append({"c": float(cv), "why": r, **bound})
             continue
         qb, i, j = r
         points.append({"c": float(cv), "influx": qb, "below": [float(qs[i]), float(ls[i])],
@@ -446,6 +453,26 @@ def bracket_range(points: list[dict]) -> list[float] | None:
     return [min(ps), max(ps)] if ps else None
 
 
+def inverse_law(points: list[dict], skipped: list[dict]) -> dict | None:
+    """Return the prefactors A of the law influx = A / c* that the grid allows: {A: [lo, hi],
+    from: [c of lo, c of hi]} with A c*^-1 inside every boundary point's bracket and beyond
+    every skipped column's bound (lo >= hi: no such law); None without a boundary point."""
+    if not points:
+        return None
+    lo, hi, c_lo, c_hi = -math.inf, math.inf, None, None
+    for p in points:
+        if p["c"] * p["below"][0] > lo:
+            lo, c_lo = p["c"] * p["below"][0], p["c"]
+        if p["c"] * p["above"][0] < hi:
+            hi, c_hi = p["c"] * p["above"][0], p["c"]
+    for sk in skipped:
+        if "boundary_above" in sk and sk["c"] * sk["boundary_above"] > lo:
+            lo, c_lo = sk["c"] * sk["boundary_above"], sk["c"]
+        if "boundary_at_or_below" in sk and sk["c"] * sk["boundary_at_or_below"] < hi:
+            hi, c_hi = sk["c"] * sk["boundary_at_or_below"], sk["c"]
+    return {"A": [lo, hi], "from": [c_lo, c_hi]}
+
+
 def phase(t: Table, base: dict, threshold: float = THRESHOLD) -> dict:
     """Return Fig. 7a's numbers (phase.json): the seed-mean l_st* over (c*, influx density =
     cells.influx_rate / (L_y L_z), cells per a^2 per a/U), the boundary, the fit; {"skip": why}
@@ -483,6 +510,6 @@ def phase(t: Table, base: dict, threshold: float = THRESHOLD) -> dict:
         "boundary": points, "skipped": skipped,
         "p": fit["p"] if fit else None, "p_se": fit["p_se"] if fit else None,
         "prefactor": fit["prefactor"] if fit else None, "fit_points": fit["n"] if fit else len(points),
-        "p_range": p_range,
+        "p_range": p_range, "inverse_law": inverse_law(points, skipped),
         "method": PHASE_METHOD,
     }
