@@ -180,27 +180,23 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
         else:
             v = "holds" if z1 >= Z and abs(z2) < Z else ("not resolved" if abs(z1) < Z else "does not hold")
         return Verdict(**base, verdict=v, detail=f"below: {t1}; above: {t2}" + scat)
-    if kind == "invariant" and col in LOG_COLUMNS:
-        if not (y > 0).all():
-            return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
-        r = float(math.log(y.max() / y.min()))
-        se = _se(s, int(n[y.argmax()]), int(n[y.argmin()])) if np.isfinite(s) else float("nan")
-        z = _ratio(r, se)
-        v = "no scatter" if not np.isfinite(s) else ("holds" if z < Z else "does not hold")
-        zs = f", {z:.1f} s.e." if np.isfinite(z) else ""
-        return Verdict(**base, verdict=v,
-                       detail=f"{col} from {y.min():.4g} to {y.max():.4g} over {x[0]:g}–{x[-1]:g}: "
-                              f"a factor {y.max() / y.min():.3g} (ln {r:.3g}){zs}" + scat)
     if kind == "invariant":
-        r = float(y.max() - y.min())
+        log = col in LOG_COLUMNS  # the spread as a ratio: ln(max / min) against s of ln col
+        if log and not (y > 0).all():
+            return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
+        r = float(math.log(y.max() / y.min())) if log else float(y.max() - y.min())
         se = _se(s, int(n[y.argmax()]), int(n[y.argmin()])) if np.isfinite(s) else float("nan")
         z = _ratio(r, se)
-        rel = 100 * r / float(np.mean(y)) if np.mean(y) else float("nan")
         v = "no scatter" if not np.isfinite(s) else ("holds" if z < Z else "does not hold")
         zs = f", {z:.1f} s.e." if np.isfinite(z) else ""
+        if log:
+            spread = f"a factor {y.max() / y.min():.3g} (ln {r:.3g})"
+        else:
+            rel = 100 * r / float(np.mean(y)) if np.mean(y) else float("nan")
+            spread = f"range {r:.4g} ({rel:.0f} % of the mean)"
         return Verdict(**base, verdict=v,
                        detail=f"{col} from {y.min():.4g} to {y.max():.4g} over {x[0]:g}–{x[-1]:g}: "
-                              f"range {r:.4g} ({rel:.0f} % of the mean){zs}" + scat)
+                              f"{spread}{zs}" + scat)
     if kind == "proportional":
         f = W.power_law(x, y)
         if f is None:
