@@ -77,8 +77,8 @@ def _parser() -> argparse.ArgumentParser:
                          "view) into DIR/snapshot_t<T>.png")
     pl.add_argument("--scatter", default=None, metavar="COLUMN=SD,...",
                     help="a sweep only: the seed scatter (sample s.d. of one run's value) of "
-                         "results.csv columns such as l_st_mean=16.4,N_mean=89 (E and mu_s: "
-                         "relative, E=33%%), for the "
+                         "results.csv columns such as l_st_mean=16.4,N_mean=7%% (N_mean, E "
+                         "and mu_s: relative, E=33%%), for the "
                          "statements' verdicts (DIR/statements.md) where the sweep itself has "
                          "no point with two seeds")
 

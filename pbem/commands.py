@@ -479,8 +479,8 @@ def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
 
 
 def parse_scatter(text: str | None) -> dict[str, float]:
-    """Return {column: s.d.} from 'l_st_mean=16.4,N_mean=89,E=33%' (InputError naming --scatter);
-    E and mu_s (statements.LOG_COLUMNS) take a relative s.d., returned as a fraction."""
+    """Return {column: s.d.} from 'l_st_mean=16.4,N_mean=7%,E=33%' (InputError naming --scatter);
+    N_mean, E and mu_s (statements.LOG_COLUMNS) take a relative s.d., returned as a fraction."""
     from pbem.output.statements import COLUMNS, LOG_COLUMNS
 
     out: dict[str, float] = {}

@@ -154,14 +154,43 @@ def test_E_and_mu_s_are_compared_on_a_log_scale(tmp_path):
     assert v.verdict == "does not hold" and "of ln E (pooled" in v.detail, v.detail
 
 
+def test_N_is_compared_on_a_log_scale(tmp_path):
+    """N = N0(c) (1.3 at k 1000), N0 20 / 100 / 2000 at c 10 / 100 / 1000, seeds x1.05 and
+    /1.05: the pooled s.d. of ln N is ln 1.05 sqrt 2 = 0.069 at every level, so at c 10 the
+    rise 20 -> 26 (ln 0.262) is 3.8 s.e. and 'almost invariant with k*' does not hold. One
+    absolute s.d., pooled with the c* 1000 points (~140), would have called a rise of 6
+    nothing. Without the rise (factor 1) it holds."""
+    def numbers(rise):
+        def f(v, seed):
+            k, c = v["adhesion.k"], v["adhesion.c"]
+            m = 1.05 if seed == 1 else 1.0 / 1.05
+            n0 = {10.0: 20.0, 100.0: 100.0, 1000.0: 2000.0}[c]
+            return {"l_st_mean": 5.0, "N_mean": m * n0 * (rise if k == 1000.0 else 1.0),
+                    "E": None, "mu_s": None}
+        return f
+
+    for rise, want in ((1.3, "does not hold"), (1.0, "holds")):
+        (tmp_path / str(rise)).mkdir()
+        out = make_folder(tmp_path / str(rise), SWEEP_KC, numbers(rise))
+        t = W.read_results(out)
+        assert S.pooled_sd(t, "N_mean") == pytest.approx(math.log(1.05) * 2 ** 0.5)
+        (v,) = [v for v in by(S.check(t, W.read_base(out)), "5-k-low-c", "N_mean")
+                if v.held.endswith("= 10")]
+        assert v.verdict == want, v.detail
+        assert "of ln N_mean (pooled" in v.detail, v.detail
+        if rise > 1:
+            assert "a factor 1.3 (ln 0.262), 3.8 s.e." in v.detail, v.detail
+
+
 def test_plot_writes_the_statements_and_refuses_bad_scatter(tmp_path, capsys):
     out = make_folder(tmp_path, SWEEP_RAD, rad_numbers)
     assert main(["plot", str(out)]) == 0
     text = (out / "statements.md").read_text()
     assert "| l̄_st and N̄ grow with r_ad* | l_st_mean |" in text and "**holds**" in text
     before = text
-    for arg, word in (("l_st=3", "COLUMN=SD"), ("N_mean=-1", "positive"), ("N_mean=x", "number"),
-                      ("E=24", "relative"), ("N_mean=10%", "percentage"), ("mu_s=-5%", "positive")):
+    for arg, word in (("l_st=3", "COLUMN=SD"), ("N_mean=-1%", "positive"), ("N_mean=x%", "number"),
+                      ("E=24", "relative"), ("N_mean=40", "relative"), ("l_st_mean=10%", "percentage"),
+                      ("mu_s=-5%", "positive")):
         capsys.readouterr()
         assert main(["plot", str(out), "--scatter", arg]) == 2
         err = capsys.readouterr().err.strip().splitlines()

@@ -9,9 +9,10 @@ change with its size in units of the seed scatter, and one of
 or "no scatter" when no point of the table has two seeds (the signs are then given alone).
 The scatter is the pooled sample s.d. of the column over every point of the table with two or
 more seeds, else one given (pbem plot --scatter); a mean of n seeds carries s / sqrt(n).
-E* and mu_s* (LOG_COLUMNS) span decades across a sweep, so their scatter is relative: the
-s.d. of ln(value), and their spread across a line is ln(max / min) (a given scatter is then
-a fraction, `--scatter E=33%`). Plain numpy on pbem.output.sweeps' Table.
+N̄, E* and mu_s* (LOG_COLUMNS) span decades across a sweep and their seed scatter grows with
+their level, so it is relative: the s.d. of ln(value); a change along a line is ln of its
+ratio, a spread ln(max / min) (a given scatter is then a fraction, `--scatter N_mean=7%`).
+Plain numpy on pbem.output.sweeps' Table.
 """
 
 from __future__ import annotations
@@ -25,9 +26,11 @@ from pbem.output import sweeps as W
 
 Z = 2.0  # a change is beyond the scatter when it exceeds Z standard errors
 COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s")  # the results.csv columns the statements are about
-# the columns compared on a log scale: the paper's power laws, values over decades, so one
-# absolute s.d. measured at one point would say nothing at a point ten times smaller
-LOG_COLUMNS = ("E", "mu_s")
+# the columns compared on a log scale: values over decades whose seed scatter grows with the
+# value, so one absolute s.d. measured at one point would say nothing at a point ten times
+# smaller. N: the s.d. over seeds is 1.2 at N ~ 19 and 102 at N ~ 800, 1-13 % throughout
+# (docs/sweeps.md, "The scatter of N"); l_st stays absolute: it is 0 at some points
+LOG_COLUMNS = ("N_mean", "E", "mu_s")
 
 # (id, the paper's words, x key, columns, kind, held {key: value or (op, value)}, argument);
 # a held key is also the key of one line per value (">= 0": every value, a line each)
@@ -104,21 +107,28 @@ def _judge(z: float, sign_ok: bool, s: float) -> str:
     return "not resolved"
 
 
-def _change(x, y, n, s, col) -> tuple[float, float, str]:
-    d = float(y[-1] - y[0])
+def _diff(ya: float, yb: float, log: bool) -> float:
+    """Return the change from ya to yb: yb - ya, or ln(yb / ya) on a log scale."""
+    return float(math.log(yb / ya)) if log else float(yb - ya)
+
+
+def _change(x, y, n, s, col, log=False) -> tuple[float, float, str]:
+    d = _diff(y[0], y[-1], log)
     se = _se(s, int(n[0]), int(n[-1])) if np.isfinite(s) else float("nan")
     z = _ratio(d, se)
-    rel = f" ({100 * d / y[0]:+.0f} %)" if y[0] else ""
     zs = f", {z:+.1f} s.e." if np.isfinite(z) else ""
+    if log:
+        return d, z, f"{col} {y[0]:.4g} → {y[-1]:.4g} from {x[0]:g} to {x[-1]:g}: ×{y[-1] / y[0]:.3g} (ln {d:+.3g}){zs}"
+    rel = f" ({100 * d / y[0]:+.0f} %)" if y[0] else ""
     return d, z, f"{col} {y[0]:.4g} → {y[-1]:.4g} from {x[0]:g} to {x[-1]:g}: {d:+.4g}{rel}{zs}"
 
 
-def _steps(x, y, n, s) -> tuple[int, int, str]:
+def _steps(x, y, n, s, log=False) -> tuple[int, int, str]:
     """Return (steps down beyond the scatter, steps down at all, the steps as text)."""
     down_sig = down = 0
     parts = []
     for i in range(len(x) - 1):
-        d = float(y[i + 1] - y[i])
+        d = _diff(y[i], y[i + 1], log)
         se = _se(s, int(n[i]), int(n[i + 1])) if np.isfinite(s) else float("nan")
         if d < 0:
             down += 1
@@ -128,18 +138,19 @@ def _steps(x, y, n, s) -> tuple[int, int, str]:
     return down_sig, down, "steps " + ", ".join(parts)
 
 
-def _fall(x, y, n, s) -> tuple[float, float, str]:
-    """Return the largest fall from an earlier point to a later one (>= 0), its size in
-    standard errors (NaN without scatter) and the two points as text."""
+def _fall(x, y, n, s, log=False) -> tuple[float, float, str]:
+    """Return the largest fall from an earlier point to a later one (>= 0; in ln on a log
+    scale), its size in standard errors (NaN without scatter) and the two points as text."""
     best, z_best, txt = 0.0, float("nan"), ""
     for i in range(len(x) - 1):
         for j in range(i + 1, len(x)):
-            d = float(y[i] - y[j])
+            d = -_diff(y[i], y[j], log)
             if d > best:
                 se = _se(s, int(n[i]), int(n[j])) if np.isfinite(s) else float("nan")
                 best, z_best = d, _ratio(d, se)
                 zs = f", {z_best:.1f} s.e." if np.isfinite(z_best) else ""
-                txt = f"it falls from {y[i]:.4g} at {x[i]:g} to {y[j]:.4g} at {x[j]:g} ({-d:+.4g}{zs})"
+                size = f"×{y[j] / y[i]:.3g}" if log else f"{-d:+.4g}"
+                txt = f"it falls from {y[i]:.4g} at {x[i]:g} to {y[j]:.4g} at {x[j]:g} ({size}{zs})"
     return best, z_best, txt
 
 
@@ -148,9 +159,12 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
     base = dict(id=sid, words=words, column=col, held=held, x=[float(v) for v in x],
                 mean=[float(v) for v in y], n=[int(v) for v in n])
     scat = f"; seed scatter s = {s:.3g}" if np.isfinite(s) else "; one seed per point: no scatter"
+    log = col in LOG_COLUMNS  # changes as ln(ratio), against s of ln col
+    if log and not (y > 0).all():
+        return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
     if kind in ("grows", "monotone"):
-        d, z, txt = _change(x, y, n, s, col)
-        down_sig, down, steps = _steps(x, y, n, s)
+        d, z, txt = _change(x, y, n, s, col, log)
+        down_sig, down, steps = _steps(x, y, n, s, log)
         if not np.isfinite(s):
             v = "no scatter"
             txt += f"; {steps} ({down} down)"
@@ -162,7 +176,7 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
             # a rise and then a fall beyond the scatter is not growth, though its ends may be
             # within the scatter of each other
             v = _judge(z, True, s)
-            fall, zf, ftxt = _fall(x, y, n, s)
+            fall, zf, ftxt = _fall(x, y, n, s, log)
             if zf >= Z:
                 txt += f"; but {ftxt}"
                 if v != "holds":
@@ -173,17 +187,14 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
         if lo.sum() < 2 or hi.sum() < 2:
             return Verdict(**base, verdict="not enough points",
                            detail=f"needs two x values on each side of {arg:g}" + scat)
-        d1, z1, t1 = _change(x[lo], y[lo], n[lo], s, col)
-        d2, z2, t2 = _change(x[hi], y[hi], n[hi], s, col)
+        d1, z1, t1 = _change(x[lo], y[lo], n[lo], s, col, log)
+        d2, z2, t2 = _change(x[hi], y[hi], n[hi], s, col, log)
         if not np.isfinite(s):
             v = "no scatter"
         else:
             v = "holds" if z1 >= Z and abs(z2) < Z else ("not resolved" if abs(z1) < Z else "does not hold")
         return Verdict(**base, verdict=v, detail=f"below: {t1}; above: {t2}" + scat)
     if kind == "invariant":
-        log = col in LOG_COLUMNS  # the spread as a ratio: ln(max / min) against s of ln col
-        if log and not (y > 0).all():
-            return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
         r = float(math.log(y.max() / y.min())) if log else float(y.max() - y.min())
         se = _se(s, int(n[y.argmax()]), int(n[y.argmin()])) if np.isfinite(s) else float("nan")
         z = _ratio(r, se)
