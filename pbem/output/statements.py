@@ -28,7 +28,7 @@ Z = 2.0  # a change is beyond the scatter when it exceeds Z standard errors
 COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s")  # the results.csv columns the statements are about
 # the columns compared on a log scale: values over decades whose seed scatter grows with the
 # value, so one absolute s.d. measured at one point would say nothing at a point ten times
-# smaller. N: the s.d. over seeds is 1.2 at N ~ 19 and 102 at N ~ 800, 1-13 % throughout
+# smaller. N: the s.d. over seeds is 1.2 at N ~ 19 and 102 at N ~ 800, 0.6-13 % throughout
 # (docs/sweeps.md, "The scatter of N"); l_st stays absolute: it is 0 at some points
 LOG_COLUMNS = ("N_mean", "E", "mu_s")
 
@@ -135,7 +135,7 @@ def _steps(x, y, n, s, log=False) -> tuple[int, int, str]:
             if np.isfinite(se) and d < -Z * se:
                 down_sig += 1
         parts.append(f"{d:+.3g}")
-    return down_sig, down, "steps " + ", ".join(parts)
+    return down_sig, down, ("steps in ln " if log else "steps ") + ", ".join(parts)
 
 
 def _fall(x, y, n, s, log=False) -> tuple[float, float, str]:
@@ -160,7 +160,7 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
                 mean=[float(v) for v in y], n=[int(v) for v in n])
     scat = f"; seed scatter s = {s:.3g}" if np.isfinite(s) else "; one seed per point: no scatter"
     log = col in LOG_COLUMNS  # changes as ln(ratio), against s of ln col
-    if log and not (y > 0).all():
+    if log and kind != "proportional" and not (y > 0).all():  # power_law keeps its own rule
         return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
     if kind in ("grows", "monotone"):
         d, z, txt = _change(x, y, n, s, col, log)
