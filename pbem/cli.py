@@ -76,9 +76,9 @@ def _parser() -> argparse.ArgumentParser:
                     help="also draw the snapshots nearest these times (Fig. 2: side and top "
                          "view) into DIR/snapshot_t<T>.png")
     pl.add_argument("--scatter", default=None, metavar="COLUMN=SD,...",
-                    help="a sweep only: the seed scatter (sample s.d. of one run's value) of "
-                         "results.csv columns such as l_st_mean=16.4,N_mean=7%% (N_mean, E "
-                         "and mu_s: relative, E=33%%), for the "
+                    help="a sweep only: the seed scatter of results.csv columns, relative "
+                         "(sample s.d. of ln of one run's value; of ln(l_st_mean + 1) for "
+                         "l_st), such as l_st_mean=40%%,N_mean=7%%,E=33%%, for the "
                          "statements' verdicts (DIR/statements.md) where the sweep itself has "
                          "no point with two seeds")
 

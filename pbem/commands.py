@@ -479,9 +479,9 @@ def write_outputs(sol, out: Path, extra: dict | None = None) -> None:
 
 
 def parse_scatter(text: str | None) -> dict[str, float]:
-    """Return {column: s.d.} from 'l_st_mean=16.4,N_mean=7%,E=33%' (InputError naming --scatter);
-    N_mean, E and mu_s (statements.LOG_COLUMNS) take a relative s.d., returned as a fraction."""
-    from pbem.output.statements import COLUMNS, LOG_COLUMNS
+    """Return {column: s.d.} from 'l_st_mean=40%,N_mean=7%,E=33%' (InputError naming --scatter):
+    each a relative s.d. (of l_st_mean + 1a for l_st; statements.LOG_OFFSET), as a fraction."""
+    from pbem.output.statements import COLUMNS, scale_label
 
     out: dict[str, float] = {}
     for part in (text or "").split(","):
@@ -492,14 +492,12 @@ def parse_scatter(text: str | None) -> dict[str, float]:
         if not eq or col not in COLUMNS:
             raise InputError("--scatter", f"want COLUMN=SD with COLUMN one of {', '.join(COLUMNS)}, "
                                           f"got {part.strip()!r}")
-        rel = val.endswith("%")
-        if rel != (col in LOG_COLUMNS):
-            raise InputError("--scatter", f"{col}: want " + (
-                f"a relative s.d. such as {col}=33% ({', '.join(LOG_COLUMNS)} are compared on a log "
-                f"scale), got {val!r}" if col in LOG_COLUMNS else
-                f"an s.d. in the column's units, not a percentage, got {val!r}"))
+        if not val.endswith("%"):
+            raise InputError("--scatter", f"{col}: want a relative s.d. such as {col}=33% (the s.d. "
+                                          f"of {scale_label(col)}: every column is compared on a log "
+                                          f"scale), got {val!r}")
         try:
-            sd = float(val[:-1] if rel else val) / (100.0 if rel else 1.0)
+            sd = float(val[:-1]) / 100.0
         except ValueError:
             raise InputError("--scatter", f"{col}: not a number: {val!r}") from None
         if not (sd > 0 and math.isfinite(sd)):

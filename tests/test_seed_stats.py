@@ -36,6 +36,12 @@ def test_group_statistics_and_the_reference_against_them(tmp_path):
     assert "short.h5 (incomplete, left out)" in r.stdout
     # the reference's N-bar 200 is (200 - 100) / 50 = +2.0 s.d. above the group
     assert "R against A: l̄_st (the group's s.d. is 0), N̄ +2.0 s.d." in r.stdout, r.stdout
+    # one more run of A: 100 +- t(0.975, 2) 50 sqrt(4/3) = 100 +- 248.4, so 200 is inside it
+    assert "N̄ -148 to 348: inside" in r.stdout, r.stdout
+    far = write_run(tmp_path / "far.h5", 80)  # N-bar 400
+    r = stats("--window", "2,8", "A=" + ",".join(map(str, a)), "--ref", f"F={far}")
+    assert "F in A's 95 % prediction interval for one more run: l̄_st 10.0 to 10.0: inside, " \
+           "N̄ -148 to 348: outside" in r.stdout, r.stdout
 
 
 def test_welch_t_between_two_groups(tmp_path):

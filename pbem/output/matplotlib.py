@@ -374,7 +374,7 @@ def plot_sweep_figure(pl, path: Path, scatter: dict | None = None) -> Path:
     lighter, or none; return path."""
     from matplotlib.figure import Figure
 
-    from pbem.output.statements import LOG_COLUMNS
+    from pbem.output.statements import LOG_OFFSET
     from pbem.output.sweeps import show
 
     n = len(pl.panels)
@@ -394,12 +394,10 @@ def plot_sweep_figure(pl, path: Path, scatter: dict | None = None) -> Path:
                         lw=1.2, label=label)
             if np.isfinite(lent).any():  # the seed scatter measured elsewhere (--scatter)
                 given = scatter[panel.column]
-                if panel.column in LOG_COLUMNS:  # a relative s.d.: the bar spans mean e^(±s)
-                    m = np.asarray(ln.mean, float)
-                    bar = np.vstack([m * (1.0 - np.exp(-lent)), m * (np.exp(lent) - 1.0)])
-                    text = f"×/÷ e^{given:.2g}: the relative seed s.d. given (--scatter)"
-                else:
-                    bar, text = lent, f"± {show(given)}: the seed s.d. given (--scatter)"
+                # a relative s.d. of mean + offset: the bar spans (mean + offset) e^(±s) - offset
+                m = np.asarray(ln.mean, float) + LOG_OFFSET[panel.column]
+                bar = np.vstack([m * (1.0 - np.exp(-lent)), m * (np.exp(lent) - 1.0)])
+                text = f"×/÷ e^{given:.2g}: the relative seed s.d. given (--scatter)"
                 ax.errorbar(ln.x, ln.mean, yerr=bar, fmt="none", ecolor=colour, alpha=0.45,
                             capsize=2, lw=0.9, label=text if i == 0 else None)
             if ln.fit:

@@ -9,9 +9,10 @@ change with its size in units of the seed scatter, and one of
 or "no scatter" when no point of the table has two seeds (the signs are then given alone).
 The scatter is the pooled sample s.d. of the column over every point of the table with two or
 more seeds, else one given (pbem plot --scatter); a mean of n seeds carries s / sqrt(n).
-N̄, E* and mu_s* (LOG_COLUMNS) span decades across a sweep and their seed scatter grows with
-their level, so it is relative: the s.d. of ln(value); a change along a line is ln of its
-ratio, a spread ln(max / min) (a given scatter is then a fraction, `--scatter N_mean=7%`).
+Every column's seed scatter grows with its level (LOG_OFFSET), so it is relative: the s.d. of
+ln(value + offset), the offset 0 for N̄, E* and mu_s* and the cell radius a for l̄_st, which is 0
+at some points; a change along a line is ln of the ratio of (value + offset), a spread
+ln((max + offset) / (min + offset)) (a given scatter is then a fraction, `--scatter N_mean=7%`).
 Plain numpy on pbem.output.sweeps' Table.
 """
 
@@ -26,11 +27,20 @@ from pbem.output import sweeps as W
 
 Z = 2.0  # a change is beyond the scatter when it exceeds Z standard errors
 COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s")  # the results.csv columns the statements are about
-# the columns compared on a log scale: values over decades whose seed scatter grows with the
-# value, so one absolute s.d. measured at one point would say nothing at a point ten times
-# smaller. N: the s.d. over seeds is 1.2 at N ~ 19 and 102 at N ~ 800, 0.6-13 % throughout
-# (docs/sweeps.md, "The scatter of N"); l_st stays absolute: it is 0 at some points
-LOG_COLUMNS = ("N_mean", "E", "mu_s")
+# every column is compared on a log scale, ln(value + offset): values over decades whose seed
+# scatter grows with the value, so one absolute s.d. measured at one point would say nothing at
+# a point ten times smaller. N: the s.d. over seeds is 1.2 at N ~ 19 and 102 at N ~ 800, 0.6-13 %
+# throughout (docs/sweeps.md, "The scatter of N"). l_st (in a) is 0 at some points, and its s.d.
+# over seeds is 0.05-3a where l_st < 3a and 2-23a above 15a: a fit of ln s.d. against
+# ln(l_st + l0) over Figs 4 and 5 has slope 1.0 at l0 = 1a (0.92 at 0.5a, 1.13 at 2a), so its
+# scatter is a fraction of l_st + a (docs/sweeps.md, "The scatter of l_st")
+LOG_OFFSET = {"l_st_mean": 1.0, "N_mean": 0.0, "E": 0.0, "mu_s": 0.0}
+
+
+def scale_label(col: str) -> str:
+    """Return what a column's scatter and changes are in: 'ln N_mean', 'ln(l_st_mean + 1)'."""
+    off = LOG_OFFSET[col]
+    return f"ln({col} + {off:g})" if off else f"ln {col}"
 
 # (id, the paper's words, x key, columns, kind, held {key: value or (op, value)}, argument);
 # a held key is also the key of one line per value (">= 0": every value, a line each)
@@ -71,12 +81,11 @@ class Verdict:
 
 def pooled_sd(t: W.Table, column: str) -> float:
     """Return the pooled sample s.d. of column over the table's points with >= 2 seeds (NaN if
-    none); of ln(column) for LOG_COLUMNS (non-positive values left out)."""
+    none) of ln(column + offset), LOG_OFFSET (values with column + offset <= 0 left out)."""
     labels = [t.values[k] for k in t.keys]
-    y = np.asarray(t.numbers[column], float)
-    if column in LOG_COLUMNS:
-        with np.errstate(invalid="ignore", divide="ignore"):
-            y = np.where(y > 0, np.log(np.where(y > 0, y, 1.0)), np.nan)
+    y = np.asarray(t.numbers[column], float) + LOG_OFFSET[column]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        y = np.where(y > 0, np.log(np.where(y > 0, y, 1.0)), np.nan)
     _, _, sd, n = W.seed_stats(labels, y)
     ok = (n > 1) & np.isfinite(sd)
     if not ok.any():
@@ -107,49 +116,54 @@ def _judge(z: float, sign_ok: bool, s: float) -> str:
     return "not resolved"
 
 
-def _diff(ya: float, yb: float, log: bool) -> float:
-    """Return the change from ya to yb: yb - ya, or ln(yb / ya) on a log scale."""
-    return float(math.log(yb / ya)) if log else float(yb - ya)
+def _diff(ya: float, yb: float, off: float) -> float:
+    """Return the change from ya to yb on the log scale: ln((yb + off) / (ya + off)), off the
+    column's LOG_OFFSET."""
+    return float(math.log((yb + off) / (ya + off)))
 
 
-def _change(x, y, n, s, col, log=False) -> tuple[float, float, str]:
-    d = _diff(y[0], y[-1], log)
+def _times(ya: float, yb: float, off: float) -> str:
+    """Return the ratio from ya to yb as text, of (y + off) when off > 0."""
+    r = f"×{(yb + off) / (ya + off):.3g}"
+    return f"{r} in (value + {off:g})" if off else r
+
+
+def _change(x, y, n, s, col, off) -> tuple[float, float, str]:
+    d = _diff(y[0], y[-1], off)
     se = _se(s, int(n[0]), int(n[-1])) if np.isfinite(s) else float("nan")
     z = _ratio(d, se)
     zs = f", {z:+.1f} s.e." if np.isfinite(z) else ""
-    if log:
-        return d, z, f"{col} {y[0]:.4g} → {y[-1]:.4g} from {x[0]:g} to {x[-1]:g}: ×{y[-1] / y[0]:.3g} (ln {d:+.3g}){zs}"
-    rel = f" ({100 * d / y[0]:+.0f} %)" if y[0] else ""
-    return d, z, f"{col} {y[0]:.4g} → {y[-1]:.4g} from {x[0]:g} to {x[-1]:g}: {d:+.4g}{rel}{zs}"
+    return d, z, (f"{col} {y[0]:.4g} → {y[-1]:.4g} from {x[0]:g} to {x[-1]:g}: "
+                  f"{_times(y[0], y[-1], off)} (ln {d:+.3g}){zs}")
 
 
-def _steps(x, y, n, s, log=False) -> tuple[int, int, str]:
+def _steps(x, y, n, s, off, col) -> tuple[int, int, str]:
     """Return (steps down beyond the scatter, steps down at all, the steps as text)."""
     down_sig = down = 0
     parts = []
     for i in range(len(x) - 1):
-        d = _diff(y[i], y[i + 1], log)
+        d = _diff(y[i], y[i + 1], off)
         se = _se(s, int(n[i]), int(n[i + 1])) if np.isfinite(s) else float("nan")
         if d < 0:
             down += 1
             if np.isfinite(se) and d < -Z * se:
                 down_sig += 1
         parts.append(f"{d:+.3g}")
-    return down_sig, down, ("steps in ln " if log else "steps ") + ", ".join(parts)
+    return down_sig, down, f"steps in {scale_label(col)} " + ", ".join(parts)
 
 
-def _fall(x, y, n, s, log=False) -> tuple[float, float, str]:
-    """Return the largest fall from an earlier point to a later one (>= 0; in ln on a log
-    scale), its size in standard errors (NaN without scatter) and the two points as text."""
+def _fall(x, y, n, s, off) -> tuple[float, float, str]:
+    """Return the largest fall from an earlier point to a later one (>= 0, in ln), its size in
+    standard errors (NaN without scatter) and the two points as text."""
     best, z_best, txt = 0.0, float("nan"), ""
     for i in range(len(x) - 1):
         for j in range(i + 1, len(x)):
-            d = -_diff(y[i], y[j], log)
+            d = -_diff(y[i], y[j], off)
             if d > best:
                 se = _se(s, int(n[i]), int(n[j])) if np.isfinite(s) else float("nan")
                 best, z_best = d, _ratio(d, se)
                 zs = f", {z_best:.1f} s.e." if np.isfinite(z_best) else ""
-                size = f"×{y[j] / y[i]:.3g}" if log else f"{-d:+.4g}"
+                size = _times(y[i], y[j], off)
                 txt = f"it falls from {y[i]:.4g} at {x[i]:g} to {y[j]:.4g} at {x[j]:g} ({size}{zs})"
     return best, z_best, txt
 
@@ -159,12 +173,12 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
     base = dict(id=sid, words=words, column=col, held=held, x=[float(v) for v in x],
                 mean=[float(v) for v in y], n=[int(v) for v in n])
     scat = f"; seed scatter s = {s:.3g}" if np.isfinite(s) else "; one seed per point: no scatter"
-    log = col in LOG_COLUMNS  # changes as ln(ratio), against s of ln col
-    if log and kind != "proportional" and not (y > 0).all():  # power_law keeps its own rule
+    off = LOG_OFFSET[col]  # changes are ln of a ratio of col + off, against s of ln(col + off)
+    if kind != "proportional" and not (y + off > 0).all():  # power_law keeps its own rule
         return Verdict(**base, verdict="not enough points", detail=f"a non-positive {col}" + scat)
     if kind in ("grows", "monotone"):
-        d, z, txt = _change(x, y, n, s, col, log)
-        down_sig, down, steps = _steps(x, y, n, s, log)
+        d, z, txt = _change(x, y, n, s, col, off)
+        down_sig, down, steps = _steps(x, y, n, s, off, col)
         if not np.isfinite(s):
             v = "no scatter"
             txt += f"; {steps} ({down} down)"
@@ -176,7 +190,7 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
             # a rise and then a fall beyond the scatter is not growth, though its ends may be
             # within the scatter of each other
             v = _judge(z, True, s)
-            fall, zf, ftxt = _fall(x, y, n, s, log)
+            fall, zf, ftxt = _fall(x, y, n, s, off)
             if zf >= Z:
                 txt += f"; but {ftxt}"
                 if v != "holds":
@@ -187,24 +201,20 @@ def _one(sid, words, kind, arg, col, held, x, y, n, s, extra_lines=None) -> Verd
         if lo.sum() < 2 or hi.sum() < 2:
             return Verdict(**base, verdict="not enough points",
                            detail=f"needs two x values on each side of {arg:g}" + scat)
-        d1, z1, t1 = _change(x[lo], y[lo], n[lo], s, col, log)
-        d2, z2, t2 = _change(x[hi], y[hi], n[hi], s, col, log)
+        d1, z1, t1 = _change(x[lo], y[lo], n[lo], s, col, off)
+        d2, z2, t2 = _change(x[hi], y[hi], n[hi], s, col, off)
         if not np.isfinite(s):
             v = "no scatter"
         else:
             v = "holds" if z1 >= Z and abs(z2) < Z else ("not resolved" if abs(z1) < Z else "does not hold")
         return Verdict(**base, verdict=v, detail=f"below: {t1}; above: {t2}" + scat)
     if kind == "invariant":
-        r = float(math.log(y.max() / y.min())) if log else float(y.max() - y.min())
+        r = _diff(y.min(), y.max(), off)
         se = _se(s, int(n[y.argmax()]), int(n[y.argmin()])) if np.isfinite(s) else float("nan")
         z = _ratio(r, se)
         v = "no scatter" if not np.isfinite(s) else ("holds" if z < Z else "does not hold")
         zs = f", {z:.1f} s.e." if np.isfinite(z) else ""
-        if log:
-            spread = f"a factor {y.max() / y.min():.3g} (ln {r:.3g})"
-        else:
-            rel = 100 * r / float(np.mean(y)) if np.mean(y) else float("nan")
-            spread = f"range {r:.4g} ({rel:.0f} % of the mean)"
+        spread = f"a factor {_times(y.min(), y.max(), off)[1:]} (ln {r:.3g})"
         return Verdict(**base, verdict=v,
                        detail=f"{col} from {y.min():.4g} to {y.max():.4g} over {x[0]:g}–{x[-1]:g}: "
                               f"{spread}{zs}" + scat)
@@ -234,7 +244,7 @@ def check(t: W.Table, base: dict, scatter: dict | None = None) -> list[Verdict]:
 
     scatter: {column: s.d. of one run's value} to use where the table has no point with two
     seeds (pbem plot --scatter; the table's own pooled s.d. wins when it has one); for
-    LOG_COLUMNS the s.d. of ln(value), i.e. a fraction of it."""
+    a column the s.d. of ln(value + offset), i.e. a fraction of value + offset (LOG_OFFSET)."""
     out: list[Verdict] = []
     for sid, words, xk, cols, kind, cond, arg in STATEMENTS:
         if xk not in t.keys or not W.varies(t, xk):
@@ -265,8 +275,8 @@ def check(t: W.Table, base: dict, scatter: dict | None = None) -> list[Verdict]:
                     new.append(_one(sid, words, kind, arg, col, h.lstrip(", "), ln.x, ln.mean, ln.n, s))
             if np.isfinite(s):
                 for v in new:
-                    of = f" of ln {col}" if col in LOG_COLUMNS else ""  # a relative scatter
-                    v.detail = v.detail.replace(f"seed scatter s = {s:.3g}", f"seed scatter s = {s:.3g}{of} ({src})")
+                    v.detail = v.detail.replace(f"seed scatter s = {s:.3g}",
+                                                f"seed scatter s = {s:.3g} of {scale_label(col)} ({src})")
             out.extend(new)
     return out
 
