@@ -32,8 +32,8 @@ COLUMNS = ("l_st_mean", "N_mean", "E", "mu_s")  # the results.csv columns the st
 # a point ten times smaller. N: the s.d. over seeds is 1.2 at N ~ 19 and 102 at N ~ 800, 0.6-13 %
 # throughout (docs/sweeps.md, "The scatter of N"). l_st (in a) is 0 at some points, and its s.d.
 # over seeds is 0.05-3a where l_st < 3a and 2-23a above 15a: a fit of ln s.d. against
-# ln(l_st + l0) over Figs 4 and 5 has slope 1.0 at l0 = 1a (0.92 at 0.5a, 1.13 at 2a), so its
-# scatter is a fraction of l_st + a (docs/sweeps.md, "The scatter of l_st")
+# ln(l_st + l0) over Figs 4 and 5 has slope 0.9-1.0 at l0 = 1-2a (tools/scatter_scale), so its
+# scatter is about a fraction of l_st + a, a the cell radius (docs/sweeps.md, "The scatter of l_st")
 LOG_OFFSET = {"l_st_mean": 1.0, "N_mean": 0.0, "E": 0.0, "mu_s": 0.0}
 
 
