@@ -87,6 +87,13 @@ def pooled_sd(t: W.Table, column: str) -> float:
     with np.errstate(invalid="ignore", divide="ignore"):
         y = np.where(y > 0, np.log(np.where(y > 0, y, 1.0)), np.nan)
     _, _, sd, n = W.seed_stats(labels, y)
+    return pool(sd, n)
+
+
+def pool(sd: np.ndarray, n: np.ndarray) -> float:
+    """Return the pooled sample s.d. of points with s.d. sd (m,) over n (m,) seeds: sqrt(sum (n - 1)
+    sd^2 / sum (n - 1)) over the points with n > 1 (NaN if none)."""
+    sd, n = np.asarray(sd, float), np.asarray(n)
     ok = (n > 1) & np.isfinite(sd)
     if not ok.any():
         return float("nan")
