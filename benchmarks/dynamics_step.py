@@ -3,12 +3,14 @@
 Usage: .venv/bin/python benchmarks/dynamics_step.py [--variant full|coarse]
                                                    [--cells 100,250,500,1000,2000]
                                                    [--bonded 0.2] [--steps 3] [--json FILE]
+                                                   [--min-gap 2.0]
                                                    [--set time.scheme=ros2 --set time.dt=0.2 ...]
 
 Scene: the paper's pillars (`pbem scene paper --variant ...`) with 100 wall cells on the
 pillar faces (1a from the wall), a fraction --bonded of the cells in streamers grown from
 them (chains of cells 2.5a apart, so each has 1-2 bonds at r_ad = 3), the rest free and
-uniform in the fluid. Per step: wall solves (2 LU solves when any cell carries force),
+uniform in the fluid; with --min-gap G each streamer and free cell at least G (a) from the
+cells placed before it (default 0: overlaps allowed, as in the results before 2026-12-24). Per step: wall solves (2 LU solves when any cell carries force),
 cell-wall sums (cells' Stokeslets at the wall nodes, wall velocity at the cells), cell-cell
 sums, bonds (forces, formation/breaking, connectivity). The baseline is one LU solve of the
 same factored operator, timed in the same run (the machine is noisy: read the ratio).
@@ -33,12 +35,25 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
 
-def place_cells(scene, n_cells: int, frac_bonded: float, rng) -> tuple[np.ndarray, np.ndarray]:
-    """Return (positions (n, 3), state codes (n,)): 100 wall cells, streamers, free cells."""
+def place_cells(scene, n_cells: int, frac_bonded: float, rng,
+                min_gap: float = 0.0) -> tuple[np.ndarray, np.ndarray]:
+    """Return (positions (n, 3), state codes (n,)): 100 wall cells, streamers, free cells.
+
+    min_gap > 0 (a): streamer and free cells are placed at least min_gap from every cell
+    placed before them (periodic distance), so that no pair starts overlapping.
+    """
     from pbem.cells import model as C
     from pbem.cells.walls import nearest_wall
 
     box = np.array(scene.box)
+
+    def clear(y) -> bool:
+        if min_gap <= 0 or not pos:
+            return True
+        d = np.asarray(pos) - y
+        d -= box * np.round(d / box)
+        return bool((d * d).sum(axis=1).min() >= min_gap * min_gap)
+
     pillars = [b for b in scene.bodies if b.kind == "pillar"]
     pos, st = [], []
     for i in range(100):  # wall cells on random pillar faces, centre 1a from the face
@@ -57,8 +72,12 @@ def place_cells(scene, n_cells: int, frac_bonded: float, rng) -> tuple[np.ndarra
             for _try in range(20):
                 y = x + 2.5 * _unit(rng)
                 y[1:] %= box[1:]
-                if nearest_wall(pillars, y, scene.box)[0][0] >= 1.0 and 0 <= y[0] < box[0]:
+                if (nearest_wall(pillars, y, scene.box)[0][0] >= 1.0 and 0 <= y[0] < box[0]
+                        and clear(y)):
                     break
+            else:
+                if min_gap > 0:
+                    break  # boxed in: start another chain
             pos.append(y)
             st.append(C.BONDED)
             x = y
@@ -67,7 +86,7 @@ def place_cells(scene, n_cells: int, frac_bonded: float, rng) -> tuple[np.ndarra
                 break
     while len(pos) < 100 + n_cells:
         y = rng.uniform(0, 1, 3) * box
-        if nearest_wall(pillars, y, scene.box)[0][0] >= 1.0:
+        if nearest_wall(pillars, y, scene.box)[0][0] >= 1.0 and clear(y):
             pos.append(y)
             st.append(C.FREE)
     return np.array(pos), np.array(st, np.int8)
@@ -98,6 +117,8 @@ def main() -> None:
     ap.add_argument("--cells", default="100,250,500,1000,2000")
     ap.add_argument("--bonded", type=float, default=0.2)
     ap.add_argument("--steps", type=int, default=3)
+    ap.add_argument("--min-gap", type=float, default=0.0,
+                    help="place streamer and free cells at least this far (a) from the others")
     ap.add_argument("--json", default=None)
     ap.add_argument("--set", action="append", default=[], metavar="KEY=VALUE")
     args = ap.parse_args()
@@ -136,7 +157,7 @@ def main() -> None:
     print(hdr)
     rows = []
     for n in [int(v) for v in args.cells.split(",")]:
-        pos, states = place_cells(scene, n, args.bonded, rng)
+        pos, states = place_cells(scene, n, args.bonded, rng, args.min_gap)
         cs = C.CellSet()
         cs.add(pos, states)
         st = RunState(0, cs, C.BondSet(), np.random.default_rng(1))

@@ -522,12 +522,14 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
 
 @pytest.mark.slow
 def test_sigterm_stops_the_driver_as_ctrl_c_and_a_rerun_finishes(tmp_path, direct):
-    """SIGTERM to `pbem sweep` (kill, a batch job's end) while a run steps: one line, status
-    130, the cluster closed; the same command again continues that run from its checkpoint and
-    every run ends with the undisturbed numbers."""
+    """SIGTERM to `pbem sweep` (kill, a batch job's end) while a run steps: the running run
+    stops after its current step with a checkpoint there (nothing after its last grid
+    checkpoint is lost), status 130, the cluster closed; the same command again continues
+    that run from its checkpoint and every run ends with the undisturbed numbers."""
     import subprocess
     import sys
 
+    from pbem.output.runfile import read_checkpoint, read_series
     from pbem.sim.run import RUN_FILE
 
     p = write_sweep(tmp_path)
@@ -548,6 +550,14 @@ def test_sigterm_stops_the_driver_as_ctrl_c_and_a_rerun_finishes(tmp_path, direc
     lines = [ln for ln in err.splitlines() if ln.startswith("pbem:")]
     assert proc.returncode == 130 and lines[-1] == "pbem: interrupted", err
     assert "Traceback" not in err, err
+    assert "sweep: stopping: each run stops after its current step" in err, err
+    stopped = [d for d in out.glob("runs/*") if (d / "run.log").exists()
+               and "sweep: stopped at t =" in (d / "run.log").read_text()]
+    assert len(stopped) == 1, err  # one worker: the run that was stepping
+    assert f"sweep: {stopped[0].name}: stopped at t = " in err, err
+    step = int(read_checkpoint(stopped[0] / RUN_FILE)[1]["step"])
+    assert step * 0.1 >= read_series(stopped[0] / RUN_FILE)["t"][-1] - 1e-9  # no row past it
+    assert not (out / S.STOP_FILE).exists()
     r = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert "4/4 runs done, 0 failed" in r.stderr, r.stderr  # the lock was let go

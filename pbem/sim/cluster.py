@@ -9,6 +9,7 @@ import contextlib
 import math
 import os
 import sys
+import time
 import uuid
 from typing import Any, Callable, Iterator
 
@@ -19,6 +20,7 @@ THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_TH
               "MKL_NUM_THREADS": "1"}
 RETRIES = 1          # a task that raised is run once more (it continues from its checkpoint)
 CONNECT_TIMEOUT = "10s"
+STOP_WAIT = 300.0    # s a stopping sweep waits for its runs to checkpoint after their current step
 
 
 def local_cores() -> int:
@@ -137,9 +139,15 @@ def connect(spec: dict[str, Any], *, scheduler: str | None, workers: int | None,
 
 
 def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, float]],
-              on_done: Callable[[str, dict | None, BaseException | None], None]) -> None:
+              on_done: Callable[[str, dict | None, BaseException | None], None],
+              on_stop: Callable[[], None] | None = None) -> bool | None:
     """Submit fn(payload) for each (name, payload, cost) (costliest first, RETRIES retries each)
-    and call on_done(name, result, None) or on_done(name, None, error) as each one ends."""
+    and call on_done(name, result, None) or on_done(name, None, error) as each one ends.
+
+    Return None when every task ended. On Ctrl-C (or SIGTERM made one) with on_stop: call
+    on_stop (which tells the tasks to end soon), go on collecting for up to STOP_WAIT s, and
+    return whether all ended; a second Ctrl-C raises at once.
+    """
     from distributed import as_completed
 
     futures = []
@@ -152,13 +160,32 @@ def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, f
                           retries=RETRIES, priority=int(min(cost, 1e9)))
         names[f.key] = name
         futures.append(f)
-    for f in as_completed(futures):
+    ready = as_completed(futures)
+
+    def collect(f) -> None:
         name = names[f.key]
         if f.status == "finished":
             on_done(name, f.result(), None)
         else:
             on_done(name, None, f.exception())
         f.release()
+
+    try:
+        for f in ready:
+            collect(f)
+        return None
+    except KeyboardInterrupt:
+        if on_stop is None:
+            raise
+    on_stop()
+    deadline = time.monotonic() + STOP_WAIT
+    while ready.count() and time.monotonic() < deadline:
+        batch = ready.next_batch(block=False)
+        if not batch:
+            time.sleep(0.5)
+        for f in batch:
+            collect(f)
+    return not ready.count()
 
 
 def describe_error(err: BaseException | None) -> str:

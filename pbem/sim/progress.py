@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import os
 import signal
 import sys
 import time
@@ -16,14 +17,20 @@ class StopRequest:
     The first signal only sets `signum`; the loop then writes a checkpoint and raises
     Interrupted. A second one restores the previous handlers and raises KeyboardInterrupt at
     once (the last checkpoint written stays valid: checkpoints are replaced atomically).
-    Outside the main thread (no handlers possible) it never requests a stop.
+    Outside the main thread (no handlers possible: a sweep's run in a Dask worker) only the
+    file `flag` asks for a stop: a stopping sweep creates it (requested()).
     """
 
     SIGNALS = ("SIGINT", "SIGTERM")
 
-    def __init__(self):
+    def __init__(self, flag: str | os.PathLike | None = None):
         self.signum = 0
         self._old = {}
+        self.flag = flag
+
+    def requested(self) -> bool:
+        """Return whether a signal came or the flag file exists (one stat per call)."""
+        return bool(self.signum) or (self.flag is not None and os.path.exists(self.flag))
 
     def __enter__(self) -> "StopRequest":
         import threading

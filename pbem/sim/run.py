@@ -120,11 +120,14 @@ def peak_rss_mib() -> float:
 
 
 def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix: str = "",
-                progress: Callable[[str], None] | None = None, built=None) -> dict:
+                progress: Callable[[str], None] | None = None, built=None,
+                stop_file: Path | None = None) -> dict:
     """Run the cells of a scene to time.t_end; write run.h5/.xdmf, summary.json, streamer.png.
 
     built: (solver, flow) of build_flow for a scene with the same walls and sums (only
     [time], [adhesion], [cells] or [output] differ), reused and left to the caller to destroy.
+    stop_file: once this file exists the run stops after its current step with a checkpoint
+    there (Interrupted, as on SIGTERM); a sweep's way to stop the runs in its workers.
     """
     from pbem.bem.solver import default_mesh_dir, log, on_root
     from pbem.output.matplotlib import plot_run
@@ -163,7 +166,8 @@ def run_dynamic(scene: Scene, out: Path, *, restart: Path | None = None, prefix:
 
             agree = lambda flag: any_rank(flag, solver.op.comm)  # noqa: E731 - all ranks stop together
         try:
-            summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None, agree=agree)
+            summary = _loop(scene, dyn, st, rf, progress, fresh=ck is None, agree=agree,
+                            stop_file=stop_file)
         except BlowUp as e:
             if rf is not None:
                 e.run_file = str(rf.path)
@@ -238,11 +242,11 @@ def _record_restart(rf, scene: Scene, t: float) -> None:
 
 
 def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
-          agree: Callable[[bool], bool] | None = None) -> dict:
+          agree: Callable[[bool], bool] | None = None, stop_file: Path | None = None) -> dict:
     """Step to t_end, writing series rows and snapshots every output.every, checkpoints.
 
-    SIGINT or SIGTERM ends the loop after the current step with a checkpoint there
-    (Interrupted); `agree` makes every MPI rank stop at the same step.
+    SIGINT or SIGTERM, or stop_file appearing, ends the loop after the current step with a
+    checkpoint there (Interrupted); `agree` makes every MPI rank stop at the same step.
     """
     dt = scene.time.dt
     n_end = scene.time.n_steps
@@ -276,7 +280,7 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
     t0 = time.perf_counter()
     n0 = st.step
     max_cells = st.cells.n
-    with StopRequest() as stop:
+    with StopRequest(stop_file) as stop:
         if n_end > st.step:  # after the handlers are in place: a signal from now on is caught
             progress(f"stepping t = {scene.time.at(st.step):g} -> {scene.time.at(n_end):g} ({n_end - st.step} steps "
                      f"of {dt:g}); Ctrl-C or SIGTERM stops after the current step with a "
@@ -299,7 +303,8 @@ def _loop(scene: Scene, dyn: Dynamics, st: RunState, rf, progress, fresh: bool,
             on_grid = st.step % n_ck == 0 or st.step == n_end
             if on_grid:
                 checkpoint()
-            if agree(bool(stop.signum)) if agree is not None else stop.signum:
+            asked = stop.requested()
+            if agree(asked) if agree is not None else asked:
                 if not on_grid:
                     checkpoint()
                 bar.close()

@@ -35,6 +35,8 @@ CLUSTER_KEYS = {"kind", "workers", "jobs", "cores", "processes", "memory", "wall
 SECTIONS = ("domain", "ewald", "mesh", "quadrature", "cells", "adhesion", "time", "output")
 RESULT_FILE = "result.json"   # a run's own record of its outcome (DIR/runs/<name>/)
 STATE_FILE = "sweep.json"     # DIR/sweep.json: the sweep's identity and its runs
+STOP_FILE = ".sweep.stop"     # DIR/.sweep.stop: made by a stopping sweep; its runs checkpoint and stop
+STOPPED = "stopped"           # run_one's status of a run stopped that way (results.csv: pending)
 # rough cost model of --dry-run: seconds of one core per step and cell (see estimate())
 COST_PER_CELL_STEP = {False: 2e-4,   # no bodies: the tests' 20x10x10 box with streamers, 88 cells
                                      # (60 bonded): 16-25 ms per step on the loaded machine;
@@ -541,7 +543,8 @@ def prepare(sweep: Sweep, out: Path) -> dict[str, str]:
 def task_of(out: Path, run: RunSpec, mesh_dir: Path) -> dict[str, Any]:
     """Return the task dictionary run_one takes (plain data: it travels to a Dask worker)."""
     return {"name": run.name, "dir": str(run_dir(out, run).resolve()), "raw": run.raw,
-            "mesh_dir": str(Path(mesh_dir).resolve())}
+            "mesh_dir": str(Path(mesh_dir).resolve()),
+            "stop_file": str((Path(out) / STOP_FILE).resolve())}
 
 
 def _one_line(e: BaseException) -> str:
@@ -571,7 +574,10 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
 
     Bad input, a blow-up and a failed solver are results (a retry would fail the same way);
     anything else raises, so that Dask retries the task, which continues from the checkpoint.
+    Once task["stop_file"] exists (a stopping sweep) the run stops after its current step
+    with a checkpoint there, status STOPPED; a run not yet started does not start.
     """
+    from pbem.errors import Interrupted
     from pbem.output.files import write_json
     from pbem.sim.run import RUN_FILE, run_dynamic
 
@@ -582,6 +588,9 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     done = finished(d, raw)
     if done is not None:
         return {**done, "skipped": True}
+    stop_file = task.get("stop_file")
+    if stop_file is not None and os.path.exists(stop_file):
+        return {"name": task["name"], "status": STOPPED, "wall_time_s": 0.0, "t": None}
     _one_thread()
     d.mkdir(parents=True, exist_ok=True)
     h5 = d / RUN_FILE
@@ -601,15 +610,20 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
                 h5.replace(aside)
                 note = f"run.h5 was unreadable (moved to {aside.name}), started again"
                 progress(f"sweep: {note}")
-        status, numbers = "ok", {}
+        status, numbers, t_stop = "ok", {}, None
         try:
             scene = parse_scene(raw, base_dir=d)
             if scene.bodies:
                 from pbem.bem.petsc import init_petsc
 
                 init_petsc([])
-            s = run_dynamic(scene, d, restart=restart, progress=progress)
+            s = run_dynamic(scene, d, restart=restart, progress=progress,
+                            stop_file=Path(stop_file) if stop_file is not None else None)
             numbers = numbers_of(s)
+        except Interrupted as e:  # the sweep stops: this run is pending, at its checkpoint
+            progress(f"sweep: stopped at t = {e.t:g} with a checkpoint there")
+            return {"name": task["name"], "status": STOPPED, "t": e.t,
+                    "wall_time_s": time.perf_counter() - t0}
         except InputError as e:
             status = f"failed: {e.key}: {e.message}"
         except BlowUp as e:
@@ -790,6 +804,10 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
             failed = [0]
 
             def on_done(name: str, res: dict | None, err: BaseException | None) -> None:
+                if res is not None and res.get("status") == STOPPED:  # pending, at its checkpoint
+                    if res.get("t") is not None:
+                        log(f"sweep: {name}: stopped at t = {res['t']:g} with a checkpoint there")
+                    return
                 if res is None:
                     res = {"name": name, "status": f"failed: {cluster.describe_error(err)}"}
                 results[name] = res
@@ -802,6 +820,24 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
                     + (f" in {took:.1f} s" if took is not None else "")
                     + (" (continued from its checkpoint)" if res.get("restarted") else ""))
 
-            cluster.run_tasks(client, run_one, tasks, on_done)
+            stop = out / STOP_FILE
+            stop.unlink(missing_ok=True)  # a stop of an earlier sweep here
+
+            def on_stop() -> None:
+                stop.touch()
+                log(f"sweep: stopping: each run stops after its current step with a checkpoint "
+                    f"there (up to {cluster.STOP_WAIT:.0f} s; Ctrl-C again stops at once, each "
+                    f"run at its last checkpoint)")
+
+            drained = cluster.run_tasks(client, run_one, tasks, on_done, on_stop=on_stop)
+            if drained is not None:  # stopped: the tables hold what finished
+                write_tables(sweep, out, results)
+                if drained:
+                    stop.unlink(missing_ok=True)
+                else:
+                    log(f"sweep: some runs did not stop within {cluster.STOP_WAIT:.0f} s; they "
+                        f"continue from their last checkpoint ({stop} stays until the next "
+                        "pbem sweep here)")
+                raise KeyboardInterrupt
         log(f"sweep: wrote {out / 'results.csv'} and {out / 'summary.csv'}")
         return results
