@@ -521,6 +521,46 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
 
 
 @pytest.mark.slow
+def test_ctrl_c_at_a_terminal_stops_the_running_run_at_its_step_and_does_not_hang(tmp_path):
+    """SIGINT to the driver's whole process group (Ctrl-C at a terminal, which reaches the
+    LocalCluster's workers too): status 130 within seconds, not STOP_WAIT; the stepping run's
+    checkpoint is at or past its last series row."""
+    import os
+    import subprocess
+    import sys
+
+    from pbem.output.runfile import read_checkpoint, read_series
+    from pbem.sim.run import RUN_FILE
+
+    p = write_sweep(tmp_path)
+    out = tmp_path / "out"
+    cmd = [sys.executable, "-m", "pbem.cli", "sweep", str(p), "--out", str(out), "--workers", "1"]
+    proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
+                            start_new_session=True)
+    deadline = time.time() + 120
+    while time.time() < deadline:
+        time.sleep(0.2)
+        if any((d / RUN_FILE).exists() and (d / "run.log").exists()
+               and "stepping t =" in (d / "run.log").read_text() for d in out.glob("runs/*")):
+            break
+    else:
+        proc.kill()
+        pytest.fail("no run started stepping within 120 s")
+    time.sleep(0.5)
+    t0 = time.time()
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and err.splitlines()[-1] == "pbem: interrupted", err
+    assert time.time() - t0 < 60, err  # not the 300 s of STOP_WAIT
+    assert "Traceback" not in err, err
+    stopped = [d for d in out.glob("runs/*") if (d / "run.log").exists()
+               and "sweep: stopped at t =" in (d / "run.log").read_text()]
+    assert len(stopped) == 1, err
+    step = int(read_checkpoint(stopped[0] / RUN_FILE)[1]["step"])
+    assert step * 0.1 >= read_series(stopped[0] / RUN_FILE)["t"][-1] - 1e-9
+
+
+@pytest.mark.slow
 def test_sigterm_stops_the_driver_as_ctrl_c_and_a_rerun_finishes(tmp_path, direct):
     """SIGTERM to `pbem sweep` (kill, a batch job's end) while a run steps: the running run
     stops after its current step with a checkpoint there (nothing after its last grid

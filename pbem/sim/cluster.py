@@ -39,9 +39,22 @@ def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], 
     # process and write pre-spawn variables into its os.environ, where numba, already running
     # with this process's threads, then refuses another NUMBA_NUM_THREADS; env is set in each
     # worker process before it runs anything (numba is imported by the first task)
-    return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                        env=dict(THREAD_ENV), memory_limit=memory or "auto",
-                        dashboard_address=":8787", silence_logs=40)
+    # the worker processes ignore SIGINT: a Ctrl-C at a terminal reaches the whole process
+    # group, and the driver alone handles it (its runs stop at their step, run_tasks); a
+    # worker would die printing a traceback. An ignored signal stays ignored in a spawned
+    # process (a worker the nanny respawns later does not inherit it).
+    import signal
+    import threading
+
+    main = threading.current_thread() is threading.main_thread()
+    before = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
+    try:
+        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                            env=dict(THREAD_ENV), memory_limit=memory or "auto",
+                            dashboard_address=":8787", silence_logs=40)
+    finally:
+        if main:
+            signal.signal(signal.SIGINT, before)
 
 
 def batch_cluster(spec: dict[str, Any]):
@@ -145,7 +158,8 @@ def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, f
     and call on_done(name, result, None) or on_done(name, None, error) as each one ends.
 
     Return None when every task ended. On Ctrl-C (or SIGTERM made one) with on_stop: call
-    on_stop (which tells the tasks to end soon), go on collecting for up to STOP_WAIT s, and
+    on_stop (which tells the tasks to end soon), go on collecting for up to STOP_WAIT s or
+    until no worker is left (a Ctrl-C at a terminal reaches a LocalCluster's workers too), and
     return whether all ended; a second Ctrl-C raises at once.
     """
     from distributed import as_completed
@@ -181,10 +195,12 @@ def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, f
     deadline = time.monotonic() + STOP_WAIT
     while ready.count() and time.monotonic() < deadline:
         batch = ready.next_batch(block=False)
-        if not batch:
-            time.sleep(0.5)
         for f in batch:
             collect(f)
+        if not batch:
+            if not client.scheduler_info().get("workers"):
+                break
+            time.sleep(0.5)
     return not ready.count()
 
 

@@ -610,7 +610,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
                 h5.replace(aside)
                 note = f"run.h5 was unreadable (moved to {aside.name}), started again"
                 progress(f"sweep: {note}")
-        status, numbers, t_stop = "ok", {}, None
+        status, numbers = "ok", {}
         try:
             scene = parse_scene(raw, base_dir=d)
             if scene.bodies:
@@ -835,9 +835,9 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
                 if drained:
                     stop.unlink(missing_ok=True)
                 else:
-                    log(f"sweep: some runs did not stop within {cluster.STOP_WAIT:.0f} s; they "
-                        f"continue from their last checkpoint ({stop} stays until the next "
-                        "pbem sweep here)")
+                    log(f"sweep: some runs did not report back (their workers stopped too, or "
+                        f"they did not stop within {cluster.STOP_WAIT:.0f} s); each continues "
+                        f"from its last checkpoint ({stop} stays until the next pbem sweep here)")
                 raise KeyboardInterrupt
         log(f"sweep: wrote {out / 'results.csv'} and {out / 'summary.csv'}")
         return results
