@@ -520,6 +520,20 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
     print(f"killed the worker of {victim[0]}; it continued from t = {restarts[0]['t']}")
 
 
+def wait_until_stepping(proc, out: Path, timeout: float = 120.0) -> None:
+    """Wait until a run of the sweep process proc in out has started stepping; else kill it and fail."""
+    from pbem.sim.run import RUN_FILE
+
+    deadline = time.time() + timeout
+    while time.time() < deadline:
+        time.sleep(0.2)
+        if any((d / RUN_FILE).exists() and (d / "run.log").exists()
+               and "stepping t =" in (d / "run.log").read_text() for d in out.glob("runs/*")):
+            return
+    proc.kill()
+    pytest.fail(f"no run started stepping within {timeout:.0f} s")
+
+
 @pytest.mark.slow
 def test_ctrl_c_at_a_terminal_stops_the_running_run_at_its_step_and_does_not_hang(tmp_path):
     """SIGINT to the driver's whole process group (Ctrl-C at a terminal, which reaches the
@@ -537,15 +551,7 @@ def test_ctrl_c_at_a_terminal_stops_the_running_run_at_its_step_and_does_not_han
     cmd = [sys.executable, "-m", "pbem.cli", "sweep", str(p), "--out", str(out), "--workers", "1"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True,
                             start_new_session=True)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        time.sleep(0.2)
-        if any((d / RUN_FILE).exists() and (d / "run.log").exists()
-               and "stepping t =" in (d / "run.log").read_text() for d in out.glob("runs/*")):
-            break
-    else:
-        proc.kill()
-        pytest.fail("no run started stepping within 120 s")
+    wait_until_stepping(proc, out)
     time.sleep(0.5)
     t0 = time.time()
     os.killpg(proc.pid, signal.SIGINT)
@@ -576,15 +582,7 @@ def test_sigterm_stops_the_driver_as_ctrl_c_and_a_rerun_finishes(tmp_path, direc
     out = tmp_path / "out"
     cmd = [sys.executable, "-m", "pbem.cli", "sweep", str(p), "--out", str(out), "--workers", "1"]
     proc = subprocess.Popen(cmd, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True)
-    deadline = time.time() + 120
-    while time.time() < deadline:
-        time.sleep(0.2)
-        if any((d / RUN_FILE).exists() and (d / "run.log").exists()
-               and "stepping t =" in (d / "run.log").read_text() for d in out.glob("runs/*")):
-            break
-    else:
-        proc.kill()
-        pytest.fail("no run started stepping within 120 s")
+    wait_until_stepping(proc, out)
     proc.send_signal(signal.SIGTERM)
     _, err = proc.communicate(timeout=60)
     lines = [ln for ln in err.splitlines() if ln.startswith("pbem:")]
