@@ -35,7 +35,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps", "wall-path")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "swept_bonds", "speed_limit",
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -135,6 +135,9 @@ class TimeSpec:
     # within r_ad, unstressed at their length then (cells.model.new_bonds): formation
     # that does not depend on how often it is looked for
     swept_bonds: bool = False
+    # rk2 multirate: lower the cluster gain of the few cells behind a rejected sub-step, and let
+    # it recover (cells.step, "adaptive gain")
+    gain_adapt: bool = False
     speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;
     # None: SPEED_LIMIT_FLOW times |domain.flow| (no limit without a flow)
     local: str = "heun"  # rk2's local part (bonds, dashpots): Heun sub-steps, or RKC2 steps
@@ -373,6 +376,12 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     swept = tm.get("swept_bonds", TimeSpec.swept_bonds)
     if not isinstance(swept, bool):
         raise InputError("time.swept_bonds", f"must be true or false, got {swept!r}")
+    adapt = tm.get("gain_adapt", TimeSpec.gain_adapt)
+    if not isinstance(adapt, bool):
+        raise InputError("time.gain_adapt", f"must be true or false, got {adapt!r}")
+    if adapt and (scheme != "rk2" or tol <= 0):
+        raise InputError("time.gain_adapt", f"acts on rejected sub-steps: it needs time.scheme = "
+                                            f"\"rk2\" and time.tol > 0, got {scheme!r} and {tol:g}")
     vlim = None
     if "speed_limit" in tm:
         vlim = _num(tm["speed_limit"], "time.speed_limit", positive=True)
@@ -388,7 +397,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
                          cluster_radius_max=crmax,
-                         locate_events=locate, swept_bonds=swept, speed_limit=vlim, local=local, local_stages=stages,
+                         locate_events=locate, swept_bonds=swept, gain_adapt=adapt, speed_limit=vlim, local=local, local_stages=stages,
                          tracer_substeps=tracers)
 
     out = _table(raw.get("output", {}), "output")

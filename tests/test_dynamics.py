@@ -900,6 +900,101 @@ class TestDenseCluster:
         assert rate > 1.0, f"observed order {rate:.2f} < 1 (errors {errs})"
 
 
+def _adaptive_cluster(tol=0.2):
+    """The dense cluster with time.gain_adapt and the cluster gain, after its first step (all bonded)."""
+    raw = cluster_raw(0.05, tol, 2.0, cluster_radius=4.0)
+    raw["time"]["gain_adapt"] = True
+    dyn, st = make(parse_scene(raw))
+    run_steps(dyn, st, 1)
+    assert (st.cells.state == C.BONDED).sum() == 40
+    return dyn, st
+
+
+def test_adaptive_gain_halves_the_few_cells_behind_a_rejection_and_recovers():
+    """time.gain_adapt (cells.step): a rejected try whose indicator comes from 1-3 cells (above half
+    of it) halves their factor, to 1/8 at least; more cells, or free ones, change nothing; a
+    factor doubles every GAIN_RECOVER steps after it was set; the local gain stays >= CLUSTER_MARGIN."""
+    from pbem.cells.step import CLUSTER_MARGIN, GAIN_RECOVER, adapted_factor
+
+    dyn, st = _adaptive_cluster()
+    it = dyn.integrator
+    x = st.cells.pos.copy()
+
+    def reject(rows):  # a try with indicator 1a, from the cells rows; the others at 0.4a
+        xp = x + [0.0, 0.4, 0.0]
+        xp[list(rows)] = x[list(rows)] + [1.0, 0.0, 0.0]
+        it._last_try = (x, xp)
+        it._lower_gain(st, 1.0)
+
+    rows = [3, 7]
+    ids = st.cells.ids[rows]
+    for want in (0.5, 0.25, 0.125, 0.125):
+        reject(rows)
+        assert sorted(st.gain_ids) == sorted(ids) and np.all(st.gain_phi == want), st.gain_phi
+    before = (st.gain_ids.copy(), st.gain_phi.copy())
+    reject([1, 2, 4, 5])  # four cells: a cluster's mode
+    st.cells.state[9] = C.FREE
+    reject([9])  # a free cell carries no gain
+    st.cells.state[9] = C.BONDED
+    assert np.array_equal(st.gain_ids, before[0]) and np.array_equal(st.gain_phi, before[1])
+    g, phi = it.cluster_gain(st), it.gain_factors(st)
+    assert np.all(phi[rows] == 0.125) and np.all(np.delete(phi, rows) == 1.0)
+    assert np.array_equal(it.local_gain(st), np.maximum(CLUSTER_MARGIN, g * phi))
+    # the schedule: 1/8 set at step s is 1/4 from s + R, 1/2 from s + 2R, 1 from s + 3R
+    s0 = int(st.gain_step[0])
+    got = [float(adapted_factor(np.array([0.125]), np.array([s0]), s0 + d)[0])
+           for d in (GAIN_RECOVER - 1, GAIN_RECOVER, 2 * GAIN_RECOVER, 3 * GAIN_RECOVER - 1, 3 * GAIN_RECOVER)]
+    assert got == [0.125, 0.25, 0.5, 0.5, 1.0]
+    st.step = s0 + 3 * GAIN_RECOVER
+    it._prune_gain(st)
+    assert len(st.gain_ids) == len(st.gain_phi) == len(st.gain_step) == 0
+
+
+@pytest.mark.slow
+def test_a_lowered_gain_changes_the_split_not_the_trajectory():
+    """The dense cluster at fixed dt = 0.05 with the cluster gain, three cells' factor at 1/8 (the
+    floor) from the first step: still on the converged trajectory (TestDenseCluster's reference,
+    dt = 0.05 / 32) to 0.1a, as with the plain gain; the explicit part takes back what the local
+    part's mobility leaves out. time.tol 10a: no rejection, so the factors stay."""
+    dyn, st = _adaptive_cluster(tol=10.0)
+    st.gain_ids = st.cells.ids[[0, 13, 27]].copy()
+    st.gain_phi = np.full(3, 0.125)
+    st.gain_step = np.full(3, st.step, np.int64)
+    run_steps(dyn, st, int(round(TestDenseCluster.T / 0.05)) - 1)
+    assert len(st.gain_ids) == 3 and dyn.integrator.counts["rejected"] == 0
+    err = np.abs(st.cells.pos - TestDenseCluster.reference()).max()
+    print(f"three gains at 1/8: error {err:.3g} a")
+    assert err < 0.1, err
+
+
+@pytest.mark.slow
+def test_restart_with_adaptive_gain_is_bit_for_bit(tmp_path):
+    """time.gain_adapt: the lowered gains are in the checkpoint, so a run stopped at t = 10 and
+    restarted to 20 equals the run never stopped (dt 0.5 under tol 0.05: rejections on few cells)."""
+    import json
+
+    from pbem.output.runfile import read_checkpoint
+
+    place = [{"position": [6.0, 5.0, 5.0], "state": "wall"},
+             {"position": [8.0, 3.0, 4.0], "state": "wall"}]
+
+    def scene(t_end):
+        sc = box_scene(t_end=t_end, place=place, dt=0.5)
+        for key, v in (("time.tol", 0.05), ("time.cluster_radius", 4.0), ("time.gain_adapt", True)):
+            sc = override(sc, key, v)
+        return sc
+
+    full, half = tmp_path / "full", tmp_path / "half"
+    run_dynamic(scene(20.0), full, progress=lambda m: None)
+    run_dynamic(scene(10.0), half, progress=lambda m: None)
+    arrays, _ = read_checkpoint(half / "run.h5")
+    assert len(arrays.get("gain_ids", ())) > 0  # the restart has lowered gains to carry
+    run_dynamic(scene(20.0), half, restart=half / "run.h5", progress=lambda m: None)
+    _assert_same_run(full, half)
+    d = json.loads((full / "summary.json").read_text())["dynamics"]
+    assert d["gain_adapt"] and d["gains_lowered"] > 0, d
+
+
 def test_pair_mobility_is_rpy():
     """Stokeslet + rpy_pair_correction: RPY inside 2a, RPY with its a^2 term to 8a, Stokeslet from 12a."""
     from pbem.cells.rpy import rpy_pair_correction

@@ -151,6 +151,8 @@ def dyn(**kw):
      "cells.contact_distance"),
     (lambda s: s["time"].update(locate_events="yes"), "time.locate_events"),
     (lambda s: s["time"].update(swept_bonds=1), "time.swept_bonds"),
+    (lambda s: s["time"].update(gain_adapt="yes"), "time.gain_adapt"),
+    (lambda s: s["time"].update(gain_adapt=True, tol=0.0), "time.gain_adapt"),
     (lambda s: s["adhesion"].update(pairs="all"), "adhesion.pairs"),
     (lambda s: s["adhesion"].update(wall_capture=1), "adhesion.wall_capture"),
     (lambda s: s["cells"]["place"][0].update(position=[25.0, 25.0, 3.0]), "cells.place[0].position"),

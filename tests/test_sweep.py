@@ -411,6 +411,11 @@ def test_local_cluster_end_to_end_then_rerun_skips(tmp_path, direct, capsys):
     assert "all 4 run(s) finished before (skipped)" in capsys.readouterr().err
     assert {f: f.stat().st_mtime_ns for f in out.glob("runs/*/*")} == mtimes
     assert read_csv(out / "results.csv") == rows
+    # an [override] of a step control goes to the runs still to finish: finished ones stay done
+    q = write_sweep(tmp_path, MINIMAL + '[override]\n"time.tol" = 0.1\n', "tighter.toml")
+    assert main(["sweep", str(q), "--out", str(out)]) == 0
+    assert "all 4 run(s) finished before (skipped)" in capsys.readouterr().err
+    assert {f: f.stat().st_mtime_ns for f in out.glob("runs/*/*")} == mtimes
     # a t_end before the runs' checkpoints cannot continue them: refused, nothing touched
     q = write_sweep(tmp_path, MINIMAL + '[override]\n"time.t_end" = 20.0\n', "shorter.toml")
     assert main(["sweep", str(q), "--out", str(out), "--dry-run"]) == 2

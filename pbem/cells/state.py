@@ -34,12 +34,19 @@ class RunState:
     streak: int = 0
     wait: int = 1
     grown: int = 0
+    # time.gain_adapt (cells.step.Integrator, "adaptive gain"): the cells (ids) whose cluster
+    # gain is lowered, each factor as set at the step it was last lowered (it recovers from there)
+    gain_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    gain_phi: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    gain_step: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
 
     def arrays(self) -> tuple[dict, dict]:
         """Return (arrays, attrs) for a checkpoint."""
         arrays = {"ids": self.cells.ids, "pos": self.cells.pos, "state": self.cells.state,
                   "pairs": self.bonds.pairs, "rest": self.bonds.rest,
                   "damper": self.bonds.damper, "connected": self.connected}
+        if len(self.gain_ids):  # only runs with time.gain_adapt have any
+            arrays.update(gain_ids=self.gain_ids, gain_phi=self.gain_phi, gain_step=self.gain_step)
         attrs = {"step": self.step, "next_id": self.cells.next_id, "n_entered": self.n_entered,
                  "n_detachments": self.n_detachments, "n_shed": self.n_shed,
                  "n_left": self.n_left, "n_pushed": self.n_pushed, "level": self.level,
@@ -56,12 +63,15 @@ class RunState:
                           np.asarray(arrays["state"], np.int8), int(attrs["next_id"]))
         bonds = C.BondSet(np.asarray(arrays["pairs"], np.int64).reshape(-1, 2),
                           np.asarray(arrays["rest"], float), np.asarray(arrays["damper"], float))
+        gain = {k: np.asarray(arrays[k], dt) if k in arrays else np.zeros(0, dt)
+                for k, dt in (("gain_ids", np.int64), ("gain_phi", float), ("gain_step", np.int64))}
         return cls(int(attrs["step"]), cells, bonds, rng, int(attrs["n_entered"]),
                    int(attrs["n_detachments"]), int(attrs["n_shed"]), int(attrs["n_left"]),
                    int(attrs["n_pushed"]), np.asarray(arrays["connected"], np.int64),
                    # checkpoints from before adaptive rk2 start it afresh
                    *(int(attrs.get(k, d)) for k, d in (("level", 0), ("streak", 0),
-                                                        ("wait", 1), ("grown", 0))))
+                                                        ("wait", 1), ("grown", 0))),
+                   **gain)
 
 
 def initial_state(scene: Scene, wall_positions: np.ndarray | None, dyn) -> RunState:

@@ -39,6 +39,13 @@ drop_stale(__file__, "model.py", "periodic.py", "walls.py")
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
+# time.gain_adapt: a rejected sub-step whose indicator comes from at most GAIN_CELLS cells (those
+# above half of it) halves their factor on the cluster gain, down to GAIN_FLOOR; a factor
+# doubles back every GAIN_RECOVER steps dt after it was last lowered; the gain itself stays at
+# or above CLUSTER_MARGIN (a cell's own mode is then still damped: its mobility is at most 1/(6 pi a))
+GAIN_CELLS = 3
+GAIN_FLOOR = 0.125
+GAIN_RECOVER = 64
 MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)step
 # a (positions, dashpot extensions): no run's cells get this far; beyond it the pair searches
 # and point sums overflow. A step that takes a value past it (or to NaN or inf) is a blow-up.
@@ -88,6 +95,7 @@ class Integrator:
         self.on_try: list = []
         self.on_commit: list = []
         self._tracer_rows = None  # the free cells' own memo of the near-wall correction
+        self._last_try = None  # time.gain_adapt: (result, predictor) of the last tried sub-step
         # (ids, mean velocity over the last step dt, a per unit time): the strain rate of the
         # series (output.rheology); not in the checkpoint, so a restart's first step sets it
         self.last_velocity = (np.zeros(0, np.int64), np.zeros((0, 3)))
@@ -182,6 +190,58 @@ class Integrator:
         self.timers["bonds_s"] += time.perf_counter() - t0
         return g
 
+    def local_gain(self, st: RunState) -> np.ndarray:
+        """Return the gain (n,) of the multirate step's local part: cluster_gain, times the
+        factors of time.gain_adapt (gain_factors) but not below CLUSTER_MARGIN."""
+        g = self.cluster_gain(st)
+        return np.maximum(CLUSTER_MARGIN, g * self.gain_factors(st)) if self.scene.time.gain_adapt else g
+
+    def gain_factors(self, st: RunState) -> np.ndarray:
+        """Return each cell's factor (n,) in (0, 1] on its cluster gain (time.gain_adapt; 1 without)."""
+        phi = np.ones(st.cells.n)
+        if len(st.gain_ids):
+            there = np.isin(st.gain_ids, st.cells.ids)  # all of them within a step (_prune_gain)
+            phi[st.cells.rows(st.gain_ids[there])] = adapted_factor(st.gain_phi[there],
+                                                                     st.gain_step[there], st.step)
+        return phi
+
+    def _prune_gain(self, st: RunState) -> None:
+        """Drop the lowered gains that have recovered, or whose cell has left (the factors are unchanged)."""
+        if not len(st.gain_ids):
+            return
+        keep = np.isin(st.gain_ids, st.cells.ids)
+        keep[keep] = adapted_factor(st.gain_phi[keep], st.gain_step[keep], st.step) < 1.0
+        st.gain_ids, st.gain_phi, st.gain_step = st.gain_ids[keep], st.gain_phi[keep], st.gain_step[keep]
+
+    def _lower_gain(self, st: RunState, err: float) -> None:
+        """After a rejected try: halve the factor of the bonded cells behind it, if they are few.
+
+        The cells behind a try are those whose indicator |x1 - xp| exceeds half of err. A
+        rejection that comes from one to GAIN_CELLS of them is a mode of those cells alone,
+        and one that the cluster gain leaves undamped when it exceeds their mobility: a cell
+        pressed onto a pillar by its bonds moves at a fraction of 1/(6 pi a), while the
+        gain, Gershgorin's bound over its neighbours, is that of a cluster in open flow
+        (docs/dynamics.md, "Adaptive gain"). Many cells at once are a cluster's mode, or free
+        cells, which carry no gain: nothing changes then.
+        """
+        if self._last_try is None:
+            return
+        x1, xp = self._last_try
+        e = np.sqrt(((x1 - xp) ** 2).sum(axis=1))
+        behind = np.flatnonzero(e > 0.5 * err)
+        if not 1 <= len(behind) <= GAIN_CELLS:
+            return
+        behind = behind[st.cells.state[behind] == C.BONDED]
+        if not len(behind):
+            return
+        ids = st.cells.ids[behind]
+        phi = np.maximum(GAIN_FLOOR, 0.5 * self.gain_factors(st)[behind])
+        old = ~np.isin(st.gain_ids, ids)
+        st.gain_ids = np.concatenate([st.gain_ids[old], ids])
+        st.gain_phi = np.concatenate([st.gain_phi[old], phi])
+        st.gain_step = np.concatenate([st.gain_step[old], np.full(len(ids), st.step, np.int64)])
+        self.counts["gain_lowered"] += len(ids)
+
     def substeps(self, st: RunState, h: float | None = None, gain: np.ndarray | None = None) -> int:
         """Return the number of bond sub-steps per step h (default dt) that keeps lambda h <= 1."""
         if st.bonds.m == 0 or self.scene.time.scheme != "rk2" or not self.multirate:
@@ -230,8 +290,11 @@ class Integrator:
         that mode (docs/dynamics.md, "Adaptive sub-steps"). tol = 0: one step dt.
         """
         tol = self.scene.time.tol
+        adapt = self.scene.time.gain_adapt
         self.last_max_speed, self.last_substeps = 0.0, 0  # over this step's sub-steps
         t = self.scene.time.at(st.step)
+        if adapt:
+            self._prune_gain(st)
         if tol <= 0 or self.scene.time.scheme == "euler":
             x1, s1, err = self._try(st, self.dt)
             self._take(st, x1, s1, err, self.dt, t)
@@ -246,6 +309,8 @@ class Integrator:
                     st.wait = min(2 * st.wait, MAX_WAIT)
                 st.level, st.streak, st.grown = lev + 1, 0, 0
                 self.counts["rejected"] += 1
+                if adapt:
+                    self._lower_gain(st, err)
                 continue
             if err > tol and self.warn is not None and not self.tol_warned:
                 self.tol_warned = True
@@ -354,7 +419,7 @@ class Integrator:
         mob = np.flatnonzero(cells.state != C.WALL)
         rows = cells.rows(bonds.pairs)
         x0, s0 = cells.pos, bonds.damper
-        gain = self.cluster_gain(st) if bonds.m and self.multirate else None
+        gain = self.local_gain(st) if bonds.m and self.multirate else None
         n_sub = self.substeps(st, h, gain)
         self.timers["substeps"] += n_sub
         kept = [{}, {}] if self._tracing(st) else [None, None]
@@ -451,6 +516,8 @@ class Integrator:
 
     def _tried(self, st: RunState, h: float, x1, xp, err: float) -> float:
         """Call the on_try hooks with a tried step's result and predictor; return err."""
+        if self.scene.time.gain_adapt:
+            self._last_try = (x1, xp)
         for hook in self.on_try:
             hook(st, h, x1, xp, err)
         return err
@@ -664,6 +731,11 @@ def _local_rkc(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, mu, nu, m
         for b in prange(m):
             s[b] = sb[b]
     return x, s
+
+
+def adapted_factor(phi: np.ndarray, since: np.ndarray, step: int) -> np.ndarray:
+    """Return the factors (k,) on the cluster gain at step: each set to phi at step since, doubling every GAIN_RECOVER steps after."""
+    return np.minimum(1.0, phi * np.exp2((step - since) // GAIN_RECOVER))
 
 
 def _runaway(st: RunState, x1: np.ndarray, s1: np.ndarray) -> str:

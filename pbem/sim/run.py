@@ -31,7 +31,7 @@ RUN_FILE = "run.h5"
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
 # (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
 RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius", "time.cluster_radius_max",
-                      "time.locate_events", "time.swept_bonds", "time.local", "time.local_stages",
+                      "time.locate_events", "time.swept_bonds", "time.gain_adapt", "time.local", "time.local_stages",
                       "time.tracer_substeps",
                       "quadrature.cell_reuse")
 
@@ -101,6 +101,8 @@ def check_restart(scene: Scene, restart: Path, out: Path) -> tuple[Path, bool, d
             raise InputError("time.dt", f"{scene.time.dt:g}: the checkpoint at t = {t_ck:g} is "
                                         "not on its grid (t / dt must be a whole number)")
         attrs = {**attrs, "step": int(round(k)), "level": 0, "streak": 0, "wait": 1, "grown": 0}
+        # the lowered gains recover over steps of the old dt: start them afresh too
+        arrays = {k: v for k, v in arrays.items() if not k.startswith("gain_")}
     if t_ck > scene.time.t_end + 1e-9:
         raise InputError("time.t_end", f"{scene.time.t_end:g} is before the checkpoint at "
                                        f"t = {t_ck:g}")
@@ -360,6 +362,9 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
         "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
+        # time.gain_adapt: cell gains halved after rejected sub-steps, this run
+        "gain_adapt": scene.time.gain_adapt,
+        "gains_lowered": int(dyn.integrator.counts.get("gain_lowered", 0)),
         # free cells' own sub-steps (time.tracer_substeps), summed over the tries that took them
         "tracer_substeps": scene.time.tracer_substeps, "tracer_substeps_taken": int(tracer_substeps),
         # cells moved out of a body at a stage or a step's result, this run (the implicit

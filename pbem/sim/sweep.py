@@ -401,7 +401,13 @@ def run_dir(out: Path, run: RunSpec) -> Path:
 
 
 def finished(rundir: Path, raw: dict) -> dict | None:
-    """Return the stored result of a run that finished ok with this very scene, else None."""
+    """Return the stored result of a run that finished ok with this scene, else None.
+
+    The same scene but for the step controls a restart may change (pbem.sim.run.RESTART_MAY_CHANGE,
+    t_end apart) is this scene: an [override] of an accuracy knob such as time.tol or
+    time.gain_adapt goes to the runs still to finish, and a finished run is not continued to
+    the end it already has. A later t_end continues it.
+    """
     rf = rundir / RESULT_FILE
     if not (rf.is_file() and (rundir / "summary.json").is_file()):
         return None
@@ -409,9 +415,25 @@ def finished(rundir: Path, raw: dict) -> dict | None:
         res = json.loads(rf.read_text())
     except (OSError, ValueError):
         return None
-    if res.get("status") != "ok" or res.get("scene") != canonical(raw):
+    if res.get("status") != "ok":
+        return None
+    if res.get("scene") != canonical(raw) and not _same_but_step(res.get("scene"), raw):
         return None
     return res
+
+
+def _same_but_step(stored, raw: dict) -> bool:
+    """Return whether a result's stored scene (canonical JSON) is raw's scene but for the step controls, t_end equal."""
+    from pbem.sim.run import scene_key
+
+    try:
+        was = json.loads(stored)
+    except (TypeError, ValueError):
+        return False
+    if not isinstance(was, dict):
+        return False
+    return (scene_key(was) == scene_key(raw)
+            and was.get("time", {}).get("t_end") == raw.get("time", {}).get("t_end"))
 
 
 def _readable_checkpoint(h5: Path) -> bool:
