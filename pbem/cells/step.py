@@ -214,7 +214,7 @@ class Integrator:
         st.gain_ids, st.gain_phi, st.gain_step = st.gain_ids[keep], st.gain_phi[keep], st.gain_step[keep]
 
     def _lower_gain(self, st: RunState, err: float) -> None:
-        """After a rejected try: halve the factor of the bonded cells behind it, if they are few.
+        """After a try over tol: halve the factor of the bonded cells behind it, if they are few.
 
         The cells behind a try are those whose indicator |x1 - xp| exceeds half of err. A
         rejection that comes from one to GAIN_CELLS of them is a mode of those cells alone,
@@ -284,7 +284,9 @@ class Integrator:
           coarser grid;
         - st.wait doubles (to MAX_WAIT) each time a doubled sub-step fails at once and halves
           when it holds, so a step held back by stability, not accuracy, does not pay a
-          rejected try every step.
+          rejected try every step;
+        - time.gain_adapt: a try over tol (rejected, or taken at the floor dt / 2^MAX_LEVEL)
+          lowers the cluster gain of the few cells behind it (_lower_gain).
         Dense clusters need this: there the flow of the other cells (explicit in the multirate
         step, _try) moves a cluster faster than its own drag does, and dt = 0.05 amplifies
         that mode (docs/dynamics.md, "Adaptive sub-steps"). tol = 0: one step dt.
@@ -312,6 +314,8 @@ class Integrator:
                 if adapt:
                     self._lower_gain(st, err)
                 continue
+            if err > tol and adapt:  # at the floor the try is taken, and the next one learns
+                self._lower_gain(st, err)
             if err > tol and self.warn is not None and not self.tol_warned:
                 self.tol_warned = True
                 self.warn(f"warning: at t = {self.scene.time.at(st.step):g} the error indicator "
