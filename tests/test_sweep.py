@@ -474,13 +474,16 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
 
     p = write_sweep(tmp_path)
     out = tmp_path / "out"
-    before = {k: os.environ.get(k) for k in cluster.THREAD_ENV}
+    # numba's thread count stays this process's own (Dask's pre-spawn variables, OMP_NUM_THREADS
+    # and the like, are written into this process's environ by the nannies, which live here,
+    # before each spawn: by design, and read by nothing that already runs)
+    before = os.environ.get("NUMBA_NUM_THREADS")
     lc = cluster.local_cluster(2)
     client = Client(lc)
     try:
         assert set(client.run(lambda: os.environ.get("NUMBA_NUM_THREADS")).values()) == {"1"}
         # and not in this process, whose numba runs with its own threads (CI sets none)
-        assert {k: os.environ.get(k) for k in cluster.THREAD_ENV} == before
+        assert os.environ.get("NUMBA_NUM_THREADS") == before
         box = {}
         th = threading.Thread(target=lambda: box.update(
             res=S.run_sweep(S.load_sweep(p), out, scheduler=lc.scheduler_address,
@@ -510,10 +513,15 @@ def test_a_killed_worker_loses_nothing(tmp_path, direct):
         os.kill(victim[1], signal.SIGKILL)
         th.join(timeout=120)
         assert not th.is_alive()
+        # the respawned worker ignores SIGINT as the first ones do (cluster.dask_setup), so
+        # a Ctrl-C at the terminal stays the driver's
+        client.wait_for_workers(2, timeout=60)
+        ign = client.run(lambda: signal.getsignal(signal.SIGINT) == signal.SIG_IGN)
+        assert victim[1] not in client.run(os.getpid).values() and set(ign.values()) == {True}, ign
     finally:
         client.close()
         lc.close()
-    assert {k: os.environ.get(k) for k in cluster.THREAD_ENV} == before  # the respawn too
+    assert os.environ.get("NUMBA_NUM_THREADS") == before  # the respawn too
     rows = read_csv(out / "results.csv")
     assert_same_as_direct(rows, direct)
     res = json.loads((out / "runs" / victim[0] / "result.json").read_text())

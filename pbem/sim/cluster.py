@@ -42,7 +42,8 @@ def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], 
     # the worker processes ignore SIGINT: a Ctrl-C at a terminal reaches the whole process
     # group, and the driver alone handles it (its runs stop at their step, run_tasks); a
     # worker would die printing a traceback. An ignored signal stays ignored in a spawned
-    # process (a worker the nanny respawns later does not inherit it).
+    # process, which covers the workers while they start; the preload (dask_setup) covers a
+    # worker the nanny respawns after a crash, which this process's handler no longer reaches.
     import signal
     import threading
 
@@ -51,7 +52,7 @@ def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], 
     try:
         return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                             env=dict(THREAD_ENV), memory_limit=memory or "auto",
-                            dashboard_address=":8787", silence_logs=40)
+                            dashboard_address=":8787", silence_logs=40, preload=[__name__])
     finally:
         if main:
             signal.signal(signal.SIGINT, before)
@@ -219,3 +220,13 @@ def describe_error(err: BaseException | None) -> str:
 def _first(e: BaseException) -> str:
     msg = str(e).strip().splitlines()
     return (msg[0] if msg else type(e).__name__)[:300]
+
+
+def dask_setup(worker) -> None:
+    """Dask preload (local_cluster's `preload`): a worker process ignores SIGINT, the first ones
+    and any its nanny respawns after a crash (a Ctrl-C at a terminal is the driver's)."""
+    import signal
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)
