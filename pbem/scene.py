@@ -135,7 +135,7 @@ class TimeSpec:
     # within r_ad, unstressed at their length then (cells.model.new_bonds): formation
     # that does not depend on how often it is looked for
     swept_bonds: bool = False
-    # rk2 multirate: lower the cluster gain of the few cells behind a rejected sub-step, and let
+    # rk2 multirate: lower the cluster gain of the few cells behind a sub-step over tol, and let
     # it recover (cells.step, "adaptive gain")
     gain_adapt: bool = False
     speed_limit: float | None = None  # a cell faster than this (a per unit time) is a blow-up;

@@ -39,7 +39,7 @@ drop_stale(__file__, "model.py", "periodic.py", "walls.py")
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
-# time.gain_adapt: a rejected sub-step whose indicator comes from at most GAIN_CELLS cells (those
+# time.gain_adapt: a sub-step over tol whose indicator comes from at most GAIN_CELLS cells (those
 # above half of it) halves their factor on the cluster gain, down to GAIN_FLOOR; a factor
 # doubles back every GAIN_RECOVER steps dt after it was last lowered; the gain itself stays at
 # or above CLUSTER_MARGIN (a cell's own mode is then still damped: its mobility is at most 1/(6 pi a))

@@ -362,7 +362,7 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
         "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
-        # time.gain_adapt: cell gains halved after rejected sub-steps, this run
+        # time.gain_adapt: cell gains halved after sub-steps over tol, this run
         "gain_adapt": scene.time.gain_adapt,
         "gains_lowered": int(dyn.integrator.counts.get("gain_lowered", 0)),
         # free cells' own sub-steps (time.tracer_substeps), summed over the tries that took them
