@@ -463,6 +463,60 @@ def test_a_failing_case_is_reported_and_the_others_finish(tmp_path, direct):
                           {k: direct[k] for k in ("r_ad=2.5,seed=1", "r_ad=3.5,seed=1")})
 
 
+def test_a_second_local_cluster_takes_another_dashboard_port_without_a_warning():
+    """Port 8787 taken (another sweep on the machine): the cluster starts, its dashboard is on
+    another port, and Dask's multi-line "Port 8787 is already in use" warning is not shown."""
+    import socket
+    import warnings
+
+    from distributed import Client
+
+    from pbem.sim import cluster
+
+    held = socket.socket()
+    try:
+        held.bind(("127.0.0.1", 8787))
+        held.listen(1)
+    except OSError:  # already taken by something else: the case under test
+        held.close()
+        held = None
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            lc = cluster.local_cluster(1)
+        try:
+            with Client(lc) as client:
+                assert ":8787/" not in client.dashboard_link
+        finally:
+            lc.close()
+        assert not [w for w in caught if "already in use" in str(w.message)]
+    finally:
+        if held is not None:
+            held.close()
+
+
+@pytest.mark.slow  # ~35 s: the cluster's close waits for workers that lost their scheduler
+def test_closing_in_the_worst_order_prints_nothing_from_the_workers(capfd):
+    """The scheduler closed before its workers (the race behind a heartbeat's CommClosedError
+    traceback at a stop): after quiet_workers the workers print nothing. (Without it, this
+    order makes the worker log "distributed.core - INFO - Received 'close-stream'".)"""
+    import time as _time
+
+    from distributed import Client
+
+    from pbem.sim import cluster
+
+    lc = cluster.local_cluster(1)
+    client = Client(lc)
+    cluster.quiet_workers(client)
+    client.close()
+    lc.sync(lc.scheduler.close)
+    _time.sleep(2.0)
+    lc.close()
+    err = capfd.readouterr().err
+    assert "distributed." not in err and "Traceback" not in err, err
+
+
 @pytest.mark.slow
 def test_a_killed_worker_loses_nothing(tmp_path, direct):
     """kill -9 of a worker process while it runs a run: Dask reschedules the task, which

@@ -6,6 +6,7 @@ distributed and dask_jobqueue; Dask does all the scheduling, retries and resched
 from __future__ import annotations
 
 import contextlib
+import logging
 import math
 import os
 import sys
@@ -50,12 +51,27 @@ def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], 
     main = threading.current_thread() is threading.main_thread()
     before = signal.signal(signal.SIGINT, signal.SIG_IGN) if main else None
     try:
-        return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                            env=dict(THREAD_ENV), memory_limit=memory or "auto",
-                            dashboard_address=":8787", silence_logs=40, preload=[__name__])
+        with _any_dashboard_port():
+            return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                env=dict(THREAD_ENV), memory_limit=memory or "auto",
+                                dashboard_address=":8787", silence_logs=40, preload=[__name__])
     finally:
         if main:
             signal.signal(signal.SIGINT, before)
+
+
+@contextlib.contextmanager
+def _any_dashboard_port() -> Iterator[None]:
+    """Start a scheduler without Dask's warning when the dashboard's port is taken.
+
+    A second sweep on the machine finds 8787 taken: Dask then serves the dashboard on another
+    port and says so in a multi-line warning; connect's log line names the port it got.
+    """
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", message=r"Port \d+ is already in use", category=UserWarning)
+        yield
 
 
 def batch_cluster(spec: dict[str, Any]):
@@ -76,7 +92,8 @@ def batch_cluster(spec: dict[str, Any]):
         if k in spec:
             kw[k] = spec[k]
     try:
-        return cls(**kw)
+        with _any_dashboard_port():
+            return cls(**kw)
     except ValueError as e:
         raise InputError("cluster", f"{spec['kind']}: {e}") from None
 
@@ -147,9 +164,26 @@ def connect(spec: dict[str, Any], *, scheduler: str | None, workers: int | None,
     try:
         yield client
     finally:
+        if cluster is not None:
+            quiet_workers(client)
         client.close()
         if cluster is not None:
             cluster.close()
+
+
+def _quiet() -> None:
+    logging.getLogger("distributed").setLevel(logging.CRITICAL)
+
+
+def quiet_workers(client) -> None:
+    """Silence Dask's logs in the workers of a cluster about to be closed (this sweep's own).
+
+    The runs have ended by then. Closing races a worker's heartbeat against the closing
+    scheduler, and a lost race logs a CommClosedError traceback (seen once at a SIGTERM stop,
+    2026-12-24), which says nothing about the runs. A worker that cannot be reached is skipped.
+    """
+    with contextlib.suppress(Exception):
+        client.run(_quiet, on_error="ignore")
 
 
 def run_tasks(client, fn: Callable[[dict], dict], tasks: list[tuple[str, dict, float]],
