@@ -910,42 +910,67 @@ def _adaptive_cluster(tol=0.2):
     return dyn, st
 
 
-def test_adaptive_gain_halves_the_few_cells_behind_a_rejection_and_recovers():
-    """time.gain_adapt (cells.step): a rejected try whose indicator comes from 1-3 cells (above half
-    of it) halves their factor, to 1/8 at least; more cells, or free ones, change nothing; a
-    factor doubles every GAIN_RECOVER steps after it was set; the local gain stays >= CLUSTER_MARGIN."""
-    from pbem.cells.step import CLUSTER_MARGIN, GAIN_RECOVER, adapted_factor
+def test_adaptive_gain_tries_the_few_cells_behind_a_rejection_keeps_what_helps_and_recovers():
+    """time.gain_adapt (cells.step): a try over tol whose indicator comes from 1-3 bonded cells
+    (above half of it) is tried again with their factor halved (to 1/8 at least), kept when the
+    retry's indicator is below GAIN_KEEP of the first's; else undone, and those cells are not
+    tried for GAIN_RECOVER steps. More cells, or free ones, are not tried. A factor doubles every
+    GAIN_RECOVER steps after it was set; the local gain stays >= CLUSTER_MARGIN."""
+    from pbem.cells.step import CLUSTER_MARGIN, GAIN_KEEP, GAIN_RECOVER, adapted_factor
 
     dyn, st = _adaptive_cluster()
     it = dyn.integrator
-    x = st.cells.pos.copy()
+    x, s = st.cells.pos.copy(), st.bonds.damper.copy()
+    retry = {"err": 0.0, "n": 0}
 
-    def reject(rows):  # a try with indicator 1a, from the cells rows; the others at 0.4a
+    def fake_try(state, h):  # the retry's indicator is retry["err"]
+        retry["n"] += 1
+        return x, s, retry["err"]
+
+    it._try = fake_try
+
+    def over(rows, err_retry):  # a try with indicator 1a, from the cells rows; the others at 0.4a
         xp = x + [0.0, 0.4, 0.0]
         xp[list(rows)] = x[list(rows)] + [1.0, 0.0, 0.0]
         it._last_try = (x, xp)
-        it._lower_gain(st, 1.0)
+        retry["err"] = err_retry
+        return it._gain_trial(st, 0.05, x, s, 1.0)[2]
 
     rows = [3, 7]
     ids = st.cells.ids[rows]
-    for want in (0.5, 0.25, 0.125, 0.125):
-        reject(rows)
+    assert np.all(it.cluster_gain(st)[rows] / 8 > CLUSTER_MARGIN)  # the factor's floor binds first
+    for want in (0.5, 0.25, 0.125):
+        assert over(rows, 0.5 * GAIN_KEEP) == 0.5 * GAIN_KEEP  # kept: the retry is taken
         assert sorted(st.gain_ids) == sorted(ids) and np.all(st.gain_phi == want), st.gain_phi
-    before = (st.gain_ids.copy(), st.gain_phi.copy())
-    reject([1, 2, 4, 5])  # four cells: a cluster's mode
+    before = (st.gain_ids.copy(), st.gain_phi.copy(), retry["n"])
+    assert over(rows, 0.0) == 1.0  # at the floor a halving changes nothing: not tried
+    assert over([1, 2, 4, 5], 0.0) == 1.0  # four cells: a cluster's mode, not tried
     st.cells.state[9] = C.FREE
-    reject([9])  # a free cell carries no gain
+    assert over([9], 0.0) == 1.0  # a free cell carries no gain
     st.cells.state[9] = C.BONDED
     assert np.array_equal(st.gain_ids, before[0]) and np.array_equal(st.gain_phi, before[1])
+    assert retry["n"] == before[2]
     g, phi = it.cluster_gain(st), it.gain_factors(st)
     assert np.all(phi[rows] == 0.125) and np.all(np.delete(phi, rows) == 1.0)
     assert np.array_equal(it.local_gain(st), np.maximum(CLUSTER_MARGIN, g * phi))
+    # a halving that does not help is undone, and the cell is refused for GAIN_RECOVER steps
+    assert over([11], 0.9 * 1.0) == 1.0 and retry["n"] == before[2] + 1
+    assert it.gain_factors(st)[11] == 1.0 and np.array_equal(it.gain_factors(st), phi)
+    assert over([11], 0.0) == 1.0 and retry["n"] == before[2] + 1  # refused: not tried
+    assert it.counts["gain_refused"] == 1 and it.counts["gain_lowered"] == 6
+    s_ref = st.step
+    st.step = s_ref + GAIN_RECOVER - 1
+    it._prune_gain(st)
+    assert over([11], 0.0) == 1.0 and retry["n"] == before[2] + 1
+    st.step = s_ref + GAIN_RECOVER
+    it._prune_gain(st)
+    assert over([11], 0.0) == 0.0 and it.gain_factors(st)[11] == 0.5  # tried again, kept
     # the schedule: 1/8 set at step s is 1/4 from s + R, 1/2 from s + 2R, 1 from s + 3R
-    s0 = int(st.gain_step[0])
+    s0 = int(st.gain_step[st.gain_ids == ids[0]][0])
     got = [float(adapted_factor(np.array([0.125]), np.array([s0]), s0 + d)[0])
            for d in (GAIN_RECOVER - 1, GAIN_RECOVER, 2 * GAIN_RECOVER, 3 * GAIN_RECOVER - 1, 3 * GAIN_RECOVER)]
     assert got == [0.125, 0.25, 0.5, 0.5, 1.0]
-    st.step = s0 + 3 * GAIN_RECOVER
+    st.step = st.step + 3 * GAIN_RECOVER
     it._prune_gain(st)
     assert len(st.gain_ids) == len(st.gain_phi) == len(st.gain_step) == 0
 

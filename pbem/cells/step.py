@@ -40,12 +40,16 @@ MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
 # time.gain_adapt: a sub-step over tol whose indicator comes from at most GAIN_CELLS cells (those
-# above half of it) halves their factor on the cluster gain, down to GAIN_FLOOR; a factor
-# doubles back every GAIN_RECOVER steps dt after it was last lowered; the gain itself stays at
-# or above CLUSTER_MARGIN (a cell's own mode is then still damped: its mobility is at most 1/(6 pi a))
+# above half of it) is tried again at once with their factor on the cluster gain halved (down
+# to GAIN_FLOOR); the halving is kept if the retry's indicator is below GAIN_KEEP of the
+# first's, else undone, and those cells are not tried again for GAIN_RECOVER steps dt; a kept
+# factor doubles back every GAIN_RECOVER steps dt after it was last lowered; the gain itself
+# stays at or above CLUSTER_MARGIN (a cell's own mode is then still damped: its mobility is at
+# most 1/(6 pi a))
 GAIN_CELLS = 3
 GAIN_FLOOR = 0.125
 GAIN_RECOVER = 64
+GAIN_KEEP = 0.75
 MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)step
 # a (positions, dashpot extensions): no run's cells get this far; beyond it the pair searches
 # and point sums overflow. A step that takes a value past it (or to NaN or inf) is a blow-up.
@@ -200,47 +204,89 @@ class Integrator:
         """Return each cell's factor (n,) in (0, 1] on its cluster gain (time.gain_adapt; 1 without)."""
         phi = np.ones(st.cells.n)
         if len(st.gain_ids):
-            there = np.isin(st.gain_ids, st.cells.ids)  # all of them within a step (_prune_gain)
+            # all of them are there within a step (_prune_gain); phi < 0 marks a refused trial
+            there = np.isin(st.gain_ids, st.cells.ids) & (st.gain_phi > 0)
             phi[st.cells.rows(st.gain_ids[there])] = adapted_factor(st.gain_phi[there],
                                                                      st.gain_step[there], st.step)
         return phi
 
     def _prune_gain(self, st: RunState) -> None:
-        """Drop the lowered gains that have recovered, or whose cell has left (the factors are unchanged)."""
+        """Drop the lowered gains that have recovered, the refusals GAIN_RECOVER steps old, and
+        the entries of cells that have left (the factors are unchanged)."""
         if not len(st.gain_ids):
             return
         keep = np.isin(st.gain_ids, st.cells.ids)
-        keep[keep] = adapted_factor(st.gain_phi[keep], st.gain_step[keep], st.step) < 1.0
+        low = keep & (st.gain_phi > 0)
+        keep[low] = adapted_factor(st.gain_phi[low], st.gain_step[low], st.step) < 1.0
+        ref = keep & (st.gain_phi < 0)
+        keep[ref] = st.step - st.gain_step[ref] < GAIN_RECOVER
         st.gain_ids, st.gain_phi, st.gain_step = st.gain_ids[keep], st.gain_phi[keep], st.gain_step[keep]
 
-    def _lower_gain(self, st: RunState, err: float) -> None:
-        """After a try over tol: halve the factor of the bonded cells behind it, if they are few.
+    def _gain_candidates(self, st: RunState, err: float) -> np.ndarray:
+        """Return the rows (k,) of the bonded cells behind the last try, if they are 1 to GAIN_CELLS.
 
-        The cells behind a try are those whose indicator |x1 - xp| exceeds half of err. A
-        rejection that comes from one to GAIN_CELLS of them is a mode of those cells alone,
-        and one that the cluster gain leaves undamped when it exceeds their mobility: a cell
-        pressed onto a pillar by its bonds moves at a fraction of 1/(6 pi a), while the
+        The cells behind a try are those whose indicator |x1 - xp| exceeds half of err. A try
+        over tol that comes from one to GAIN_CELLS of them is a mode of those cells alone, and
+        may be one that the cluster gain leaves undamped when it exceeds their mobility: a
+        cell pressed onto a pillar by its bonds moves at a fraction of 1/(6 pi a), while the
         gain, Gershgorin's bound over its neighbours, is that of a cluster in open flow
         (docs/dynamics.md, "Adaptive gain"). Many cells at once are a cluster's mode, or free
-        cells, which carry no gain: nothing changes then.
+        cells, which carry no gain: none then. Cells refused in the last GAIN_RECOVER steps
+        are left out, and those whose gain a halving would not change (its factor at
+        GAIN_FLOOR, or the gain at CLUSTER_MARGIN).
         """
+        none = np.zeros(0, np.int64)
         if self._last_try is None:
-            return
+            return none
         x1, xp = self._last_try
         e = np.sqrt(((x1 - xp) ** 2).sum(axis=1))
         behind = np.flatnonzero(e > 0.5 * err)
         if not 1 <= len(behind) <= GAIN_CELLS:
-            return
+            return none
         behind = behind[st.cells.state[behind] == C.BONDED]
+        refused = st.gain_ids[st.gain_phi < 0]
+        behind = behind[~np.isin(st.cells.ids[behind], refused)]
         if not len(behind):
-            return
-        ids = st.cells.ids[behind]
-        phi = np.maximum(GAIN_FLOOR, 0.5 * self.gain_factors(st)[behind])
-        old = ~np.isin(st.gain_ids, ids)
+            return none
+        # a halving must change the gain: not at the floor of the factor or of the gain
+        phi = self.gain_factors(st)[behind]
+        return behind[(phi > GAIN_FLOOR) & (self.cluster_gain(st)[behind] * phi > CLUSTER_MARGIN)]
+
+    def _lower_gain(self, st: RunState, rows: np.ndarray) -> None:
+        """Halve the factor on the cluster gain of the cells rows (k,), down to GAIN_FLOOR, from this step."""
+        ids = st.cells.ids[rows]
+        phi = np.maximum(GAIN_FLOOR, 0.5 * self.gain_factors(st)[rows])
+        old = ~(np.isin(st.gain_ids, ids) & (st.gain_phi > 0))
         st.gain_ids = np.concatenate([st.gain_ids[old], ids])
         st.gain_phi = np.concatenate([st.gain_phi[old], phi])
         st.gain_step = np.concatenate([st.gain_step[old], np.full(len(ids), st.step, np.int64)])
-        self.counts["gain_lowered"] += len(ids)
+
+    def _gain_trial(self, st: RunState, h: float, x1, s1, err: float):
+        """After a try over tol: try h again with the gain of the few cells behind it halved.
+
+        Return the retry's (positions, dashpots, indicator) if its indicator is below GAIN_KEEP
+        of err, keeping the halving; else undo it, mark those cells refused for GAIN_RECOVER
+        steps (a halving that does not help means the cells' mode is not an undamped one:
+        their gain is not too large) and return the first try unchanged.
+        """
+        rows = self._gain_candidates(st, err)
+        if not len(rows):
+            return x1, s1, err
+        saved = (st.gain_ids, st.gain_phi, st.gain_step)
+        first = self._last_try
+        self._lower_gain(st, rows)
+        self.counts["gain_trials"] += 1
+        x1b, s1b, errb = self._try(st, h)
+        if errb < GAIN_KEEP * err:
+            self.counts["gain_lowered"] += len(rows)
+            return x1b, s1b, errb
+        ids = st.cells.ids[rows]
+        st.gain_ids = np.concatenate([saved[0], ids])
+        st.gain_phi = np.concatenate([saved[1], np.full(len(ids), -1.0)])
+        st.gain_step = np.concatenate([saved[2], np.full(len(ids), st.step, np.int64)])
+        self._last_try = first
+        self.counts["gain_refused"] += len(rows)
+        return x1, s1, err
 
     def substeps(self, st: RunState, h: float | None = None, gain: np.ndarray | None = None) -> int:
         """Return the number of bond sub-steps per step h (default dt) that keeps lambda h <= 1."""
@@ -285,8 +331,9 @@ class Integrator:
         - st.wait doubles (to MAX_WAIT) each time a doubled sub-step fails at once and halves
           when it holds, so a step held back by stability, not accuracy, does not pay a
           rejected try every step;
-        - time.gain_adapt: a try over tol (rejected, or taken at the floor dt / 2^MAX_LEVEL)
-          lowers the cluster gain of the few cells behind it (_lower_gain).
+        - time.gain_adapt: a try over tol (at any level, the floor dt / 2^MAX_LEVEL too) is
+          tried again with the cluster gain of the few cells behind it halved, which is kept
+          if it helps (_gain_trial).
         Dense clusters need this: there the flow of the other cells (explicit in the multirate
         step, _try) moves a cluster faster than its own drag does, and dt = 0.05 amplifies
         that mode (docs/dynamics.md, "Adaptive sub-steps"). tol = 0: one step dt.
@@ -306,16 +353,14 @@ class Integrator:
             lev = st.level
             h = self.dt / (1 << lev)
             x1, s1, err = self._try(st, h)
+            if err > tol and adapt:  # at the floor dt / 2^MAX_LEVEL too
+                x1, s1, err = self._gain_trial(st, h, x1, s1, err)
             if err > tol and lev < MAX_LEVEL:
                 if st.grown:  # just doubled, and failed at once: wait longer next time
                     st.wait = min(2 * st.wait, MAX_WAIT)
                 st.level, st.streak, st.grown = lev + 1, 0, 0
                 self.counts["rejected"] += 1
-                if adapt:
-                    self._lower_gain(st, err)
                 continue
-            if err > tol and adapt:  # at the floor the try is taken, and the next one learns
-                self._lower_gain(st, err)
             if err > tol and self.warn is not None and not self.tol_warned:
                 self.tol_warned = True
                 self.warn(f"warning: at t = {self.scene.time.at(st.step):g} the error indicator "

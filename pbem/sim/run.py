@@ -362,9 +362,12 @@ def _summary(scene, solver, flow, dyn, loop: dict, target: Path, setup_s: float,
         "tol": scene.time.tol,  # adaptive rk2: sub-steps dt / 2^l (cells.step.Integrator.advance)
         "mean_substeps": dyn.integrator.counts.get("steps", steps) / steps,
         "rejected_substeps": int(dyn.integrator.counts.get("rejected", 0)),
-        # time.gain_adapt: cell gains halved after sub-steps over tol, this run
+        # time.gain_adapt, this run: the sub-steps over tol tried again with the gains of the
+        # cells behind them halved, the halvings kept (cells) and those undone (cells)
         "gain_adapt": scene.time.gain_adapt,
+        "gain_trials": int(dyn.integrator.counts.get("gain_trials", 0)),
         "gains_lowered": int(dyn.integrator.counts.get("gain_lowered", 0)),
+        "gains_refused": int(dyn.integrator.counts.get("gain_refused", 0)),
         # free cells' own sub-steps (time.tracer_substeps), summed over the tries that took them
         "tracer_substeps": scene.time.tracer_substeps, "tracer_substeps_taken": int(tracer_substeps),
         # cells moved out of a body at a stage or a step's result, this run (the implicit
