@@ -912,35 +912,39 @@ def _adaptive_cluster(tol=0.2):
 
 def test_adaptive_gain_tries_the_few_cells_behind_a_rejection_keeps_what_helps_and_recovers():
     """time.gain_adapt (cells.step): a try over tol whose indicator comes from 1-3 bonded cells
-    (above half of it) is tried again with their factor halved (to 1/8 at least), kept when the
-    retry's indicator is below GAIN_KEEP of the first's; else undone, and those cells are not
-    tried for GAIN_RECOVER steps. More cells, or free ones, are not tried. A factor doubles every
-    GAIN_RECOVER steps after it was set; the local gain stays >= CLUSTER_MARGIN."""
+    (above half of it) is tried again with their factor halved, and halved again (to 1/8 at
+    least) until the retry's indicator is below GAIN_KEEP of the first's: kept; if none is, all
+    undone, and those cells are not tried for GAIN_RECOVER steps. More cells, or free ones, are
+    not tried. A factor doubles every GAIN_RECOVER steps after it was set; the local gain stays
+    >= CLUSTER_MARGIN."""
     from pbem.cells.step import CLUSTER_MARGIN, GAIN_KEEP, GAIN_RECOVER, adapted_factor
 
     dyn, st = _adaptive_cluster()
     it = dyn.integrator
     x, s = st.cells.pos.copy(), st.bonds.damper.copy()
-    retry = {"err": 0.0, "n": 0}
+    retry = {"errs": [], "n": 0}
 
-    def fake_try(state, h):  # the retry's indicator is retry["err"]
+    def fake_try(state, h):  # the retries' indicators, in turn (the last one repeated)
         retry["n"] += 1
-        return x, s, retry["err"]
+        e = retry["errs"]
+        return x, s, (e.pop(0) if len(e) > 1 else e[0])
 
     it._try = fake_try
 
-    def over(rows, err_retry):  # a try with indicator 1a, from the cells rows; the others at 0.4a
+    def over(rows, *errs):  # a try with indicator 1a, from the cells rows; the others at 0.4a
         xp = x + [0.0, 0.4, 0.0]
         xp[list(rows)] = x[list(rows)] + [1.0, 0.0, 0.0]
         it._last_try = (x, xp)
-        retry["err"] = err_retry
+        retry["errs"] = list(errs)
         return it._gain_trial(st, 0.05, x, s, 1.0)[2]
 
     rows = [3, 7]
     ids = st.cells.ids[rows]
-    assert np.all(it.cluster_gain(st)[rows] / 8 > CLUSTER_MARGIN)  # the factor's floor binds first
+    g = it.cluster_gain(st)
+    assert np.all(g[rows] / 8 > CLUSTER_MARGIN)  # the factor's floor binds first
+    keep = 0.5 * GAIN_KEEP
     for want in (0.5, 0.25, 0.125):
-        assert over(rows, 0.5 * GAIN_KEEP) == 0.5 * GAIN_KEEP  # kept: the retry is taken
+        assert over(rows, keep) == keep  # kept at the first halving: the retry is taken
         assert sorted(st.gain_ids) == sorted(ids) and np.all(st.gain_phi == want), st.gain_phi
     before = (st.gain_ids.copy(), st.gain_phi.copy(), retry["n"])
     assert over(rows, 0.0) == 1.0  # at the floor a halving changes nothing: not tried
@@ -950,18 +954,24 @@ def test_adaptive_gain_tries_the_few_cells_behind_a_rejection_keeps_what_helps_a
     st.cells.state[9] = C.BONDED
     assert np.array_equal(st.gain_ids, before[0]) and np.array_equal(st.gain_phi, before[1])
     assert retry["n"] == before[2]
-    g, phi = it.cluster_gain(st), it.gain_factors(st)
+    phi = it.gain_factors(st)
     assert np.all(phi[rows] == 0.125) and np.all(np.delete(phi, rows) == 1.0)
     assert np.array_equal(it.local_gain(st), np.maximum(CLUSTER_MARGIN, g * phi))
-    # a halving that does not help is undone, and the cell is refused for GAIN_RECOVER steps
-    assert over([11], 0.9 * 1.0) == 1.0 and retry["n"] == before[2] + 1
-    assert it.gain_factors(st)[11] == 1.0 and np.array_equal(it.gain_factors(st), phi)
-    assert over([11], 0.0) == 1.0 and retry["n"] == before[2] + 1  # refused: not tried
-    assert it.counts["gain_refused"] == 1 and it.counts["gain_lowered"] == 6
+    # helps only at the second halving: kept there, two tries
+    n0 = retry["n"]
+    assert over([13], 0.9, keep) == keep and retry["n"] == n0 + 2 and it.gain_factors(st)[13] == 0.25
+    # no halving helps: all three tried, all undone, the cell refused for GAIN_RECOVER steps
+    n0 = retry["n"]
+    assert g[11] / 8 > CLUSTER_MARGIN
+    assert over([11], 0.9) == 1.0 and retry["n"] == n0 + 3
+    assert it.gain_factors(st)[11] == 1.0 and np.array_equal(np.delete(it.gain_factors(st), 13),
+                                                             np.delete(phi, 13))
+    assert over([11], 0.0) == 1.0 and retry["n"] == n0 + 3  # refused: not tried
+    assert it.counts["gain_refused"] == 1 and it.counts["gain_lowered"] == 7
     s_ref = st.step
     st.step = s_ref + GAIN_RECOVER - 1
     it._prune_gain(st)
-    assert over([11], 0.0) == 1.0 and retry["n"] == before[2] + 1
+    assert over([11], 0.0) == 1.0 and retry["n"] == n0 + 3
     st.step = s_ref + GAIN_RECOVER
     it._prune_gain(st)
     assert over([11], 0.0) == 0.0 and it.gain_factors(st)[11] == 0.5  # tried again, kept

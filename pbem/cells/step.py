@@ -264,28 +264,33 @@ class Integrator:
     def _gain_trial(self, st: RunState, h: float, x1, s1, err: float):
         """After a try over tol: try h again with the gain of the few cells behind it halved.
 
-        Return the retry's (positions, dashpots, indicator) if its indicator is below GAIN_KEEP
-        of err, keeping the halving; else undo it, mark those cells refused for GAIN_RECOVER
-        steps (a halving that does not help means the cells' mode is not an undamped one:
-        their gain is not too large) and return the first try unchanged.
+        The halving is repeated, one try each, until the retry's indicator is below GAIN_KEEP
+        of err or the factors reach their floor (at most 3 tries: 1/2, 1/4, 1/8): a cell's
+        undamped mode may need the whole range. Return the first such retry's (positions,
+        dashpots, indicator), keeping its factors. If none helps, undo them, mark those cells
+        refused for GAIN_RECOVER steps (their mode is not an undamped one: their gain is not
+        too large) and return the first try unchanged.
         """
         rows = self._gain_candidates(st, err)
         if not len(rows):
             return x1, s1, err
         saved = (st.gain_ids, st.gain_phi, st.gain_step)
-        first = self._last_try
-        self._lower_gain(st, rows)
-        self.counts["gain_trials"] += 1
-        x1b, s1b, errb = self._try(st, h)
-        if errb < GAIN_KEEP * err:
-            self.counts["gain_lowered"] += len(rows)
-            return x1b, s1b, errb
-        ids = st.cells.ids[rows]
+        first, tried = self._last_try, rows
+        while len(rows):
+            self._lower_gain(st, rows)
+            self.counts["gain_trials"] += 1
+            x1b, s1b, errb = self._try(st, h)
+            if errb < GAIN_KEEP * err:
+                self.counts["gain_lowered"] += len(rows)
+                return x1b, s1b, errb
+            phi = self.gain_factors(st)[rows]
+            rows = rows[(phi > GAIN_FLOOR) & (self.cluster_gain(st)[rows] * phi > CLUSTER_MARGIN)]
+        ids = st.cells.ids[tried]
         st.gain_ids = np.concatenate([saved[0], ids])
         st.gain_phi = np.concatenate([saved[1], np.full(len(ids), -1.0)])
         st.gain_step = np.concatenate([saved[2], np.full(len(ids), st.step, np.int64)])
         self._last_try = first
-        self.counts["gain_refused"] += len(rows)
+        self.counts["gain_refused"] += len(ids)
         return x1, s1, err
 
     def substeps(self, st: RunState, h: float | None = None, gain: np.ndarray | None = None) -> int:
