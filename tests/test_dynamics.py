@@ -985,6 +985,34 @@ def test_adaptive_gain_tries_the_few_cells_behind_a_rejection_keeps_what_helps_a
     assert len(st.gain_ids) == len(st.gain_phi) == len(st.gain_step) == 0
 
 
+def test_adaptive_gain_is_tried_on_tries_over_tol_and_on_those_that_break_the_streak():
+    """time.gain_adapt: _advance calls the gain trial after a try over tol, and after one within
+    tol that breaks the streak needed to grow (indicator >= tol/5) below level 0; not after one
+    below tol/5, nor at level 0 within tol (it cannot grow there)."""
+    from pbem.cells.step import MAX_LEVEL
+
+    dyn, st = _adaptive_cluster(tol=0.2)
+    it = dyn.integrator
+    x, s = st.cells.pos.copy(), st.bonds.damper.copy()
+    calls = []
+    it._gain_trial = lambda state, h, x1, s1, err: (calls.append(h), (x1, s1, err))[1]
+
+    def step(level, err):
+        calls.clear()
+        st.level, st.streak, st.wait, st.grown = level, 0, 64, 0
+        it._try = lambda state, h: (x.copy(), s.copy(), err)
+        it._advance(st)
+        st.step += 1
+        return len(calls)
+
+    assert step(2, 0.1) == 4  # within tol, >= tol/5: each of the 4 sub-steps
+    assert step(2, 0.01) == 0  # below tol/5: the streak goes on
+    assert step(0, 0.1) == 0  # level 0 within tol
+    # over tol at every size: tried at each level as it is rejected (0-5), then at each of
+    # the 64 sub-steps taken anyway at the floor
+    assert step(0, 0.3) == MAX_LEVEL + (1 << MAX_LEVEL) and st.level == MAX_LEVEL
+
+
 @pytest.mark.slow
 def test_a_lowered_gain_changes_the_split_not_the_trajectory():
     """The dense cluster at fixed dt = 0.05 with the cluster gain, three cells' factor at 1/8 (the
