@@ -985,10 +985,10 @@ def test_adaptive_gain_tries_the_few_cells_behind_a_rejection_keeps_what_helps_a
     assert len(st.gain_ids) == len(st.gain_phi) == len(st.gain_step) == 0
 
 
-def test_adaptive_gain_is_tried_on_tries_over_tol_and_on_those_that_break_the_streak():
-    """time.gain_adapt: _advance calls the gain trial after a try over tol, and after one within
-    tol that breaks the streak needed to grow (indicator >= tol/5) below level 0; not after one
-    below tol/5, nor at level 0 within tol (it cannot grow there)."""
+def test_adaptive_gain_is_tried_on_tries_over_tol_and_at_the_floor_on_those_that_break_the_streak():
+    """time.gain_adapt: _advance calls the gain trial after a try over tol, and at the floor
+    dt/64 after one within tol that breaks the streak needed to grow (indicator >= tol/5); not
+    after one below tol/5, nor above the floor within tol."""
     from pbem.cells.step import MAX_LEVEL
 
     dyn, st = _adaptive_cluster(tol=0.2)
@@ -1005,9 +1005,9 @@ def test_adaptive_gain_is_tried_on_tries_over_tol_and_on_those_that_break_the_st
         st.step += 1
         return len(calls)
 
-    assert step(2, 0.1) == 4  # within tol, >= tol/5: each of the 4 sub-steps
-    assert step(2, 0.01) == 0  # below tol/5: the streak goes on
-    assert step(0, 0.1) == 0  # level 0 within tol
+    assert step(MAX_LEVEL, 0.1) == 1 << MAX_LEVEL  # at the floor, within tol, >= tol/5: each sub-step
+    assert step(MAX_LEVEL, 0.01) == 0  # below tol/5: the streak goes on
+    assert step(2, 0.1) == 0 and step(0, 0.1) == 0  # above the floor within tol
     # over tol at every size: tried at each level as it is rejected (0-5), then at each of
     # the 64 sub-steps taken anyway at the floor
     assert step(0, 0.3) == MAX_LEVEL + (1 << MAX_LEVEL) and st.level == MAX_LEVEL

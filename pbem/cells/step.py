@@ -358,10 +358,12 @@ class Integrator:
             lev = st.level
             h = self.dt / (1 << lev)
             x1, s1, err = self._try(st, h)
-            # at the floor dt / 2^MAX_LEVEL too; and a try within tol that would break the
-            # streak needed to grow: an undamped cell's indicator spikes at every size, and
-            # would hold the step at its level (the floor, at influx 8, c* 10^5) for good
-            if adapt and (err > tol or (lev > 0 and 5.0 * err >= tol)):
+            # at the floor dt / 2^MAX_LEVEL too, and there also a try within tol that breaks
+            # the streak needed to grow: nothing is rejected at the floor, and an undamped
+            # cell's indicator, which spikes at every size, held influx 8, c* 10^5 there with
+            # every try within tol. (Above the floor that costs more tries than it saves:
+            # docs/journal.md, ninth sitting.)
+            if adapt and (err > tol or (lev == MAX_LEVEL and 5.0 * err >= tol)):
                 x1, s1, err = self._gain_trial(st, h, x1, s1, err)
             if err > tol and lev < MAX_LEVEL:
                 if st.grown:  # just doubled, and failed at once: wait longer next time
