@@ -39,10 +39,11 @@ drop_stale(__file__, "model.py", "periodic.py", "walls.py")
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
 CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
-# time.gain_adapt: a sub-step over tol whose indicator comes from at most GAIN_CELLS cells (those
-# above half of it) is tried again at once with their factor on the cluster gain halved (down
-# to GAIN_FLOOR); the halving is kept if the retry's indicator is below GAIN_KEEP of the
-# first's, else undone, and those cells are not tried again for GAIN_RECOVER steps dt; a kept
+# time.gain_adapt: a sub-step over tol (at the floor, also one >= tol/5) whose indicator comes
+# from at most GAIN_CELLS cells (those above half of it) is tried again at once with their
+# factor on the cluster gain halved, and halved again down to GAIN_FLOOR, until the retry's
+# indicator is below GAIN_KEEP of the first's; if none is, the factors are undone and those
+# cells are not tried again for GAIN_RECOVER steps dt; a kept
 # factor doubles back every GAIN_RECOVER steps dt after it was last lowered; the gain itself
 # stays at or above CLUSTER_MARGIN (a cell's own mode is then still damped: its mobility is at
 # most 1/(6 pi a))
@@ -262,7 +263,8 @@ class Integrator:
         st.gain_step = np.concatenate([st.gain_step[old], np.full(len(ids), st.step, np.int64)])
 
     def _gain_trial(self, st: RunState, h: float, x1, s1, err: float):
-        """After a try over tol: try h again with the gain of the few cells behind it halved.
+        """After a try over tol (or one >= tol/5 at the floor): try h again with the gain of the
+        few cells behind it halved.
 
         The halving is repeated, one try each, until the retry's indicator is below GAIN_KEEP
         of err or the factors reach their floor (at most 3 tries: 1/2, 1/4, 1/8): a cell's
