@@ -249,9 +249,12 @@ class Integrator:
         behind = behind[~np.isin(st.cells.ids[behind], refused)]
         if not len(behind):
             return none
-        # a halving must change the gain: not at the floor of the factor or of the gain
-        phi = self.gain_factors(st)[behind]
-        return behind[(phi > GAIN_FLOOR) & (self.cluster_gain(st)[behind] * phi > CLUSTER_MARGIN)]
+        return self._lowerable(st, behind)
+
+    def _lowerable(self, st: RunState, rows: np.ndarray) -> np.ndarray:
+        """Return those of rows (k,) whose gain a halving changes: factor above GAIN_FLOOR, gain above CLUSTER_MARGIN."""
+        phi = self.gain_factors(st)[rows]
+        return rows[(phi > GAIN_FLOOR) & (self.cluster_gain(st)[rows] * phi > CLUSTER_MARGIN)]
 
     def _lower_gain(self, st: RunState, rows: np.ndarray) -> None:
         """Halve the factor on the cluster gain of the cells rows (k,), down to GAIN_FLOOR, from this step."""
@@ -285,8 +288,7 @@ class Integrator:
             if errb < GAIN_KEEP * err:
                 self.counts["gain_lowered"] += len(rows)
                 return x1b, s1b, errb
-            phi = self.gain_factors(st)[rows]
-            rows = rows[(phi > GAIN_FLOOR) & (self.cluster_gain(st)[rows] * phi > CLUSTER_MARGIN)]
+            rows = self._lowerable(st, rows)
         ids = st.cells.ids[tried]
         st.gain_ids = np.concatenate([saved[0], ids])
         st.gain_phi = np.concatenate([saved[1], np.full(len(ids), -1.0)])
