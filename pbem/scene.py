@@ -35,7 +35,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps", "wall-path")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "cluster_margin", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -130,6 +130,9 @@ class TimeSpec:
     # a cell farther than cluster_radius from every analytic body sums its gain over its
     # distance to the nearest body, up to this (a); None: cluster_radius everywhere
     cluster_radius_max: float | None = None
+    # rk2 multirate: the fraction of Gershgorin's bound the cluster gain takes; 0.6 (> 1/2)
+    # damps every mode of open-flow RPY, walls screen the flow and allow less (cells.step)
+    cluster_margin: float = 0.6
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
     # bonds also form, at the step's end, for pairs whose straight paths over the step came
     # within r_ad, unstressed at their length then (cells.model.new_bonds): formation
@@ -370,6 +373,10 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         if crmax < crad:
             raise InputError("time.cluster_radius_max",
                              f"must be >= time.cluster_radius = {crad:g}, got {crmax:g}")
+    cmargin = _num(tm.get("cluster_margin", TimeSpec.cluster_margin), "time.cluster_margin",
+                   positive=True)
+    if cmargin > 1.0:
+        raise InputError("time.cluster_margin", f"must be in (0, 1], got {cmargin:g}")
     locate = tm.get("locate_events", TimeSpec.locate_events)
     if not isinstance(locate, bool):
         raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
@@ -396,7 +403,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if not isinstance(tracers, bool):
         raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
-                         cluster_radius_max=crmax,
+                         cluster_radius_max=crmax, cluster_margin=cmargin,
                          locate_events=locate, swept_bonds=swept, gain_adapt=adapt, speed_limit=vlim, local=local, local_stages=stages,
                          tracer_substeps=tracers)
 

@@ -1377,6 +1377,10 @@ def test_cluster_radius_max_follows_the_wall_distance():
     near = dist <= 2.0
     assert near.any() and (~near).any()
     assert np.array_equal(g[near], g0[near]) and (g[~near] >= g0[~near]).all() and (g > g0).any()
+    # time.cluster_margin: the same bound at another fraction (the default is 0.6)
+    _, g3 = gain({"cluster_radius_max": 6.0, "cluster_margin": 0.3})
+    assert np.array_equal(g3, np.maximum(1.0, 0.3 * (1.0 + row)))
+    assert (g3 < g).any() and np.array_equal(gain({"cluster_radius_max": 6.0, "cluster_margin": 0.6})[1], g)
 
 
 def test_ros2_stiff_limit_stability_bound():

@@ -137,6 +137,8 @@ def dyn(**kw):
     (lambda s: s["time"].update(cluster_radius=4.0, cluster_radius_max=3.0), "time.cluster_radius_max"),
     (lambda s: s["time"].update(scheme="implicit"), "time.scheme"),
     (lambda s: s["time"].update(local="rk4"), "time.local"),
+    (lambda s: s["time"].update(cluster_margin=0.0), "time.cluster_margin"),
+    (lambda s: s["time"].update(cluster_margin=1.5), "time.cluster_margin"),
     (lambda s: s["time"].update(local_stages=1), "time.local_stages"),
     (lambda s: s["time"].update(local_stages=16.5), "time.local_stages"),
     (lambda s: s["time"].update(tracer_substeps="yes"), "time.tracer_substeps"),

@@ -38,7 +38,7 @@ drop_stale(__file__, "model.py", "periodic.py", "walls.py")
 
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
 MAX_WAIT = 64  # adaptive rk2: the most sub-steps to wait before trying a larger one again
-CLUSTER_MARGIN = 0.6  # cluster_gain: > 1/2, the stiff-limit stability bound
+CLUSTER_MARGIN = 0.6  # > 1/2, the stiff-limit stability bound: time.cluster_margin's default, the gain's floor
 # time.gain_adapt: a sub-step over tol (at the floor, also one >= tol/5) whose indicator comes
 # from at most GAIN_CELLS cells (those above half of it) is tried again at once with their
 # factor on the cluster gain halved, and halved again down to GAIN_FLOOR, until the retry's
@@ -161,7 +161,7 @@ class Integrator:
         gq = float((q * gain).max()) if gain is not None and len(q) else float(q_max)
         return q_max, gq * self.ad.k * self.mobility + self.ad.k / self.ad.c
 
-    def cluster_gain(self, st: RunState, margin: float = CLUSTER_MARGIN) -> np.ndarray:
+    def cluster_gain(self, st: RunState, margin: float | None = None) -> np.ndarray:
         """Return the gain g (n,) >= 1 of each cell's mobility in the multirate step's local part.
 
         The local part moves a bonded cell with g/(6 pi a) times its bond force, and the
@@ -169,15 +169,18 @@ class Integrator:
         order. In the stiff limit a mode of the mobility M is then damped if M < 2 g/(6 pi a)
         (in the sense of quadratic forms), where with g = 1 only modes with less than twice
         the self-mobility are: a dense cluster moved by its own flow is not. g is Gershgorin's
-        bound on RPY's M over the bonded cells within time.cluster_radius, times margin (0.6
-        over the 1/2): g_i = max(1, margin (1 + sum_j |M_ij| 6 pi a)) (docs/dynamics.md,
-        "Cluster gain"). time.cluster_radius = 0: g = 1. With time.cluster_radius_max, a cell
+        bound on RPY's M over the bonded cells within time.cluster_radius, times margin
+        (time.cluster_margin, default 0.6 over the 1/2, when None): g_i = max(1, margin (1 +
+        sum_j |M_ij| 6 pi a)) (docs/dynamics.md, "Cluster gain"); walls screen the flow, so
+        near them a lower margin can hold, which no bound here guarantees.
+        time.cluster_radius = 0: g = 1. With time.cluster_radius_max, a cell
         farther than cluster_radius from every body sums over its distance to the nearest one,
         up to cluster_radius_max: a wall screens the cells' flow beyond about that distance, so
         a cluster in open flow moves collectively over a larger extent than one on a pillar.
         """
         g = np.ones(st.cells.n)
         tm = self.scene.time
+        margin = tm.cluster_margin if margin is None else margin
         rc = tm.cluster_radius
         car = np.flatnonzero(st.cells.state == C.BONDED)
         if rc <= 0 or len(car) < 2:
