@@ -35,7 +35,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps", "wall-path")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "cluster_margin", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "cluster_margin", "cluster_screen", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -133,6 +133,9 @@ class TimeSpec:
     # rk2 multirate: the fraction of Gershgorin's bound the cluster gain takes; 0.6 (> 1/2)
     # damps every mode of open-flow RPY, walls screen the flow and allow less (cells.step)
     cluster_margin: float = 0.6
+    # rk2 multirate: the bound with each pair's flow screened by the nearest pillar face
+    # (Blake's image system) and the cell's own by Faxen's wall factor (cells.rpy)
+    cluster_screen: bool = False
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
     # bonds also form, at the step's end, for pairs whose straight paths over the step came
     # within r_ad, unstressed at their length then (cells.model.new_bonds): formation
@@ -377,6 +380,9 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
                    positive=True)
     if cmargin > 1.0:
         raise InputError("time.cluster_margin", f"must be in (0, 1], got {cmargin:g}")
+    screen = tm.get("cluster_screen", TimeSpec.cluster_screen)
+    if not isinstance(screen, bool):
+        raise InputError("time.cluster_screen", f"must be true or false, got {screen!r}")
     locate = tm.get("locate_events", TimeSpec.locate_events)
     if not isinstance(locate, bool):
         raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
@@ -403,7 +409,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if not isinstance(tracers, bool):
         raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
-                         cluster_radius_max=crmax, cluster_margin=cmargin,
+                         cluster_radius_max=crmax, cluster_margin=cmargin, cluster_screen=screen,
                          locate_events=locate, swept_bonds=swept, gain_adapt=adapt, speed_limit=vlim, local=local, local_stages=stages,
                          tracer_substeps=tracers)
 

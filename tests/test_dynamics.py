@@ -1344,6 +1344,64 @@ def test_cluster_gain_bound_is_the_pair_sum():
         assert np.abs(out - want).max() < 1e-12 * want.max() and (r[:40, 40:80] < 2 * a).any()
 
 
+def test_blake_tensor_is_no_slip_reciprocal_and_oseen_far_from_the_wall():
+    """Blake's tensor (exact properties): zero on the wall for any force, G(x, y) = G(y, x)^T
+    (Lorentz reciprocity), the Oseen tensor as the wall recedes; blake_screening its 2-norm
+    over Oseen's."""
+    from pbem.cells.rpy import blake_screening, blake_tensor
+
+    rng = np.random.default_rng(3)
+    for _ in range(5):
+        n = rng.normal(size=3)
+        n /= np.linalg.norm(n)
+        base = rng.normal(size=3)  # a point of the plane
+        tang = lambda: np.cross(n, rng.normal(size=3))  # noqa: E731
+        h = rng.uniform(1.0, 4.0)
+        x0 = base + h * n + tang()
+        on_wall = base + tang()
+        G = blake_tensor(on_wall - x0, n, h)
+        assert np.abs(G).max() < 1e-13
+        h2 = rng.uniform(1.0, 4.0)
+        x1 = base + h2 * n + 3 * tang()
+        assert np.abs(blake_tensor(x1 - x0, n, h) - blake_tensor(x0 - x1, n, h2).T).max() < 1e-13
+        r = rng.normal(size=3) * 2
+        d = np.linalg.norm(r)
+        oseen = np.eye(3) / d + np.outer(r, r) / d**3
+        far = blake_tensor(r, n, 1e6)
+        assert np.abs(far - oseen).max() < 1e-5
+        assert abs(blake_screening(r, n, h) - np.linalg.norm(blake_tensor(r, n, h), 2) / np.linalg.norm(oseen, 2)) < 1e-12
+
+
+def test_screened_row_bound_is_the_blake_screened_pair_sum():
+    """cluster_row_bound with a face per cell: each RPY term times blake_screening at the
+    source's height over the target's face plane (none for a source not above it); an
+    infinite distance gives the free-space sum bit for bit."""
+    from pbem.cells.rpy import blake_screening, cluster_row_bound
+
+    rng = np.random.default_rng(11)
+    n_c = 150
+    p = rng.uniform(0.0, 1.0, (n_c, 3)) * np.array([12.0, 8.0, 6.0])
+    dist = p[:, 2] + 1.0  # a plane z = -1, below them all
+    nrm = np.tile([0.0, 0.0, 1.0], (n_c, 1))
+    dist[:10] = np.inf
+    rcs = np.full(n_c, 4.0)
+    free, scr = np.zeros(n_c), np.zeros(n_c)
+    cluster_row_bound(p, 1.0, rcs, 0.0, 0.0, free)
+    cluster_row_bound(p, 1.0, rcs, 0.0, 0.0, scr, dist, nrm)
+    assert np.array_equal(scr[:10], free[:10])
+    want = np.zeros(n_c)
+    for i in range(10, n_c):
+        for j in range(n_c):
+            r = p[i] - p[j]
+            d = np.linalg.norm(r)
+            if j == i or d >= 4.0:
+                continue
+            t = 1 - 3 * d / 16 if d < 2 else 0.75 / d * (2 - 4 / (3 * d * d))
+            want[i] += t * blake_screening(r, nrm[i], p[j, 2] + 1.0)
+    assert np.abs(scr[10:] - want[10:]).max() < 1e-12 * want.max()
+    assert (scr[10:] < free[10:]).mean() > 0.9  # the wall screens
+
+
 def test_cluster_radius_max_follows_the_wall_distance():
     """time.cluster_radius_max: a bonded cell sums its gain within clip(distance to the nearest
     pillar, cluster_radius, cluster_radius_max); equal to cluster_radius it changes nothing."""
@@ -1381,6 +1439,14 @@ def test_cluster_radius_max_follows_the_wall_distance():
     _, g3 = gain({"cluster_radius_max": 6.0, "cluster_margin": 0.3})
     assert np.array_equal(g3, np.maximum(1.0, 0.3 * (1.0 + row)))
     assert (g3 < g).any() and np.array_equal(gain({"cluster_radius_max": 6.0, "cluster_margin": 0.6})[1], g)
+    # time.cluster_screen: each pair screened by the cell's nearest face, its own term by Faxen
+    from pbem.cells.walls import faxen_parallel
+    _, gs = gain({"cluster_radius_max": 6.0, "cluster_screen": True})
+    dn, nn = nearest_wall(sc.bodies, pos, sc.box)
+    rows = np.zeros(n)
+    cluster_row_bound(pos, 1.0, np.clip(dist, 2.0, 6.0), 10.0, 10.0, rows, dn, np.ascontiguousarray(nn))
+    assert np.array_equal(gs, np.maximum(1.0, 0.6 * (faxen_parallel(dn, 1.0) + rows)))
+    assert (rows <= row).all() and (rows < row).mean() > 0.9 and (gs < g).any()
 
 
 def test_ros2_stiff_limit_stability_bound():

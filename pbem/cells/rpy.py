@@ -4,7 +4,8 @@ The paper's pair mobility is the point Stokeslet; for r < 2a it diverges and bey
 lacks RPY's a^2 term, and dense clusters make the mobility indefinite with either
 (docs/dynamics.md, "Pair mobility of cells: RPY"). rpy_pair_correction adds the difference;
 cluster_row_bound is the Gershgorin bound of RPY's mobility that the multirate step's cluster
-gain uses (cells.step.Integrator.cluster_gain).
+gain uses (cells.step.Integrator.cluster_gain), in free space or screened by a plane wall
+(blake_screening).
 """
 
 from __future__ import annotations
@@ -21,14 +22,97 @@ from pbem.numba_cache import drop_stale  # noqa: E402
 drop_stale(__file__, "periodic.py")  # the kernels compile periodic.wrap into this cache
 
 
+@njit(cache=True, inline="always")
+def _rpy_norm(r, a):
+    """Return |M_ij| 6 pi a of RPY at centre distance r: its largest eigenvalue, along the line of centres."""
+    if r < 2.0 * a:  # overlap form
+        return 1.0 - 3.0 * r / (16.0 * a)
+    return 0.75 * a / r * (2.0 - 4.0 * a * a / (3.0 * r * r))  # (1/8 pi r)(2 - 4a^2/3r^2) over 1/(6 pi a)
+
+
+@njit(cache=True, inline="always")
+def _sym3_top(A):
+    """Return the largest eigenvalue of the symmetric 3x3 A (the trigonometric closed form)."""
+    q = (A[0, 0] + A[1, 1] + A[2, 2]) / 3.0
+    p1 = A[0, 1] ** 2 + A[0, 2] ** 2 + A[1, 2] ** 2
+    p2 = (A[0, 0] - q) ** 2 + (A[1, 1] - q) ** 2 + (A[2, 2] - q) ** 2 + 2.0 * p1
+    if p2 <= 1e-30 * (q * q + 1e-300):
+        return q
+    pp = math.sqrt(p2 / 6.0)
+    b00, b11, b22 = (A[0, 0] - q) / pp, (A[1, 1] - q) / pp, (A[2, 2] - q) / pp
+    b01, b02, b12 = A[0, 1] / pp, A[0, 2] / pp, A[1, 2] / pp
+    det = b00 * (b11 * b22 - b12 * b12) - b01 * (b01 * b22 - b12 * b02) + b02 * (b01 * b12 - b11 * b02)
+    r = min(1.0, max(-1.0, 0.5 * det))
+    return q + 2.0 * pp * math.cos(math.acos(r) / 3.0)
+
+
+@njit(cache=True, inline="always")
+def _blake_fill(r, n, h, R, D, G):
+    """Fill G (3, 3) with Blake's tensor, 8 pi mu u = G F, for a point force at height h over a
+    no-slip plane of unit normal n (3,), at r (3,) from the force; R (3,), D (3, 3) work."""
+    rr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    for i in range(3):
+        R[i] = r[i] + 2.0 * h * n[i]  # from the image point, mirrored h below the plane
+    d = math.sqrt(R[0] * R[0] + R[1] * R[1] + R[2] * R[2])
+    d3, d5 = d**3, d**5
+    Rn = R[0] * n[0] + R[1] * n[1] + R[2] * n[2]
+    for i in range(3):
+        for k in range(3):
+            dik = 1.0 if i == k else 0.0
+            D[i, k] = (h * (dik / d3 - 3.0 * R[i] * R[k] / d5) + n[i] * R[k] / d3
+                       - (dik * Rn + R[i] * n[k]) / d3 + 3.0 * Rn * R[i] * R[k] / d5)
+    for i in range(3):
+        for j in range(3):
+            dij = 1.0 if i == j else 0.0
+            dm = 0.0
+            for k in range(3):  # D times the mirror I - 2 n n
+                dm += D[i, k] * ((1.0 if k == j else 0.0) - 2.0 * n[k] * n[j])
+            G[i, j] = (dij / rr + r[i] * r[j] / rr**3 - dij / d - R[i] * R[j] / d3
+                       + 2.0 * h * dm)
+
+
+@njit(cache=True)
+def blake_tensor(r, n, h):
+    """Return Blake's tensor G (3, 3), 8 pi mu u = G F: the Stokeslet, its image, the Stokes
+    doublet and the source dipole of a point force at height h over a no-slip plane of unit
+    normal n (3,), at r (3,) from the force (Blake 1971)."""
+    G = np.empty((3, 3))
+    _blake_fill(r, n, h, np.empty(3), np.empty((3, 3)), G)
+    return G
+
+
+@njit(cache=True)
+def _blake_screening(r, n, h, R, D, G, A):
+    """blake_screening with work arrays R (3,), D, G, A (3, 3)."""
+    rr = math.sqrt(r[0] * r[0] + r[1] * r[1] + r[2] * r[2])
+    if rr < 1e-12:
+        return 1.0
+    _blake_fill(r, n, h, R, D, G)
+    for i in range(3):
+        for j in range(3):
+            A[i, j] = G[0, i] * G[0, j] + G[1, i] * G[1, j] + G[2, i] * G[2, j]
+    return math.sqrt(max(_sym3_top(A), 0.0)) * rr / 2.0  # |G_O|_2 = 2 / r
+
+
+@njit(cache=True)
+def blake_screening(r, n, h):
+    """Return |G_B|_2 / |G_O|_2 (blake_tensor against the free-space Oseen tensor) for a point
+    force at height h over a plane of unit normal n (3,), at r (3,) from it; 1 at r = 0."""
+    return _blake_screening(r, n, h, np.empty(3), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3)))
+
+
 @njit(cache=True, parallel=True)
-def cluster_row_bound(p, a, rcs, Ly, Lz, out):
+def cluster_row_bound(p, a, rcs, Ly, Lz, out, dist=None, nrm=None):
     """Fill out (n,) with sum over j != i within rcs[i] of |M_ij| 6 pi a for RPY (free space).
 
     rcs (n,): each row's radius. Candidates come from a window of width 2 rcs[i] in x (p
-    sorted by x); each row is summed in ascending j, as a double loop would.
+    sorted by x); each row is summed in ascending j, as a double loop would. With dist (n,)
+    and nrm (n, 3), each cell's distance to the nearest body face and that face's outward
+    normal, each term is screened by the face's plane (blake_screening: the source j at its
+    height over the plane of i's face; a finite dist only; none for a source not above it).
     """
     n = p.shape[0]
+    screened = dist is not None
     order = np.argsort(p[:, 0])
     xs = p[order, 0]
     for i in prange(n):
@@ -37,6 +121,7 @@ def cluster_row_bound(p, a, rcs, Ly, Lz, out):
         hi = np.searchsorted(xs, p[i, 0] + rc, side="right")
         js = np.empty(hi - lo, np.int64)
         terms = np.empty(hi - lo)
+        rv, R, D, G, A = np.empty(3), np.empty(3), np.empty((3, 3)), np.empty((3, 3)), np.empty((3, 3))
         k = 0
         for j in order[lo:hi]:
             if j == i:
@@ -46,10 +131,12 @@ def cluster_row_bound(p, a, rcs, Ly, Lz, out):
             if r >= rc:
                 continue
             js[k] = j
-            if r < 2.0 * a:  # overlap form: largest eigenvalue along the line of centres
-                terms[k] = 1.0 - 3.0 * r / (16.0 * a)
-            else:  # (1/8 pi r)(2 - 4a^2/3r^2) along the line of centres, over 1/(6 pi a)
-                terms[k] = 0.75 * a / r * (2.0 - 4.0 * a * a / (3.0 * r * r))
+            terms[k] = _rpy_norm(r, a)
+            if screened and math.isfinite(dist[i]):
+                hj = dist[i] + dx * nrm[i, 0] + dy * nrm[i, 1] + dz * nrm[i, 2]
+                if hj > 0.0:
+                    rv[0], rv[1], rv[2] = -dx, -dy, -dz
+                    terms[k] *= _blake_screening(rv, nrm[i], hj, R, D, G, A)
             k += 1
         acc = 0.0
         for e in np.argsort(js[:k]):

@@ -27,7 +27,7 @@ from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
 from pbem.cells.rkc import rkc_coefficients, rkc_plan
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
-from pbem.cells.walls import CellBodies, nearest_body, push_out_cell, push_out_rows
+from pbem.cells.walls import CellBodies, faxen_parallel, nearest_body, nearest_wall, push_out_cell, push_out_rows
 from pbem.errors import BlowUp
 from pbem.scene import MAX_BOND_SUBSTEPS, Scene
 
@@ -172,7 +172,9 @@ class Integrator:
         bound on RPY's M over the bonded cells within time.cluster_radius, times margin
         (time.cluster_margin, default 0.6 over the 1/2, when None): g_i = max(1, margin (1 +
         sum_j |M_ij| 6 pi a)) (docs/dynamics.md, "Cluster gain"); walls screen the flow, so
-        near them a lower margin can hold, which no bound here guarantees.
+        near them a lower margin can hold, which no bound here guarantees. time.cluster_screen:
+        each |M_ij| screened by the plane of i's nearest pillar face (rpy.blake_screening) and
+        the 1, the cell's own, by Faxen's factor at its distance from that face.
         time.cluster_radius = 0: g = 1. With time.cluster_radius_max, a cell
         farther than cluster_radius from every body sums over its distance to the nearest one,
         up to cluster_radius_max: a wall screens the cells' flow beyond about that distance, so
@@ -193,8 +195,16 @@ class Integrator:
         if tm.cluster_radius_max is not None and tm.cluster_radius_max > rc and self.bodies.any:
             d = self.bodies.distance(pos, tm.cluster_radius_max)
             rcs = np.clip(d, rc, tm.cluster_radius_max)
-        cluster_row_bound(pos, self.radius, rcs, Ly, Lz, row)
-        g[car] = np.maximum(1.0, margin * (1.0 + row))
+        own = 1.0
+        if tm.cluster_screen and self.bodies.analytic:
+            # walls screen the flow: each pair's by the plane of the cell's nearest face, and
+            # the cell's own by Faxen's factor (a cell pressed onto a pillar moves at ~half)
+            d, nrm = nearest_wall(self.bodies.analytic, pos, self.box)
+            cluster_row_bound(pos, self.radius, rcs, Ly, Lz, row, d, np.ascontiguousarray(nrm))
+            own = faxen_parallel(d, self.radius)
+        else:
+            cluster_row_bound(pos, self.radius, rcs, Ly, Lz, row)
+        g[car] = np.maximum(1.0, margin * (own + row))
         self.timers["bonds_s"] += time.perf_counter() - t0
         return g
 

@@ -65,6 +65,14 @@ def signed_distance(b: Body, p: np.ndarray, box) -> tuple[np.ndarray, np.ndarray
     return dist, nrm
 
 
+def faxen_parallel(d: np.ndarray, a: float) -> np.ndarray:
+    """Return the mobility (P,) of spheres of radius a at centre distances d (P,) from a plane
+    no-slip wall, parallel to it, over 1/(6 pi mu a): Faxen's 1 - 9/16 s + 1/8 s^3 - 45/256 s^4
+    - 1/16 s^5, s = a/d (<= 1); 1 at d = inf. The larger of the parallel and normal factors."""
+    s = np.clip(a / np.maximum(np.asarray(d, float), a), 0.0, 1.0)
+    return 1 - 9 / 16 * s + 1 / 8 * s**3 - 45 / 256 * s**4 - 1 / 16 * s**5
+
+
 def nearest_wall(bodies, p: np.ndarray, box) -> tuple[np.ndarray, np.ndarray]:
     """Return (signed distance (P,), outward normal (P, 3)) to the nearest analytic body."""
     p = np.asarray(p, float).reshape(-1, 3)
