@@ -211,6 +211,39 @@ class TestStiffBondRKC:
         assert evals < heun / 4  # the point of it: ~0.65 s^2 against s
 
 
+@pytest.mark.parametrize("scheme, local", [("rk2", "heun"), ("rk2", "rkc"), ("ros2", "heun")])
+def test_a_compressed_chain_buckles_at_its_linear_rate(scheme, local):
+    """A cell between two wall cells 2a either side, its two bonds compressed (rest length 3a,
+    f = -k a): its transverse offset y grows as exp(sigma t), sigma = 2 |f| / (6 pi a r), the
+    negative transverse stiffness f/r of a compressed bond (dashpots c* = 1e6 barely creep).
+
+    The steps follow the model's own buckling rather than damping it: this is what holds a
+    dense plug at high damping at small steps (docs/dynamics.md, "What holds a dense plug").
+    """
+    k, L0, r0, y0, dt, T = 100.0, 3.0, 2.0, 1e-4, 0.02, 1.0
+    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
+           "cells": {"radius": 1.0,
+                     "place": [{"position": [-r0, 0.0, 0.0], "state": "wall"},
+                               {"position": [r0, 0.0, 0.0], "state": "wall"},
+                               {"position": [0.0, y0, 0.0]}]},
+           "adhesion": {"k": k, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
+           "time": {"t_end": T, "dt": dt, "scheme": scheme, "local": local, "tol": 0.0},
+           "output": {"every": T, "checkpoint_every": T}}
+    dyn, st = make(parse_scene(raw))
+    dyn.events(st)  # the free cell bonds to both wall cells, at rest length r0
+    assert st.bonds.m == 2
+    st.bonds.rest[:] = L0
+    mid = st.cells.rows(np.array([2]))[0]
+    run_steps(dyn, st, int(round(T / dt)))
+    y = st.cells.pos[mid, 1]
+    sigma = 2.0 * k * (L0 - r0) / (6.0 * math.pi * r0)
+    rate = math.log(y / y0) / T
+    print(f"{scheme}/{local}: growth rate {rate:.4f} against sigma = {sigma:.4f}")
+    assert abs(st.cells.pos[mid, 0]) < 1e-12 and abs(st.cells.pos[mid, 2]) < 1e-12
+    assert abs(rate / sigma - 1.0) < 0.01, (rate, sigma)
+    assert st.bonds.m == 2
+
+
 class TestContact:
     """[cells] contact (ros2): a steric push apart closer than contact_distance, in W's implicit part."""
 
