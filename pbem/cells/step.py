@@ -192,14 +192,17 @@ class Integrator:
         row = np.zeros(len(car))
         pos = np.ascontiguousarray(st.cells.pos[car])
         rcs = np.full(len(car), float(rc))
+        screen = bool(tm.cluster_screen and self.bodies.analytic)
+        if screen:
+            d, nrm = nearest_wall(self.bodies.analytic, pos, self.box)
         if tm.cluster_radius_max is not None and tm.cluster_radius_max > rc and self.bodies.any:
-            d = self.bodies.distance(pos, tm.cluster_radius_max)
-            rcs = np.clip(d, rc, tm.cluster_radius_max)
+            # bodies.distance is nearest_wall's distance when no body is a mesh
+            dr = d if screen and self.bodies.meshed is None else self.bodies.distance(pos, tm.cluster_radius_max)
+            rcs = np.clip(dr, rc, tm.cluster_radius_max)
         own = 1.0
-        if tm.cluster_screen and self.bodies.analytic:
+        if screen:
             # walls screen the flow: each pair's by the plane of the cell's nearest face, and
             # the cell's own by Faxen's factor (a cell pressed onto a pillar moves at ~half)
-            d, nrm = nearest_wall(self.bodies.analytic, pos, self.box)
             cluster_row_bound(pos, self.radius, rcs, Ly, Lz, row, d, np.ascontiguousarray(nrm))
             own = faxen_parallel(d, self.radius)
         else:
