@@ -244,6 +244,37 @@ def test_a_compressed_chain_buckles_at_its_linear_rate(scheme, local):
     assert st.bonds.m == 2
 
 
+@pytest.mark.parametrize("L0, says", [(3.0, "100 % compressed (lowest tension f = -"),
+                                      (1.0, "0 % compressed (lowest tension f = ")])
+def test_a_run_held_at_the_floor_says_what_its_bonds_hold(L0, says):
+    """After FLOOR_NOTE_STEPS steps in a row at dt / 2^MAX_LEVEL (here forced by time.tol = 1e-12)
+    the run says once how compressed its bonds are, and names buckling only when most are."""
+    from pbem.cells.step import FLOOR_NOTE_STEPS, MAX_LEVEL
+
+    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
+           "cells": {"radius": 1.0,
+                     "place": [{"position": [-2.0, 0.0, 0.0], "state": "wall"},
+                               {"position": [2.0, 0.0, 0.0], "state": "wall"},
+                               {"position": [0.3, 0.2, 0.0]}]},
+           "adhesion": {"k": 100.0, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
+           "time": {"t_end": 1.0, "dt": 0.01, "tol": 1e-12},
+           "output": {"every": 1.0, "checkpoint_every": 1.0}}
+    dyn, st = make(parse_scene(raw))
+    dyn.events(st)
+    st.bonds.rest[:] = L0
+    said = []
+    dyn.integrator.warn = said.append
+    run_steps(dyn, st, FLOOR_NOTE_STEPS - 1)
+    floor = "the step has been at dt"
+    assert st.level == MAX_LEVEL and not [m for m in said if floor in m], said
+    run_steps(dyn, st, 5)
+    notes = [m for m in said if floor in m]
+    assert len(notes) == 1 and f"at dt / {1 << MAX_LEVEL} for {FLOOR_NOTE_STEPS} steps; 2 bonds" in notes[0], said
+    assert says in notes[0] and "up to 2 on a cell" in notes[0], notes[0]
+    assert ("compressed bonds buckle" in notes[0]) == (L0 > 2.0), notes[0]
+    assert ("tools/error_source" in notes[0]) == (L0 < 2.0), notes[0]
+
+
 class TestContact:
     """[cells] contact (ros2): a steric push apart closer than contact_distance, in W's implicit part."""
 

@@ -50,6 +50,8 @@ CLUSTER_MARGIN = 0.6  # > 1/2, the stiff-limit stability bound: time.cluster_mar
 GAIN_CELLS = 3
 GAIN_FLOOR = 0.125
 GAIN_RECOVER = 64
+# steps dt in a row at the floor dt / 2^MAX_LEVEL after which the run says once what its bonds hold
+FLOOR_NOTE_STEPS = 20
 GAIN_KEEP = 0.75
 MAX_SPLITS = 16  # time.locate_events: the most bond events located per (sub-)step
 # a (positions, dashpot extensions): no run's cells get this far; beyond it the pair searches
@@ -92,6 +94,7 @@ class Integrator:
         self.pending = {"broken": 0, "formed": 0}  # bond events located within the last step
         self.timers: dict[str, float] = defaultdict(float)
         self.tol_warned = self.fast_warned = self.stiff_warned = self.moving_warned = False
+        self.floor_noted, self._floor_steps = False, 0  # note_floor
         self._last_moves = None  # (ids (m,), displacements (m, 3)) of the last taken sub-step
         vinf = float(np.linalg.norm(scene.flow))
         lim = scene.time.speed_limit
@@ -373,7 +376,7 @@ class Integrator:
             x1, s1, err = self._try(st, self.dt)
             self._take(st, x1, s1, err, self.dt, t)
             return
-        ticks, done = 1 << MAX_LEVEL, 0
+        ticks, done, floor = 1 << MAX_LEVEL, 0, True
         while done < ticks:
             lev = st.level
             h = self.dt / (1 << lev)
@@ -397,12 +400,38 @@ class Integrator:
                           f"{err:.3g} a exceeds time.tol = {tol:g} even at dt / {1 << MAX_LEVEL}; "
                           f"taken anyway")
             self._take(st, x1, s1, err, h, t + done * (self.dt / ticks))
+            floor = floor and lev == MAX_LEVEL
             done += ticks >> lev
             if st.grown:  # the doubled sub-step held
                 st.wait, st.grown = max(1, st.wait // 2), 0
             st.streak = st.streak + 1 if 5.0 * err < tol else 0
             if lev > 0 and st.streak >= st.wait and done % (ticks >> (lev - 1)) == 0:
                 st.level, st.streak, st.grown = lev - 1, 0, 1
+        self._floor_steps = self._floor_steps + 1 if floor else 0
+        if self._floor_steps >= FLOOR_NOTE_STEPS and self.warn is not None and not self.floor_noted:
+            self.floor_noted = True
+            self.warn(self.note_floor(st, t + self.dt))
+
+    def note_floor(self, st: RunState, t: float) -> str:
+        """Return the one-line note on a run held at the floor dt / 2^MAX_LEVEL: how compressed its bonds are.
+
+        A compressed bond (f < 0) has the transverse stiffness f/r < 0 of a compressed rod, and a
+        plug of point cells crushed onto a pillar at high damping buckles: motion that the step
+        follows, not a stiffness it could step over (docs/dynamics.md, "What holds a dense plug").
+        """
+        rows = st.cells.rows(st.bonds.pairs)
+        _, r = C.bond_geometry(st.cells.pos, rows, self.box)
+        f = self.ad.k * (r - st.bonds.rest - st.bonds.damper)
+        q = np.bincount(rows.reshape(-1), minlength=st.cells.n)
+        comp = float((f < 0).mean()) if len(f) else 0.0
+        head = (f"note: at t = {t:g} the step has been at dt / {1 << MAX_LEVEL} for {self._floor_steps} "
+                f"steps; {len(f)} bonds, {100.0 * comp:.0f} % compressed")
+        if len(f):
+            head += f" (lowest tension f = {float(f.min()):.3g} mu a U), up to {int(q.max())} on a cell"
+        if comp > 0.5:
+            return (head + ": compressed bonds buckle, and the step follows them (docs/dynamics.md, "
+                    "\"What holds a dense plug\")")
+        return head + ": tools/error_source RUN.h5 names the cells that hold it"
 
     def _take(self, st: RunState, x1, s1, err: float, h: float, t: float) -> None:
         """Commit a tried (sub-)step h from time t; with time.locate_events split it at bond events.
