@@ -35,7 +35,7 @@ _CELLS_KEYS = {"radius", "influx_rate", "seed", "contact", "contact_distance",
 _PLACE_KEYS = {"position", "state"}
 _ADHESION_KEYS = {"k", "c", "r_ad", "r_det", "r_ad_wall", "pairs", "wall_capture"}
 BOND_PAIRS = ("eps", "free-eps", "wall-path")  # [adhesion] pairs: which pairs within r_ad bond (cells.new_bonds)
-_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "cluster_margin", "cluster_screen", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
+_TIME_KEYS = {"t_end", "dt", "scheme", "tol", "cluster_radius", "cluster_radius_max", "cluster_margin", "cluster_screen", "compression_explicit", "locate_events", "swept_bonds", "gain_adapt", "speed_limit",
               "local", "local_stages", "tracer_substeps"}
 _OUTPUT_KEYS = {"every", "checkpoint_every", "average_from"}
 CELL_STATES = ("free", "bonded", "wall")  # codes 0, 1, 2 in arrays and files
@@ -136,6 +136,10 @@ class TimeSpec:
     # rk2 multirate: the bound with each pair's flow screened by the nearest pillar face
     # (Blake's image system) and the cell's own by Faxen's wall factor (cells.rpy)
     cluster_screen: bool = False
+    # rk2 multirate: compressed bonds (f < 0 at a sub-step's start) act along their start
+    # direction in the local part, so that their negative transverse stiffness (buckling) is
+    # not sped up by the cluster gain; the rotation goes to the explicit part (cells.step)
+    compression_explicit: bool = False
     locate_events: bool = False  # split a step at each bond's break or formation (step.Integrator._take)
     # bonds also form, at the step's end, for pairs whose straight paths over the step came
     # within r_ad, unstressed at their length then (cells.model.new_bonds): formation
@@ -383,6 +387,12 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     screen = tm.get("cluster_screen", TimeSpec.cluster_screen)
     if not isinstance(screen, bool):
         raise InputError("time.cluster_screen", f"must be true or false, got {screen!r}")
+    cexp = tm.get("compression_explicit", TimeSpec.compression_explicit)
+    if not isinstance(cexp, bool):
+        raise InputError("time.compression_explicit", f"must be true or false, got {cexp!r}")
+    if cexp and scheme != "rk2":
+        raise InputError("time.compression_explicit", f"splits the multirate step's local part: it "
+                                                      f"needs time.scheme = \"rk2\", got {scheme!r}")
     locate = tm.get("locate_events", TimeSpec.locate_events)
     if not isinstance(locate, bool):
         raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
@@ -410,7 +420,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
         raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
                          cluster_radius_max=crmax, cluster_margin=cmargin, cluster_screen=screen,
-                         locate_events=locate, swept_bonds=swept, gain_adapt=adapt, speed_limit=vlim, local=local, local_stages=stages,
+                         compression_explicit=cexp, locate_events=locate, swept_bonds=swept, gain_adapt=adapt, speed_limit=vlim, local=local, local_stages=stages,
                          tracer_substeps=tracers)
 
     out = _table(raw.get("output", {}), "output")

@@ -244,6 +244,33 @@ def test_a_compressed_chain_buckles_at_its_linear_rate(scheme, local):
     assert st.bonds.m == 2
 
 
+@pytest.mark.parametrize("split", [False, True])
+@pytest.mark.parametrize("local", ["heun", "rkc"])
+def test_the_multirate_step_follows_a_slow_buckling(split, local):
+    """The compressed chain at f = -0.1 k a, dt 0.2: lambda h = 2.1 (multirate, 3 bond sub-steps)
+    while sigma h = 0.11. With time.compression_explicit the compressed bonds act along their
+    start direction in the local part and their rotation is explicit: the same rate, 2|f|/(6 pi a r)."""
+    k, L0, r0, y0, dt, T = 100.0, 2.1, 2.0, 1e-4, 0.2, 5.0
+    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
+           "cells": {"radius": 1.0,
+                     "place": [{"position": [-r0, 0.0, 0.0], "state": "wall"},
+                               {"position": [r0, 0.0, 0.0], "state": "wall"},
+                               {"position": [0.0, y0, 0.0]}]},
+           "adhesion": {"k": k, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
+           "time": {"t_end": T, "dt": dt, "local": local, "tol": 0.0, "compression_explicit": split},
+           "output": {"every": T, "checkpoint_every": T}}
+    dyn, st = make(parse_scene(raw))
+    dyn.events(st)
+    st.bonds.rest[:] = L0
+    assert dyn.integrator.substeps(st) == 3
+    mid = st.cells.rows(np.array([2]))[0]
+    run_steps(dyn, st, int(round(T / dt)))
+    sigma = 2.0 * k * (L0 - r0) / (6.0 * math.pi * r0)
+    rate = math.log(st.cells.pos[mid, 1] / y0) / T
+    print(f"split {split}, {local}: growth rate {rate:.5f} against sigma = {sigma:.5f}")
+    assert abs(rate / sigma - 1.0) < 0.01, (rate, sigma)
+
+
 @pytest.mark.parametrize("L0, says", [(3.0, "100 % compressed (lowest tension f = -"),
                                       (1.0, "0 % compressed (lowest tension f = ")])
 def test_a_run_held_at_the_floor_says_what_its_bonds_hold(L0, says):

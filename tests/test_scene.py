@@ -140,6 +140,8 @@ def dyn(**kw):
     (lambda s: s["time"].update(cluster_margin=0.0), "time.cluster_margin"),
     (lambda s: s["time"].update(cluster_margin=1.5), "time.cluster_margin"),
     (lambda s: s["time"].update(cluster_screen="yes"), "time.cluster_screen"),
+    (lambda s: s["time"].update(compression_explicit="yes"), "time.compression_explicit"),
+    (lambda s: s["time"].update(scheme="ros2", compression_explicit=True), "time.compression_explicit"),
     (lambda s: s["time"].update(local_stages=1), "time.local_stages"),
     (lambda s: s["time"].update(local_stages=16.5), "time.local_stages"),
     (lambda s: s["time"].update(tracer_substeps="yes"), "time.tracer_substeps"),

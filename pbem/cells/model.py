@@ -324,16 +324,36 @@ def incidence(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
     return ptr, ends
 
 
+@njit(cache=True, inline="always")
+def _bond_term(dx, dy, dz, e0, e1, e2, rest, s, k):
+    """Return (tension f, its force on the bond's first cell (3 scalars)) of a bond from that cell
+    to the other, d = (dx, dy, dz): along d at |d|, or, given a unit vector e != 0, along e at the
+    length d . e (linear in d: no transverse stiffness; bond_terms_along)."""
+    if e0 == 0.0 and e1 == 0.0 and e2 == 0.0:
+        r = math.sqrt(dx * dx + dy * dy + dz * dz)
+        fb = tension(r, rest, s, k)
+        t = fb / max(r, 1e-300)
+        return fb, t * dx, t * dy, t * dz
+    fb = tension(dx * e0 + dy * e1 + dz * e2, rest, s, k)
+    return fb, fb * e0, fb * e1, fb * e2
+
+
 @njit(cache=True, parallel=True)
 def bond_terms(x, s, rows, rest, k, Ly, Lz, T, f):
     """Fill f (m,) with the tensions and T (m, 3) with each bond's force on its first cell."""
     for b in prange(rows.shape[0]):
         dx, dy, dz = separation_yz(x, rows[b, 0], rows[b, 1], Ly, Lz)
-        r = math.sqrt(dx * dx + dy * dy + dz * dz)
-        fb = tension(r, rest[b], s[b], k)
-        f[b] = fb
-        t = fb / max(r, 1e-300)
-        T[b, 0], T[b, 1], T[b, 2] = t * dx, t * dy, t * dz
+        f[b], T[b, 0], T[b, 1], T[b, 2] = _bond_term(dx, dy, dz, 0.0, 0.0, 0.0, rest[b], s[b], k)
+
+
+@njit(cache=True, parallel=True)
+def bond_terms_along(x, s, rows, rest, k, Ly, Lz, E0, T, f):
+    """bond_terms, but a bond with a unit vector E0[b] (m, 3) acts along it at the length d . E0[b]
+    (time.compression_explicit's local part); E0[b] = 0: as bond_terms."""
+    for b in prange(rows.shape[0]):
+        dx, dy, dz = separation_yz(x, rows[b, 0], rows[b, 1], Ly, Lz)
+        f[b], T[b, 0], T[b, 1], T[b, 2] = _bond_term(dx, dy, dz, E0[b, 0], E0[b, 1], E0[b, 2],
+                                                     rest[b], s[b], k)
 
 
 @njit(cache=True, inline="always")

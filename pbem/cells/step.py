@@ -23,7 +23,7 @@ from numba import njit, prange
 
 from pbem.cells import model as C
 from pbem.cells.events import bond_events
-from pbem.cells.model import bond_terms, dashpot_rate, gather, incidence
+from pbem.cells.model import bond_terms_along, dashpot_rate, gather, incidence
 from pbem.cells.rkc import rkc_coefficients, rkc_plan
 from pbem.cells.rpy import cluster_row_bound, rpy_pair_correction
 from pbem.cells.state import RunState
@@ -33,7 +33,7 @@ from pbem.scene import MAX_BOND_SUBSTEPS, Scene
 
 from pbem.numba_cache import drop_stale  # noqa: E402
 
-# _local_heun compiles model.bond_terms/gather (and periodic.wrap) and walls.push_out_cell
+# _local_heun compiles model.bond_terms_along/gather (and periodic.wrap) and walls.push_out_cell
 drop_stale(__file__, "model.py", "periodic.py", "walls.py")
 
 MAX_LEVEL = 6  # adaptive rk2: sub-steps down to dt / 2^6
@@ -138,6 +138,39 @@ class Integrator:
             v += rpy_pair_correction(pos[mob], pos[car], F[car], where[mob], self.radius, self.box)
             self.flow.timers["cell_cell_s"] += time.perf_counter() - t0
         return v
+
+    def compression_split(self, x0: np.ndarray, rows: np.ndarray, f0: np.ndarray) -> np.ndarray:
+        """Return E0 (m, 3): the unit vector of each bond compressed at x0 (f0 < 0), 0 for the others.
+
+        time.compression_explicit: in the multirate step's local part such a bond acts along
+        E0 at the length d . E0 (model.bond_terms_along), which has its axial stiffness k but
+        not the transverse f/r < 0 with which a compressed bond buckles. Moved at the gain's
+        mobility g/(6 pi a), that transverse part grows g times faster than the cells do at
+        their own (on Fig. 7a's c* 1e5 plug, 2 300 against 33 per unit time linearised,
+        docs/journal.md, eleventh sitting); the explicit part keeps it at their own.
+        """
+        d, r = C.bond_geometry(x0, rows, self.box)
+        E0 = np.zeros((len(r), 3))
+        c = (f0 < 0.0) & (r > 0.0)
+        E0[c] = d[c] / r[c, None]
+        return E0
+
+    def forces_along(self, bonds: C.BondSet, pos: np.ndarray, damper: np.ndarray, rows: np.ndarray,
+                     E0: np.ndarray) -> np.ndarray:
+        """Return the net bond force (n, 3) of the local part's law (bond_terms_along with E0)."""
+        t0 = time.perf_counter()
+        Ly, Lz = (float(self.box[1]), float(self.box[2])) if self.box is not None else (0.0, 0.0)
+        m = len(bonds.rest)
+        T, f = np.zeros((m, 3)), np.zeros(m)
+        rows = np.ascontiguousarray(rows, np.int64)
+        bond_terms_along(np.ascontiguousarray(pos), np.ascontiguousarray(damper), rows,
+                         np.ascontiguousarray(bonds.rest), float(self.ad.k), Ly, Lz,
+                         np.ascontiguousarray(E0), T, f)
+        F = np.zeros((len(pos), 3))
+        np.add.at(F, rows[:, 0], T)
+        np.subtract.at(F, rows[:, 1], T)
+        self.timers["bonds_s"] += time.perf_counter() - t0
+        return F
 
     def carriers(self, cells: C.CellSet) -> np.ndarray:
         """Return the rows whose force enters the flow (eq. 2.12): the bonded cells."""
@@ -548,14 +581,20 @@ class Integrator:
         gm = np.zeros(cells.n)  # the local part's mobility per cell; 0: wall cells stay put
         gm[mob] = self.mobility * gain[mob]
         back = (gm - self.mobility)[mob, None]  # what the explicit part takes back, per force
-        F0, _ = self.forces(cells, bonds, x0, s0, rows)
+        F0, f0 = self.forces(cells, bonds, x0, s0, rows)
+        E0 = self.compression_split(x0, rows, f0) if self.scene.time.compression_explicit else None
         u0 = np.zeros_like(x0)
         u0[mob] = self.hydro(cells, x0, F0, mob, kept[0]) - back * F0[mob]
-        xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h, mob)  # predictor
+        xp, sp = self._local(rows, bonds, x0, s0, gm, u0, u0, n_sub, h, mob, E0)  # predictor
         Fp, _ = self.forces(cells, bonds, xp, sp, rows)
         u1 = np.zeros_like(x0)
         u1[mob] = self.hydro(cells, xp, Fp, mob, kept[1]) - back * Fp[mob]
-        x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h, mob)
+        if E0 is not None:
+            # the local part moves by gm F_along, not gm F: the explicit part takes back that,
+            # which leaves the compressed bonds' rotation at the cells' own mobility (u0 needs
+            # nothing: at x0 F_along = F)
+            u1[mob] += gm[mob, None] * (Fp[mob] - self.forces_along(bonds, xp, sp, rows, E0)[mob])
+        x1, s1 = self._local(rows, bonds, x0, s0, gm, u0, u1, n_sub, h, mob, E0)
         x1, err = self._retrace(st, h, x1, xp, s1, sp, mob, kept)
         return x1, s1, self._tried(st, h, x1, xp, err)
 
@@ -663,10 +702,11 @@ class Integrator:
             self.warn(f"note: {what} in its previous sub-step's direction (cos {cos:+.2f}): a "
                       f"fast flow or a bond's recoil that the step follows, not an instability")
 
-    def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt, mob=None):
+    def _local(self, rows, bonds, x0, s0, gm, u0, u1, n, dt, mob=None, E0=None):
         """Integrate dX/dt = u(t) + gm F(X), dx2/dt = f/c over dt by n Heun sub-steps.
 
-        u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility.
+        u(t) (n, 3) is linear from u0 (t = 0) to u1 (t = dt); gm (n,) the local mobility; E0
+        (m, 3): the bonds that act along a fixed unit vector (compression_split), 0 for the others.
         With walls, the mobile rows mob are moved out of the bodies after every sub-step
         (walls.push_out_cell, the projection walls.push_out makes between steps): a bonded
         cell pulled onto a pillar then slides along it within the step instead of sinking in
@@ -681,8 +721,9 @@ class Integrator:
         rows = np.ascontiguousarray(rows, np.int64)
         ptr, ends = incidence(rows, len(x0))
         args = (np.ascontiguousarray(x0), np.ascontiguousarray(s0), rows, ptr, ends,
-                np.ascontiguousarray(bonds.rest), float(self.ad.k), float(self.ad.c), gm, u0, u1,
-                float(dt))
+                np.ascontiguousarray(bonds.rest),
+                np.zeros((len(bonds.rest), 3)) if E0 is None else np.ascontiguousarray(E0),
+                float(self.ad.k), float(self.ad.c), gm, u0, u1, float(dt))
         tail = (Ly, Lz, push, *self.bodies.table, float(self.radius), self.push_margin)
         if self.scene.time.local == "rkc":
             # n Heun sub-steps keep lambda h <= 1, i.e. the spectral radius (<= 2 lambda, by
@@ -724,7 +765,7 @@ def _keep_out(x, i, x0, near, far2, kinds, par, box, clearance):
 
 
 @njit(cache=True, parallel=True)
-def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
+def _local_heun(x0, s0, rows, ptr, ends, rest, E0, k, c, gm, u0, u1, dt, n, Ly, Lz, push, kinds,
                 par, box, clearance, margin):
     """Return (x (N, 3), s (m,)) after n Heun steps of dX/dt = u(t) + gm F, dx2/dt = f/c.
 
@@ -747,14 +788,14 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, 
     h = dt / n
     for step in range(n):
         wa, wb = step / n, (step + 1) / n
-        bond_terms(x, s, rows, rest, k, Ly, Lz, T, fa)
+        bond_terms_along(x, s, rows, rest, k, Ly, Lz, E0, T, fa)
         for b in prange(m):
             sa[b] = s[b] + h * dashpot_rate(fa[b], c)
         for i in prange(N):
             gather(T, ptr, ends, i, Fa)
             for c in range(3):
                 xa[i, c] = x[i, c] + h * (u0[i, c] + (u1[i, c] - u0[i, c]) * wa + gm[i] * Fa[i, c])
-        bond_terms(xa, sa, rows, rest, k, Ly, Lz, T, fb)
+        bond_terms_along(xa, sa, rows, rest, k, Ly, Lz, E0, T, fb)
         for b in prange(m):
             s[b] += (0.5 * h) * (dashpot_rate(fa[b], c) + dashpot_rate(fb[b], c))
         for i in prange(N):
@@ -769,9 +810,9 @@ def _local_heun(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, Ly, Lz, 
 
 
 @njit(cache=True, inline="always")
-def _local_rate(x, s, wt, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz, T, f, V, G):
+def _local_rate(x, s, wt, rows, ptr, ends, rest, E0, k, c, gm, u0, u1, Ly, Lz, T, f, V, G):
     """Fill V (N, 3) with u(wt) + gm F(x, s) and G (m,) with the dashpot rates f / c."""
-    bond_terms(x, s, rows, rest, k, Ly, Lz, T, f)
+    bond_terms_along(x, s, rows, rest, k, Ly, Lz, E0, T, f)
     for b in prange(s.shape[0]):
         G[b] = dashpot_rate(f[b], c)
     for i in prange(x.shape[0]):
@@ -781,7 +822,7 @@ def _local_rate(x, s, wt, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz, T, f,
 
 
 @njit(cache=True, parallel=True)
-def _local_rkc(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, mu, nu, mut, gt, cc,
+def _local_rkc(x0, s0, rows, ptr, ends, rest, E0, k, c, gm, u0, u1, dt, n, mu, nu, mut, gt, cc,
                Ly, Lz, push, kinds, par, box, clearance, margin):
     """Return (x (N, 3), s (m,)) after n RKC2 steps (cells.rkc) of dX/dt = u(t) + gm F, dx2/dt = f/c.
 
@@ -808,7 +849,7 @@ def _local_rkc(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, mu, nu, m
     h = dt / n
     for step in range(n):
         t0 = step / n
-        _local_rate(x, s, t0, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz, T, f, V0, G0)
+        _local_rate(x, s, t0, rows, ptr, ends, rest, E0, k, c, gm, u0, u1, Ly, Lz, T, f, V0, G0)
         for i in prange(N):
             for d in range(3):
                 xa[i, d] = x[i, d]
@@ -819,7 +860,7 @@ def _local_rkc(x0, s0, rows, ptr, ends, rest, k, c, gm, u0, u1, dt, n, mu, nu, m
             sa[b] = s[b]
             sb[b] = s[b] + mut[1] * h * G0[b]
         for j in range(2, S + 1):
-            _local_rate(xb, sb, t0 + cc[j - 1] / n, rows, ptr, ends, rest, k, c, gm, u0, u1, Ly, Lz,
+            _local_rate(xb, sb, t0 + cc[j - 1] / n, rows, ptr, ends, rest, E0, k, c, gm, u0, u1, Ly, Lz,
                         T, f, V, G)
             w0, w1, w2 = 1.0 - mu[j] - nu[j], mu[j], nu[j]
             hv, hg = mut[j] * h, gt[j] * h

@@ -31,7 +31,7 @@ RUN_FILE = "run.h5"
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
 # (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
 RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius", "time.cluster_radius_max",
-                      "time.cluster_margin", "time.cluster_screen",
+                      "time.cluster_margin", "time.cluster_screen", "time.compression_explicit",
                       "time.locate_events", "time.swept_bonds", "time.gain_adapt", "time.local", "time.local_stages",
                       "time.tracer_substeps",
                       "quadrature.cell_reuse")
