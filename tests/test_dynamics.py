@@ -211,6 +211,24 @@ class TestStiffBondRKC:
         assert evals < heun / 4  # the point of it: ~0.65 s^2 against s
 
 
+def compressed_chain(k, L0, mid, dt, T, **time):
+    """Return (dyn, st, row of the middle cell): a cell at mid (3,) bonded to wall cells at
+    x = -2a and 2a in still fluid, its bonds' rest length L0 (c* = 1e6: the dashpots barely creep)."""
+    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
+           "cells": {"radius": 1.0,
+                     "place": [{"position": [-2.0, 0.0, 0.0], "state": "wall"},
+                               {"position": [2.0, 0.0, 0.0], "state": "wall"},
+                               {"position": list(mid)}]},
+           "adhesion": {"k": k, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
+           "time": {"t_end": T, "dt": dt, **time},
+           "output": {"every": T, "checkpoint_every": T}}
+    dyn, st = make(parse_scene(raw))
+    dyn.events(st)  # the free cell bonds to both wall cells, at their distance
+    assert st.bonds.m == 2
+    st.bonds.rest[:] = L0
+    return dyn, st, st.cells.rows(np.array([2]))[0]
+
+
 @pytest.mark.parametrize("scheme, local", [("rk2", "heun"), ("rk2", "rkc"), ("ros2", "heun")])
 def test_a_compressed_chain_buckles_at_its_linear_rate(scheme, local):
     """A cell between two wall cells 2a either side, its two bonds compressed (rest length 3a,
@@ -221,19 +239,7 @@ def test_a_compressed_chain_buckles_at_its_linear_rate(scheme, local):
     dense plug at high damping at small steps (docs/dynamics.md, "What holds a dense plug").
     """
     k, L0, r0, y0, dt, T = 100.0, 3.0, 2.0, 1e-4, 0.02, 1.0
-    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
-           "cells": {"radius": 1.0,
-                     "place": [{"position": [-r0, 0.0, 0.0], "state": "wall"},
-                               {"position": [r0, 0.0, 0.0], "state": "wall"},
-                               {"position": [0.0, y0, 0.0]}]},
-           "adhesion": {"k": k, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
-           "time": {"t_end": T, "dt": dt, "scheme": scheme, "local": local, "tol": 0.0},
-           "output": {"every": T, "checkpoint_every": T}}
-    dyn, st = make(parse_scene(raw))
-    dyn.events(st)  # the free cell bonds to both wall cells, at rest length r0
-    assert st.bonds.m == 2
-    st.bonds.rest[:] = L0
-    mid = st.cells.rows(np.array([2]))[0]
+    dyn, st, mid = compressed_chain(k, L0, (0.0, y0, 0.0), dt, T, scheme=scheme, local=local, tol=0.0)
     run_steps(dyn, st, int(round(T / dt)))
     y = st.cells.pos[mid, 1]
     sigma = 2.0 * k * (L0 - r0) / (6.0 * math.pi * r0)
@@ -251,19 +257,9 @@ def test_the_multirate_step_follows_a_slow_buckling(split, local):
     while sigma h = 0.11. With time.compression_explicit the compressed bonds act along their
     start direction in the local part and their rotation is explicit: the same rate, 2|f|/(6 pi a r)."""
     k, L0, r0, y0, dt, T = 100.0, 2.1, 2.0, 1e-4, 0.2, 5.0
-    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
-           "cells": {"radius": 1.0,
-                     "place": [{"position": [-r0, 0.0, 0.0], "state": "wall"},
-                               {"position": [r0, 0.0, 0.0], "state": "wall"},
-                               {"position": [0.0, y0, 0.0]}]},
-           "adhesion": {"k": k, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
-           "time": {"t_end": T, "dt": dt, "local": local, "tol": 0.0, "compression_explicit": split},
-           "output": {"every": T, "checkpoint_every": T}}
-    dyn, st = make(parse_scene(raw))
-    dyn.events(st)
-    st.bonds.rest[:] = L0
+    dyn, st, mid = compressed_chain(k, L0, (0.0, y0, 0.0), dt, T, local=local, tol=0.0,
+                                    compression_explicit=split)
     assert dyn.integrator.substeps(st) == 3
-    mid = st.cells.rows(np.array([2]))[0]
     run_steps(dyn, st, int(round(T / dt)))
     sigma = 2.0 * k * (L0 - r0) / (6.0 * math.pi * r0)
     rate = math.log(st.cells.pos[mid, 1] / y0) / T
@@ -278,17 +274,7 @@ def test_a_run_held_at_the_floor_says_what_its_bonds_hold(L0, says):
     the run says once how compressed its bonds are, and names buckling only when most are."""
     from pbem.cells.step import FLOOR_NOTE_STEPS, MAX_LEVEL
 
-    raw = {"domain": {"flow": [0.0, 0.0, 0.0]},
-           "cells": {"radius": 1.0,
-                     "place": [{"position": [-2.0, 0.0, 0.0], "state": "wall"},
-                               {"position": [2.0, 0.0, 0.0], "state": "wall"},
-                               {"position": [0.3, 0.2, 0.0]}]},
-           "adhesion": {"k": 100.0, "c": 1e6, "r_ad": 2.5, "r_det": 12.0},
-           "time": {"t_end": 1.0, "dt": 0.01, "tol": 1e-12},
-           "output": {"every": 1.0, "checkpoint_every": 1.0}}
-    dyn, st = make(parse_scene(raw))
-    dyn.events(st)
-    st.bonds.rest[:] = L0
+    dyn, st, _ = compressed_chain(100.0, L0, (0.3, 0.2, 0.0), 0.01, 1.0, tol=1e-12)
     said = []
     dyn.integrator.warn = said.append
     run_steps(dyn, st, FLOOR_NOTE_STEPS - 1)
@@ -299,6 +285,7 @@ def test_a_run_held_at_the_floor_says_what_its_bonds_hold(L0, says):
     assert len(notes) == 1 and f"at dt / {1 << MAX_LEVEL} for {FLOOR_NOTE_STEPS} steps; 2 bonds" in notes[0], said
     assert says in notes[0] and "up to 2 on a cell" in notes[0], notes[0]
     assert ("compressed bonds buckle" in notes[0]) == (L0 > 2.0), notes[0]
+    assert ("try time.compression_explicit = true" in notes[0]) == (L0 > 2.0), notes[0]
     assert ("tools/error_source" in notes[0]) == (L0 < 2.0), notes[0]
 
 

@@ -115,11 +115,15 @@ def dashpot_rate(f, c):
 
 def net_forces(n: int, rows: np.ndarray, d: np.ndarray, r: np.ndarray, f: np.ndarray) -> np.ndarray:
     """Return F (n, 3): sum over bonds of the tension along the bond (eq. 2.10)."""
-    F = np.zeros((n, 3))
     if len(f) == 0:
-        return F
+        return np.zeros((n, 3))
     # r > 0 always: a bond forms at r >= L0 > 0 only between distinct cells; guard anyway
-    t = (f / np.maximum(r, 1e-300))[:, None] * d
+    return bond_sums(n, rows, (f / np.maximum(r, 1e-300))[:, None] * d)
+
+
+def bond_sums(n: int, rows: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """Return F (n, 3): each bond's force t (m, 3) on its first cell, and -t on its second, summed."""
+    F = np.zeros((n, 3))
     # bincount, not np.add.at: ~10x faster, and this runs twice per bond sub-step
     for c in range(3):
         F[:, c] = (np.bincount(rows[:, 0], weights=t[:, c], minlength=n)

@@ -166,9 +166,7 @@ class Integrator:
         bond_terms_along(np.ascontiguousarray(pos), np.ascontiguousarray(damper), rows,
                          np.ascontiguousarray(bonds.rest), float(self.ad.k), Ly, Lz,
                          np.ascontiguousarray(E0), T, f)
-        F = np.zeros((len(pos), 3))
-        np.add.at(F, rows[:, 0], T)
-        np.subtract.at(F, rows[:, 1], T)
+        F = C.bond_sums(len(pos), rows, T)
         self.timers["bonds_s"] += time.perf_counter() - t0
         return F
 
@@ -449,21 +447,25 @@ class Integrator:
         """Return the one-line note on a run held at the floor dt / 2^MAX_LEVEL: how compressed its bonds are.
 
         A compressed bond (f < 0) has the transverse stiffness f/r < 0 of a compressed rod, and a
-        plug of point cells crushed onto a pillar at high damping buckles: motion that the step
-        follows, not a stiffness it could step over (docs/dynamics.md, "What holds a dense plug").
+        plug of point cells crushed onto a pillar at high damping buckles. Without
+        time.compression_explicit the local part's cluster gain speeds that up (docs/dynamics.md,
+        "What holds a dense plug"), and the note says to set it.
         """
         rows = st.cells.rows(st.bonds.pairs)
         _, r = C.bond_geometry(st.cells.pos, rows, self.box)
-        f = self.ad.k * (r - st.bonds.rest - st.bonds.damper)
+        f = C.tension(r, st.bonds.rest, st.bonds.damper, self.ad.k)
         q = np.bincount(rows.reshape(-1), minlength=st.cells.n)
         comp = float((f < 0).mean()) if len(f) else 0.0
         head = (f"note: at t = {t:g} the step has been at dt / {1 << MAX_LEVEL} for {self._floor_steps} "
                 f"steps; {len(f)} bonds, {100.0 * comp:.0f} % compressed")
         if len(f):
             head += f" (lowest tension f = {float(f.min()):.3g} mu a U), up to {int(q.max())} on a cell"
-        if comp > 0.5:
+        if comp > 0.5 and self.scene.time.compression_explicit:
             return (head + ": compressed bonds buckle, and the step follows them (docs/dynamics.md, "
                     "\"What holds a dense plug\")")
+        if comp > 0.5:
+            return (head + ": compressed bonds buckle, and the cluster gain speeds that up; try time."
+                    "compression_explicit = true (docs/dynamics.md, \"What holds a dense plug\")")
         return head + ": tools/error_source RUN.h5 names the cells that hold it"
 
     def _take(self, st: RunState, x1, s1, err: float, h: float, t: float) -> None:
