@@ -215,6 +215,14 @@ class Scene:
 
 # --------------------------------------------------------------------------- helpers
 
+def _time_bool(tm: dict, key: str) -> bool:
+    """Return [time] key as a bool (TimeSpec's default when absent); anything else is an InputError."""
+    v = tm.get(key, getattr(TimeSpec, key))
+    if not isinstance(v, bool):
+        raise InputError(f"time.{key}", f"must be true or false, got {v!r}")
+    return v
+
+
 def _num(value: Any, key: str, positive: bool = False, nonneg: bool = False) -> float:
     if isinstance(value, bool) or not isinstance(value, (int, float)):
         raise InputError(key, f"must be a number, got {value!r}")
@@ -384,24 +392,14 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
                    positive=True)
     if cmargin > 1.0:
         raise InputError("time.cluster_margin", f"must be in (0, 1], got {cmargin:g}")
-    screen = tm.get("cluster_screen", TimeSpec.cluster_screen)
-    if not isinstance(screen, bool):
-        raise InputError("time.cluster_screen", f"must be true or false, got {screen!r}")
-    cexp = tm.get("compression_explicit", TimeSpec.compression_explicit)
-    if not isinstance(cexp, bool):
-        raise InputError("time.compression_explicit", f"must be true or false, got {cexp!r}")
+    screen = _time_bool(tm, "cluster_screen")
+    cexp = _time_bool(tm, "compression_explicit")
     if cexp and scheme != "rk2":
         raise InputError("time.compression_explicit", f"splits the multirate step's local part: it "
                                                       f"needs time.scheme = \"rk2\", got {scheme!r}")
-    locate = tm.get("locate_events", TimeSpec.locate_events)
-    if not isinstance(locate, bool):
-        raise InputError("time.locate_events", f"must be true or false, got {locate!r}")
-    swept = tm.get("swept_bonds", TimeSpec.swept_bonds)
-    if not isinstance(swept, bool):
-        raise InputError("time.swept_bonds", f"must be true or false, got {swept!r}")
-    adapt = tm.get("gain_adapt", TimeSpec.gain_adapt)
-    if not isinstance(adapt, bool):
-        raise InputError("time.gain_adapt", f"must be true or false, got {adapt!r}")
+    locate = _time_bool(tm, "locate_events")
+    swept = _time_bool(tm, "swept_bonds")
+    adapt = _time_bool(tm, "gain_adapt")
     if adapt and (scheme != "rk2" or tol <= 0):
         raise InputError("time.gain_adapt", f"acts on rejected sub-steps: it needs time.scheme = "
                                             f"\"rk2\" and time.tol > 0, got {scheme!r} and {tol:g}")
@@ -415,9 +413,7 @@ def _parse_dynamics(raw: dict, scene: Scene) -> None:
     if isinstance(stages, bool) or not isinstance(stages, int) or not 2 <= stages <= MAX_LOCAL_STAGES:
         raise InputError("time.local_stages", f"must be a whole number in [2, {MAX_LOCAL_STAGES}], "
                                               f"got {stages!r}")
-    tracers = tm.get("tracer_substeps", TimeSpec.tracer_substeps)
-    if not isinstance(tracers, bool):
-        raise InputError("time.tracer_substeps", f"must be true or false, got {tracers!r}")
+    tracers = _time_bool(tm, "tracer_substeps")
     time_spec = TimeSpec(t_end=t_end, dt=dt, scheme=scheme, tol=tol, cluster_radius=crad,
                          cluster_radius_max=crmax, cluster_margin=cmargin, cluster_screen=screen,
                          compression_explicit=cexp, locate_events=locate, swept_bonds=swept, gain_adapt=adapt, speed_limit=vlim, local=local, local_stages=stages,
