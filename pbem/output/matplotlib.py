@@ -506,12 +506,16 @@ def plot_phase(ph: dict, path: Path) -> Path:
             bbox={"facecolor": "white", "alpha": 0.8, "edgecolor": "0.7"})
     ax.set_xscale("log")
     ax.set_yscale("log")
-    # room above and below the points for the legend and the fit's box
-    ax.set_ylim(float(q.min()) / 2.2, float(q.max()) * 2.2)
+    # room above the points for the triangles and below them for the fit's box
+    ax.set_ylim(float(q.min()) / 5.0, float(q.max()) * 2.2)
+    from matplotlib.ticker import LogFormatterSciNotation
+    # label some minor ticks too: the range is about two decades, where matplotlib labels none
+    ax.yaxis.set_minor_formatter(LogFormatterSciNotation(labelOnlyBase=False, minor_thresholds=(3, 0.4)))
     ax.set_xlabel(SWEEP_LABELS["adhesion.c"])
     ax.set_ylabel(SWEEP_LABELS["influx_density"])
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7, loc="upper right", frameon=True, framealpha=0.8)
+    # below the axes: inside, it hid the points and triangles of the top row
+    ax.legend(fontsize=7, loc="upper center", bbox_to_anchor=(0.5, -0.12), ncol=2, frameon=False)
     held = _held_text({k: v for k, v in ph["fixed"].items()})
     ax.set_title(f"{ph['figure']}: streamer ($\\bar{{l}}_{{st}}^* \\geq {thr:g}$) against influx "
                  f"and damping" + (f"\nat {held}" if held else "") + f"; inlet {ph['inlet_area']:g} $a^2$",
