@@ -99,6 +99,25 @@ def test_a_fast_cell_is_called_unstable_only_when_it_reverses():
     assert math.isnan(direction_cosine(np.array([1.0, 0, 0]), (ids, np.zeros((2, 3))), 9))
 
 
+@pytest.mark.parametrize("margin, advice", [(0.3, True), (0.6, False)])
+def test_an_unstable_step_with_a_low_cluster_margin_names_it(margin, advice):
+    """With the cluster gain below the stiff-limit bound's 1/2 (cluster_gain), the unstable-step
+    warning names time.cluster_margin; at the default it does not (docs/dynamics.md)."""
+    raw = cluster_raw(0.05, 0.2, 2.0, cluster_radius=4.0)
+    raw["time"]["cluster_margin"] = margin
+    dyn, st = make(parse_scene(raw))
+    it, said = dyn.integrator, []
+    it.warn = said.append
+    mob = np.flatnonzero(st.cells.state != C.WALL)
+    x0 = st.cells.pos.copy()
+    step = np.zeros_like(x0)
+    step[mob[0]] = [0.3, 0.0, 0.0]  # 30 a per unit time over h = 0.01, then back
+    it._speed(x0, x0 + step, mob, st, 0.01)
+    it._speed(x0 + step, x0, mob, st, 0.01)
+    assert len(said) == 1 and said[0].startswith("warning:"), said
+    assert ("raise time.cluster_margin (0.3) to 0.6" in said[0]) == advice, said[0]
+
+
 class TestSingleBond:
     """A cell held by one bond to a wall cell: creep and break time from the two ODEs."""
 

@@ -697,8 +697,13 @@ class Integrator:
         what = f"at t = {t:g} cell {cid} moved at {v:.3g} a per unit time ({v / ref:.0f} |v_inf|)"
         if cos < -0.5 and not self.fast_warned:
             self.fast_warned = True
+            tm = self.scene.time
+            # below 1/2 the cluster's collective mode is not damped in the stiff limit
+            # (cluster_gain); Fig. 7a's dense plug showed it (docs/dynamics.md, "What holds")
+            low = (f"; or raise time.cluster_margin ({tm.cluster_margin:g}) to {CLUSTER_MARGIN:g}"
+                   if tm.cluster_radius > 0 and tm.cluster_margin < 0.5 else "")
             self.warn(f"warning: {what} and reversed its direction from its previous sub-step "
-                      f"(cos {cos:+.2f}): the step is unstable; reduce time.dt or time.tol")
+                      f"(cos {cos:+.2f}): the step is unstable; reduce time.dt or time.tol{low}")
         elif cos >= -0.5 and not self.moving_warned:
             self.moving_warned = True
             self.warn(f"note: {what} in its previous sub-step's direction (cos {cos:+.2f}): a "
