@@ -447,6 +447,7 @@ def plot_phase(ph: dict, path: Path) -> Path:
 
     from matplotlib.colors import Normalize, TwoSlopeNorm
     from matplotlib.figure import Figure
+    from matplotlib.ticker import LogFormatterSciNotation
 
     from pbem.output.sweeps import grid
 
@@ -508,7 +509,6 @@ def plot_phase(ph: dict, path: Path) -> Path:
     ax.set_yscale("log")
     # room above the points for the triangles and below them for the fit's box
     ax.set_ylim(float(q.min()) / 5.0, float(q.max()) * 2.2)
-    from matplotlib.ticker import LogFormatterSciNotation
     # label some minor ticks too: the range is about two decades, where matplotlib labels none
     ax.yaxis.set_minor_formatter(LogFormatterSciNotation(labelOnlyBase=False, minor_thresholds=(3, 0.4)))
     ax.set_xlabel(SWEEP_LABELS["adhesion.c"])
