@@ -26,7 +26,7 @@ from numba import njit, prange
 from pbem.cells.periodic import separation, separation_yz
 from pbem.numba_cache import drop_stale  # noqa: E402
 
-drop_stale(__file__, "periodic.py")  # bond_terms compiles periodic.separation_yz into this cache
+drop_stale(__file__, "periodic.py")  # bond_terms_along compiles periodic.separation_yz into this cache
 
 FREE, BONDED, WALL = 0, 1, 2
 STATE_NAMES = ("free", "bonded", "wall")
@@ -99,7 +99,7 @@ def tension(r, rest, damper, k):
     """Return the Maxwell tension f = k (r - L0 - x2), force units mu a U: scalars, or arrays (m,).
 
     The one definition of the spring: the numpy path calls it on arrays, the compiled bond
-    kernels (bond_terms) on scalars; dashpot_rate is the other half of the law.
+    kernels (bond_terms_along) on scalars; dashpot_rate is the other half of the law.
     """
     return k * (r - rest - damper)
 
@@ -332,7 +332,7 @@ def incidence(rows: np.ndarray, n: int) -> tuple[np.ndarray, np.ndarray]:
 def _bond_term(dx, dy, dz, e0, e1, e2, rest, s, k):
     """Return (tension f, its force on the bond's first cell (3 scalars)) of a bond from that cell
     to the other, d = (dx, dy, dz): along d at |d|, or, given a unit vector e != 0, along e at the
-    length d . e (linear in d: no transverse stiffness; bond_terms_along)."""
+    length d . e (linear in d: no transverse stiffness)."""
     if e0 == 0.0 and e1 == 0.0 and e2 == 0.0:
         r = math.sqrt(dx * dx + dy * dy + dz * dz)
         fb = tension(r, rest, s, k)
@@ -343,17 +343,10 @@ def _bond_term(dx, dy, dz, e0, e1, e2, rest, s, k):
 
 
 @njit(cache=True, parallel=True)
-def bond_terms(x, s, rows, rest, k, Ly, Lz, T, f):
-    """Fill f (m,) with the tensions and T (m, 3) with each bond's force on its first cell."""
-    for b in prange(rows.shape[0]):
-        dx, dy, dz = separation_yz(x, rows[b, 0], rows[b, 1], Ly, Lz)
-        f[b], T[b, 0], T[b, 1], T[b, 2] = _bond_term(dx, dy, dz, 0.0, 0.0, 0.0, rest[b], s[b], k)
-
-
-@njit(cache=True, parallel=True)
 def bond_terms_along(x, s, rows, rest, k, Ly, Lz, E0, T, f):
-    """bond_terms, but a bond with a unit vector E0[b] (m, 3) acts along it at the length d . E0[b]
-    (time.compression_explicit's local part); E0[b] = 0: as bond_terms."""
+    """Fill f (m,) with the tensions and T (m, 3) with each bond's force on its first cell; a bond
+    with a unit vector E0[b] (m, 3) acts along it at the length d . E0[b] (time.compression_explicit's
+    local part), one with E0[b] = 0 along d at |d|."""
     for b in prange(rows.shape[0]):
         dx, dy, dz = separation_yz(x, rows[b, 0], rows[b, 1], Ly, Lz)
         f[b], T[b, 0], T[b, 1], T[b, 2] = _bond_term(dx, dy, dz, E0[b, 0], E0[b, 1], E0[b, 2],
