@@ -152,7 +152,7 @@ def main() -> None:
           f"(median of 5)")
     print(f"# {args.steps} {scene.time.scheme} steps (dt {scene.time.dt:g}) per row after one warm-up "
           f"step; times per step in ms{'; ' + ', '.join(args.set) if args.set else ''}")
-    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'(nodes':>6} {'local':>5} {'far)':>5} {'blob':>6} "
+    hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'(nodes':>6} {'local':>5} {'far':>5} {'=base':>5} {'+resp)':>6} {'blob':>6} "
            f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'bondsub':>8} {'tries':>5} {'step/2LU':>8}")
     print(hdr)
     rows = []
@@ -184,7 +184,8 @@ def main() -> None:
         tries = (dyn.integrator.counts.get("steps", tries0 + args.steps) - tries0) / args.steps
         # cell_wall_{nodes,local,far}_s split cell_wall_s (cells -> nodes; the wall flow's local
         # correction and its far part), so they stay out of the sum
-        sub = {k: tm.pop(k, 0.0) for k in ("cell_wall_nodes_s", "cell_wall_local_s", "cell_wall_far_s")}
+        sub = {k: tm.pop(k, 0.0) for k in ("cell_wall_nodes_s", "cell_wall_local_s", "cell_wall_far_s",
+                                          "cell_wall_far_base_s", "cell_wall_far_response_s")}
         other = per - sum(tm.values())
         tm.update(sub)
         row = {"cells": n, "bonded": int((cs.state == C.BONDED).sum()), "bonds": st.bonds.m,
@@ -195,7 +196,8 @@ def main() -> None:
         print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
               f"{tm.get('wall_solve_s', 0) * 1e3:8.1f} {tm.get('cell_wall_s', 0) * 1e3:8.1f} "
               f"({tm['cell_wall_nodes_s'] * 1e3:5.1f} {tm['cell_wall_local_s'] * 1e3:5.1f} "
-              f"{tm['cell_wall_far_s'] * 1e3:5.1f}) "
+              f"{tm['cell_wall_far_s'] * 1e3:5.1f} {tm['cell_wall_far_base_s'] * 1e3:5.1f} "
+              f"{tm['cell_wall_far_response_s'] * 1e3:6.1f}) "
               f"{tm.get('cell_wall_blob_s', 0) * 1e3:6.1f} "
               f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {(tm.get('bonds_s', 0) + tm.get('implicit_s', 0)) * 1e3:7.1f} "
               f"{other * 1e3:7.1f} {subs:8.1f} {tries:5.2f} {row['ratio_to_2lu']:8.2f}", flush=True)

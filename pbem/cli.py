@@ -144,6 +144,10 @@ def _parser() -> argparse.ArgumentParser:
                          "of starting one")
     sw.add_argument("--workers", type=int, default=None, metavar="N",
                     help="worker processes of the local cluster (default: one per core)")
+    sw.add_argument("--threads", type=int, default=1, metavar="T",
+                    help="numba and BLAS threads of each run, local cluster only (default 1; "
+                         "the default workers are then one per T cores): for a campaign's last "
+                         "runs, when fewer runs are left than cores")
     sw.add_argument("--only", action="append", default=None, metavar="GLOB",
                     help="run only the runs whose names match this shell pattern (e.g. "
                          "'r_ad=*,seed=2'; again for more); the others are left as they are")
@@ -213,7 +217,8 @@ def main(argv: list[str] | None = None) -> int:
             if petsc_args:
                 raise InputError(petsc_args[0], "unexpected argument")
             return commands.sweep(args.sweep, args.out, dry_run=args.dry_run,
-                                  scheduler=args.scheduler, workers=args.workers, only=args.only)
+                                  scheduler=args.scheduler, workers=args.workers, only=args.only,
+                                  threads=args.threads)
         if args.cmd == "converge":
             return commands.converge(args.scene, args.vary, args.out, petsc_args,
                                      reference=args.reference)

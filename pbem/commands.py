@@ -436,7 +436,7 @@ def converge(scene_path: str, vary: str, out: str, petsc_args: list[str],
 
 
 def sweep(sweep_path: str, out: str, dry_run: bool = False, scheduler: str | None = None,
-          workers: int | None = None, only: list[str] | None = None) -> int:
+          workers: int | None = None, only: list[str] | None = None, threads: int = 1) -> int:
     """Run a sweep (or print its runs and cost), only the runs matching `only`'s globs when
     given; return 0 when every run is ok, 1 when one failed."""
     from pbem.bem.solver import log
@@ -445,16 +445,18 @@ def sweep(sweep_path: str, out: str, dry_run: bool = False, scheduler: str | Non
 
     if workers is not None and workers < 1:
         raise InputError("--workers", f"must be >= 1, got {workers}")
+    if threads < 1:
+        raise InputError("--threads", f"must be >= 1, got {threads}")
     sw = load_sweep(sweep_path)
     chosen = select(sw, only)
     outp = Path(out)
     if dry_run:
         n = workers or sw.cluster.get("workers") or (
-            local_cores() if sw.cluster["kind"] == "local" and scheduler is None
+            max(1, local_cores() // threads) if sw.cluster["kind"] == "local" and scheduler is None
             else sw.cluster.get("jobs", 1) * sw.cluster.get("processes", sw.cluster.get("cores", 1)))
         print(dry_run_text(sw, outp, n, chosen))
         return 0
-    res = run_sweep(sw, outp, scheduler=scheduler, workers=workers, only=chosen)
+    res = run_sweep(sw, outp, scheduler=scheduler, workers=workers, only=chosen, threads=threads)
     bad = [n for n, r in res.items() if r.get("status") != "ok"]
     if bad:
         log(f"sweep: {len(bad)} of {len(sw.runs)} run(s) failed: {', '.join(bad[:5])}"

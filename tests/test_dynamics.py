@@ -669,6 +669,30 @@ def test_no_cell_inside_a_pillar(mesh_dir, scheme, k):
         solver.destroy()
 
 
+def test_the_far_part_of_the_wall_flow_is_timed_as_base_plus_response(mesh_dir):
+    """The wall flow's far part at the cells splits into the base grid and the response sum:
+    the two timers add up to it, and a stage without cell forces has no response part."""
+    p = {"kind": "pillar", "name": "p", "section": "square", "center": [10.0, 5.0], "side": 4.0}
+    sc = box_scene(t_end=1.0, rate=0.0, bodies=[p], box=(20.0, 10.0, 10.0))
+    from pbem.cells.flow import build_flow
+
+    solver, flow = build_flow(sc, progress=lambda m: None)
+    try:
+        tgt = np.array([[6.0, 5.0, 5.0], [14.0, 2.0, 3.0], [3.0, 8.0, 7.0]])
+        flow.velocity(tgt, tgt[:1], np.array([[1.0, 0.5, 0.0]]), self_index=np.array([0, -1, -1]))
+        tm = flow.timers
+        assert tm["cell_wall_far_response_s"] > 0
+        assert tm["cell_wall_far_base_s"] + tm["cell_wall_far_response_s"] == pytest.approx(
+            tm["cell_wall_far_s"], rel=1e-9)
+        resp = tm["cell_wall_far_response_s"]
+        flow.velocity(tgt, np.zeros((0, 3)), np.zeros((0, 3)))  # tracers only: the base grid
+        assert tm["cell_wall_far_response_s"] == resp
+        assert tm["cell_wall_far_base_s"] + tm["cell_wall_far_response_s"] == pytest.approx(
+            tm["cell_wall_far_s"], rel=1e-9)
+    finally:
+        solver.destroy()
+
+
 def _snapshots(path):
     import h5py
 

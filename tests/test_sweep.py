@@ -180,6 +180,41 @@ def test_bad_command_line(tmp_path, capsys):
     assert err[0].startswith("pbem: error: --workers") and "none.toml" in err[1]
 
 
+def test_bad_threads_are_one_line(tmp_path, capsys):
+    """--threads 0, and --threads 2 with a scheduler's workers (they set their own): one line
+    naming --threads, exit 2, DIR not made."""
+    p = write_sweep(tmp_path)
+    out = tmp_path / "o"
+    assert main(["sweep", str(p), "--out", str(out), "--threads", "0"]) == 2
+    assert main(["sweep", str(p), "--out", str(out), "--threads", "2",
+                 "--scheduler", "tcp://127.0.0.1:1"]) == 2
+    err = capsys.readouterr().err.splitlines()
+    assert len(err) == 2 and all(e.startswith("pbem: error: --threads") for e in err), err
+    assert "only with a cluster of this machine" in err[1]
+    assert not out.exists()
+
+
+def test_threads_reach_the_workers_and_the_runs():
+    """--threads T: each worker process of the local cluster starts with T numba/BLAS threads
+    and a run takes them (at most the worker's own NUMBA_NUM_THREADS); the default stays 1."""
+    from distributed import Client
+
+    from pbem.sim import cluster
+
+    assert cluster.thread_env() == cluster.THREAD_ENV
+    lc = cluster.local_cluster(1, threads=2)
+    try:
+        with Client(lc) as client:
+            env = next(iter(client.run(lambda: {k: os.environ.get(k) for k in cluster.THREAD_ENV}).values()))
+            assert env == {k: "2" for k in cluster.THREAD_ENV}
+            got = client.submit(S._run_threads, 2, pure=False).result()
+            over = client.submit(S._run_threads, 8, pure=False).result()
+            one = client.submit(S._run_threads, 1, pure=False).result()
+        assert (got, over, one) == (2, 2, 1)
+    finally:
+        lc.close()
+
+
 def test_dry_run_lists_runs_and_cost_and_writes_nothing(tmp_path, capsys):
     """--dry-run: one line per run (steps, cells, cost, state) and the total; no DIR."""
     p = write_sweep(tmp_path)

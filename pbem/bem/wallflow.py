@@ -586,8 +586,9 @@ class WallFlow:
         loc, s = self._local(pts, f0, None, keys)
         t1 = time.perf_counter()
         far = self._far_base(pts, s)
-        self.last.update({"sources_s": 0.0, "point_sum_s": time.perf_counter() - t1,
-                          "total_s": time.perf_counter() - t0})
+        t2 = time.perf_counter()
+        self.last.update({"sources_s": 0.0, "point_sum_s": t2 - t1, "base_s": t2 - t1,
+                          "response_s": 0.0, "total_s": t2 - t0})
         return PREFACTOR * far + loc
 
     def velocity_with_base(self, points: np.ndarray, fc: np.ndarray, point_sum=None,

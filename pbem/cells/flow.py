@@ -103,6 +103,10 @@ class CoupledFlow:
                 last = wf.last  # the wall flow's own split: local correction, base, response
                 self.timers["cell_wall_local_s"] += last.get("local_s", 0.0)
                 self.timers["cell_wall_far_s"] += last.get("point_sum_s", 0.0)
+                # the far part's two halves: the base flow's prepared grid (real space and
+                # gather) and, when cells carry force, the response traction's point sum
+                self.timers["cell_wall_far_base_s"] += last.get("base_s", 0.0)
+                self.timers["cell_wall_far_response_s"] += last.get("response_s", 0.0)
                 self.timers["cell_wall_blob_s"] += t2 - t1
         if keep is not None:
             keep.setdefault("wall", None)

@@ -19,6 +19,11 @@ from pbem.errors import InputError
 # one thread per worker process, set before it starts (numba reads NUMBA_NUM_THREADS at import)
 THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
               "MKL_NUM_THREADS": "1"}
+
+
+def thread_env(threads: int = 1) -> dict[str, str]:
+    """Return THREAD_ENV with `threads` threads per worker process (pbem sweep --threads)."""
+    return {k: str(int(threads)) for k in THREAD_ENV}
 RETRIES = 1          # a task that raised is run once more (it continues from its checkpoint)
 CONNECT_TIMEOUT = "10s"
 STOP_WAIT = 300.0    # s a stopping sweep waits for its runs to checkpoint after their current step
@@ -32,8 +37,10 @@ def local_cores() -> int:
         return os.cpu_count() or 1
 
 
-def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], None] = print):
-    """Return a LocalCluster of `workers` single-threaded worker processes (THREAD_ENV set in each)."""
+def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], None] = print,
+                  threads: int = 1):
+    """Return a LocalCluster of `workers` worker processes of one Dask thread each, whose runs
+    use `threads` numba/BLAS threads (thread_env set in each; default 1)."""
     from distributed import LocalCluster
 
     # env, not distributed.nanny.pre-spawn-environ: the nannies of a LocalCluster live in this
@@ -53,7 +60,7 @@ def local_cluster(workers: int, memory: str | None = None, log: Callable[[str], 
     try:
         with _any_dashboard_port():
             return LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                env=dict(THREAD_ENV), memory_limit=memory or "auto",
+                                env=thread_env(threads), memory_limit=memory or "auto",
                                 dashboard_address=":8787", silence_logs=40, preload=[__name__])
     finally:
         if main:
@@ -121,12 +128,18 @@ def _dashboard(client) -> str:
 
 @contextlib.contextmanager
 def connect(spec: dict[str, Any], *, scheduler: str | None, workers: int | None, n_runs: int,
-            log: Callable[[str], None]) -> Iterator[Any]:
+            log: Callable[[str], None], threads: int = 1) -> Iterator[Any]:
     """Yield a distributed.Client: to `scheduler`, else to a new cluster of kind spec["kind"]
-    (local: `workers` or one per core, at most n_runs; slurm/pbs: spec["jobs"] jobs, default
-    enough for n_runs); the cluster is closed afterwards."""
+    (local: `workers` or one per `threads` cores, at most n_runs; slurm/pbs: spec["jobs"] jobs,
+    default enough for n_runs); the cluster is closed afterwards. threads (local only): numba and
+    BLAS threads of each run."""
     from distributed import Client
 
+    if threads < 1:
+        raise InputError("--threads", f"must be >= 1, got {threads}")
+    if threads > 1 and (scheduler is not None or spec["kind"] != "local"):
+        raise InputError("--threads", "only with a cluster of this machine (the workers of a "
+                                      "scheduler or a batch job set their own threads)")
     cluster = None
     if scheduler is not None:
         if workers is not None:
@@ -137,19 +150,25 @@ def connect(spec: dict[str, Any], *, scheduler: str | None, workers: int | None,
             raise InputError("--scheduler", f"cannot reach {scheduler}: {_first(e)}") from None
         info = client.scheduler_info()
         ws = info.get("workers", {})
-        threads = sorted({w.get("nthreads", 1) for w in ws.values()})
+        nthreads = sorted({w.get("nthreads", 1) for w in ws.values()})
         log(f"sweep: scheduler {scheduler}, {len(ws)} worker(s); dashboard {_dashboard(client)}")
-        if threads and threads[-1] > 1:
-            log(f"sweep: warning: workers with {threads[-1]} threads run several runs in one "
+        if nthreads and nthreads[-1] > 1:
+            log(f"sweep: warning: workers with {nthreads[-1]} threads run several runs in one "
                 "process; start them with --nthreads 1 (and NUMBA_NUM_THREADS=1)")
     elif spec["kind"] == "local":
-        n = workers if workers is not None else spec.get("workers", min(local_cores(), n_runs))
+        n = workers if workers is not None else spec.get(
+            "workers", max(1, min(local_cores() // threads, n_runs)))
         if n < 1:
             raise InputError("--workers", f"must be >= 1, got {n}")
-        cluster = local_cluster(n, spec.get("memory"), log)
+        cluster = local_cluster(n, spec.get("memory"), log, threads)
         client = Client(cluster)
-        log(f"sweep: local cluster of {n} single-threaded worker process(es) "
-            f"({local_cores()} cores); dashboard {_dashboard(client)}")
+        each = "single-threaded worker process(es)" if threads == 1 else \
+            f"worker process(es) whose runs take {threads} threads each"
+        log(f"sweep: local cluster of {n} {each} ({local_cores()} cores); "
+            f"dashboard {_dashboard(client)}")
+        if n * threads > local_cores():
+            log(f"sweep: warning: {n} worker(s) x {threads} thread(s) is more than the "
+                f"{local_cores()} cores: the runs will share them")
     else:
         if workers is not None:
             raise InputError("--workers", f"not with [cluster] kind = {spec['kind']!r} "

@@ -562,11 +562,11 @@ def prepare(sweep: Sweep, out: Path) -> dict[str, str]:
 
 
 # ----------------------------------------------------------------------------- one run
-def task_of(out: Path, run: RunSpec, mesh_dir: Path) -> dict[str, Any]:
+def task_of(out: Path, run: RunSpec, mesh_dir: Path, threads: int = 1) -> dict[str, Any]:
     """Return the task dictionary run_one takes (plain data: it travels to a Dask worker)."""
     return {"name": run.name, "dir": str(run_dir(out, run).resolve()), "raw": run.raw,
             "mesh_dir": str(Path(mesh_dir).resolve()),
-            "stop_file": str((Path(out) / STOP_FILE).resolve())}
+            "stop_file": str((Path(out) / STOP_FILE).resolve()), "threads": int(threads)}
 
 
 def _one_line(e: BaseException) -> str:
@@ -613,7 +613,7 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
     stop_file = task.get("stop_file")
     if stop_file is not None and os.path.exists(stop_file):
         return {"name": task["name"], "status": STOPPED, "wall_time_s": 0.0, "t": None}
-    _one_thread()
+    threads = _run_threads(task.get("threads", 1))
     d.mkdir(parents=True, exist_ok=True)
     h5 = d / RUN_FILE
     note = ""
@@ -656,19 +656,22 @@ def run_one(task: dict[str, Any]) -> dict[str, Any]:
             progress(f"sweep: {status}")
     res = {"name": task["name"], "status": status, **numbers,
            "wall_time_s": time.perf_counter() - t0, "restarted": restart is not None,
-           "note": note}
+           "note": note, "threads": threads}
     write_json(d / RESULT_FILE, {**res, "scene": canonical(raw)})
     return res
 
 
-def _one_thread() -> None:
-    """Keep this run to one numba thread (a worker is one core; no oversubscription)."""
+def _run_threads(threads: int = 1) -> int:
+    """Run this run on `threads` numba threads (default 1: a worker is one core, and the runs'
+    bits do not depend on the machine), at most the worker's NUMBA_NUM_THREADS; return it."""
     try:
         import numba
 
-        numba.set_num_threads(1)
+        n = max(1, min(int(threads), numba.config.NUMBA_NUM_THREADS))
+        numba.set_num_threads(n)
+        return n
     except (ImportError, ValueError):
-        pass
+        return 1
 
 
 # ----------------------------------------------------------------------------- results
@@ -752,7 +755,7 @@ def dry_run_text(sweep: Sweep, out: Path, workers: int, only: set[str] | None = 
     for r in sweep.runs:
         res = finished(run_dir(out, r), r.raw) if states[r.name] == "done" else None
         if res and not res.get("restarted") and (res.get("wall_time_s") or 0) > 0:
-            ratios.append(float(res["wall_time_s"]) / est[r.name]["seconds"])
+            ratios.append(float(res["wall_time_s"]) * res.get("threads", 1) / est[r.name]["seconds"])
     scale = float(statistics.median(ratios)) if ratios else 1.0
     total, todo = 0.0, 0.0
     for r in sweep.runs:
@@ -779,10 +782,12 @@ def dry_run_text(sweep: Sweep, out: Path, workers: int, only: set[str] | None = 
 
 
 def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers: int | None = None,
-              log: Callable[[str], None] | None = None, only: set[str] | None = None) -> dict[str, dict]:
+              log: Callable[[str], None] | None = None, only: set[str] | None = None,
+              threads: int = 1) -> dict[str, dict]:
     """Run every unfinished run of the sweep (of `only`'s names, when given) on Dask; write
     results.csv and summary.csv as runs finish (a run left out is 'pending'); return
-    {run name: result} of the finished and the run ones."""
+    {run name: result} of the finished and the run ones. threads: numba/BLAS threads per run
+    (a cluster of this machine only)."""
     from pbem.bem.solver import default_mesh_dir, log as default_log
     from pbem.sim import cluster
 
@@ -809,7 +814,7 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
             return results
         # the cluster first: a scheduler that cannot be reached leaves DIR as it was
         with cluster.connect(sweep.cluster, scheduler=scheduler, workers=workers,
-                             n_runs=len(todo), log=log) as client:
+                             n_runs=len(todo), log=log, threads=threads) as client:
             states = prepare(sweep, out)
             results: dict[str, dict] = {}
             for r in sweep.runs:
@@ -821,7 +826,8 @@ def run_sweep(sweep: Sweep, out: Path, *, scheduler: str | None = None, workers:
                 f"{sum(states[r.name] == 'continue' for r in todo)} to continue from their "
                 f"checkpoints, {sum(states[r.name] == 'new' for r in todo)} new{left_note}")
             mesh_dir = default_mesh_dir()
-            tasks = [(r.name, task_of(out, r, mesh_dir), estimate(r.scene)["seconds"]) for r in todo]
+            tasks = [(r.name, task_of(out, r, mesh_dir, threads), estimate(r.scene)["seconds"])
+                     for r in todo]
             t0 = time.perf_counter()
             failed = [0]
 
