@@ -20,13 +20,14 @@ from pbem.errors import InputError
 THREAD_ENV = {"NUMBA_NUM_THREADS": "1", "OMP_NUM_THREADS": "1", "OPENBLAS_NUM_THREADS": "1",
               "MKL_NUM_THREADS": "1"}
 
+RETRIES = 1          # a task that raised is run once more (it continues from its checkpoint)
+CONNECT_TIMEOUT = "10s"
+STOP_WAIT = 300.0    # s a stopping sweep waits for its runs to checkpoint after their current step
+
 
 def thread_env(threads: int = 1) -> dict[str, str]:
     """Return THREAD_ENV with `threads` threads per worker process (pbem sweep --threads)."""
     return {k: str(int(threads)) for k in THREAD_ENV}
-RETRIES = 1          # a task that raised is run once more (it continues from its checkpoint)
-CONNECT_TIMEOUT = "10s"
-STOP_WAIT = 300.0    # s a stopping sweep waits for its runs to checkpoint after their current step
 
 
 def local_cores() -> int:
