@@ -151,6 +151,36 @@ def test_lattice_shift_invariance():
         assert d <= 1e-11, f"{type(method).__name__}: lattice shift changed u by {d:.2e} (rounding only expected)"
 
 
+@pytest.mark.parametrize("box,tol", [((30.0, 10.0, 10.0), 1e-6), (CUBE, 1e-7), (PAPER_BOX, 1e-4)])
+def test_real_space_sum_visits_every_pair_within_rc(box, tol):
+    """The cell list's real-space sum equals the brute-force sum of J^I over min-image pairs within rc.
+
+    The kernel skips neighbour cells that lie rc or more from the target; a wrong skip drops a
+    pair (an O(1) error). (30, 10, 10) has fewer than 3 cells across (one cell visited with
+    several shifts). Targets also sit on cell faces. Reference: J^I from ewald._e12, which
+    the kernel's table interpolation meets to ~1e-12.
+    """
+    s = ps.EwaldMeshSum(box, tol)
+    L = np.asarray(box)
+    src, F, tgt = _config(box, 400, 300, seed=11, spread=False)
+    tgt[:60] = np.round(tgt[:60] / s._cl) * s._cl          # on cell faces and edges
+    xi, rc = s.params.xi, s.params.rc
+    r = tgt[:, None, :] - src[None, :, :]
+    r -= L * np.round(r / L)
+    d = np.sqrt((r * r).sum(-1))
+    e1, e2 = ewald._e12(xi * d)
+    near = (d < rc) & (d > 0)
+    A = np.where(near, e1 / np.where(near, d, 1.0), 0.0)
+    B = np.where(near, e2 / np.where(near, d, 1.0) ** 3, 0.0)
+    ref = np.einsum("pm,mi->pi", A, F) + np.einsum("pm,pmi,pmj,mj->pi", B, r, r, F)
+    pl = s._plan(src)
+    out = np.zeros_like(ref)
+    s._real(pl, np.ascontiguousarray(F[pl.order]), sp._wrap(tgt, L), -np.ones(len(tgt), np.int64), out)
+    assert np.any(s._nc < 3) or box != (30.0, 10.0, 10.0), s._nc
+    e = _err(out, ref)
+    assert e <= 1e-9, f"real-space sum differs from brute force by {e:.2e} (nc {s._nc}, rc {rc:.2f})"
+
+
 def test_linearity_in_forces():
     """u(a F1 + b F2) = a u(F1) + b u(F2) to rounding for both methods."""
     box = CUBE

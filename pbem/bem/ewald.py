@@ -334,7 +334,7 @@ def cost_parts(box, rc: float, grid, P: int, n_src: int, n_tgt: int, counts=None
     V = float(np.prod(L))
     nc = np.maximum(np.floor(L / rc), 1)
     if counts is None:
-        cand = n_src / V * float(np.prod(3 * L / nc))      # 27 cells are visited
+        cand = n_src / V * float(np.prod(3 * L / nc))      # the 27 cells (the kernel skips those beyond rc)
         pairs = n_src / V * 4 * math.pi / 3 * rc ** 3
     else:
         cand, pairs = counts

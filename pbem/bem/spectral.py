@@ -36,39 +36,56 @@ def _fft_workers() -> int:
 # numba kernels
 # --------------------------------------------------------------------------------------
 @njit(parallel=True, cache=True, error_model="numpy")
-def _real_kernel(tgt, sx, sy, sz, F, idx, cstart, nc, cl, box, xi, rc2, self_index, d0, tab, inv_dx, out):
+def _real_kernel(tgt, sx, sy, sz, F, idx, cstart, nc, cl, box, xi, rc2, self_index, d0, coef, xs, out):
     """Fill out (P,3) with the real-space sum of J^I(t_p - s_m) F_m over pairs (any image) within rc.
 
     Sources sx, sy, sz (M,), F (M,3) are sorted by cell (idx their original indices, cstart
     (ncells+1) the cell ranges, nc (3) cells per axis of side cl (3) >= rc). The 27 cells
     around the target's are visited with the lattice shift of their unwrapped index, so no
-    per-pair minimum image is needed; as rc <= min(L)/2 at most one image of a source is
-    within rc (for nc < 3 a cell is visited with several shifts). Self pairs
+    per-pair minimum image is needed; a cell whose box lies rc or more from the target is
+    skipped, axis by axis, before its sources are read. As rc <= min(L)/2 at most one image
+    of a source is within rc (for nc < 3 a cell is visited with several shifts). Self pairs
     (idx == self_index[p]) are skipped (see _self_kernel); another zero-distance pair adds
     -d0 * F_m (d0 (3): the diagonal of the mesh part at r = 0, cancelling it).
-    J^I = E1(x)/r I + E2(x)/r^3 r r^T (x = xi r, eqs 2.5-2.6) with E1, E2 from tab (n,2), their
-    values at x = (i - 1)/inv_dx, by 4-point Lagrange interpolation (1.5x faster than erfc).
+    J^I = E1(x)/r I + E2(x)/r^3 r r^T (x = xi r, eqs 2.5-2.6): u = r xs (xs = xi times the
+    table's points per unit x), i = int(u), and E1, E2 are the cubics coef[i, 0:4], coef[i,
+    4:8] in t = u - i (4-point Lagrange on the E1, E2 table, expanded: _lagrange_coefficients).
     """
     for p in prange(tgt.shape[0]):
-        cx = min(int(tgt[p, 0] / cl[0]), nc[0] - 1)
-        cy = min(int(tgt[p, 1] / cl[1]), nc[1] - 1)
-        cz = min(int(tgt[p, 2] / cl[2]), nc[2] - 1)
+        px = tgt[p, 0]
+        py = tgt[p, 1]
+        pz = tgt[p, 2]
+        cx = min(int(px / cl[0]), nc[0] - 1)
+        cy = min(int(py / cl[1]), nc[1] - 1)
+        cz = min(int(pz / cl[2]), nc[2] - 1)
         sp = self_index[p]
         a0 = 0.0
         a1 = 0.0
         a2 = 0.0
         for ox in range(-1, 2):
             ux = cx + ox
+            # gap between the target and the cell's slab along x (0 in the target's own)
+            gx = ux * cl[0] - px if ox > 0 else (px - (ux + 1) * cl[0] if ox < 0 else 0.0)
+            gx2 = gx * gx
+            if gx2 >= rc2:
+                continue
             ix = ux % nc[0]
-            tx = tgt[p, 0] - ((ux - ix) // nc[0]) * box[0]
+            tx = px - ((ux - ix) // nc[0]) * box[0]
             for oy in range(-1, 2):
                 uy = cy + oy
+                gy = uy * cl[1] - py if oy > 0 else (py - (uy + 1) * cl[1] if oy < 0 else 0.0)
+                gxy2 = gx2 + gy * gy
+                if gxy2 >= rc2:
+                    continue
                 iy = uy % nc[1]
-                ty = tgt[p, 1] - ((uy - iy) // nc[1]) * box[1]
+                ty = py - ((uy - iy) // nc[1]) * box[1]
                 for oz in range(-1, 2):
                     uz = cz + oz
+                    gz = uz * cl[2] - pz if oz > 0 else (pz - (uz + 1) * cl[2] if oz < 0 else 0.0)
+                    if gxy2 + gz * gz >= rc2:
+                        continue
                     iz = uz % nc[2]
-                    tz = tgt[p, 2] - ((uz - iz) // nc[2]) * box[2]
+                    tz = pz - ((uz - iz) // nc[2]) * box[2]
                     cell = (ix * nc[1] + iy) * nc[2] + iz
                     for n in range(cstart[cell], cstart[cell + 1]):
                         rx = tx - sx[n]
@@ -88,18 +105,11 @@ def _real_kernel(tgt, sx, sy, sz, F, idx, cstart, nc, cl, box, xi, rc2, self_ind
                             a2 -= d0[2] * f2
                             continue
                         r = math.sqrt(r2)
-                        u = xi * r * inv_dx
+                        u = r * xs
                         i = int(u)
                         t = u - i
-                        tp1 = t + 1.0
-                        tm1 = t - 1.0
-                        tm2 = t - 2.0
-                        w0 = -t * tm1 * tm2 / 6.0
-                        w1 = tp1 * tm1 * tm2 * 0.5
-                        w2 = -tp1 * t * tm2 * 0.5
-                        w3 = tp1 * t * tm1 / 6.0
-                        e1 = w0 * tab[i, 0] + w1 * tab[i + 1, 0] + w2 * tab[i + 2, 0] + w3 * tab[i + 3, 0]
-                        e2 = w0 * tab[i, 1] + w1 * tab[i + 1, 1] + w2 * tab[i + 2, 1] + w3 * tab[i + 3, 1]
+                        e1 = ((coef[i, 3] * t + coef[i, 2]) * t + coef[i, 1]) * t + coef[i, 0]
+                        e2 = ((coef[i, 7] * t + coef[i, 6]) * t + coef[i, 5]) * t + coef[i, 4]
                         ir = 1.0 / r
                         A = e1 * ir
                         B = e2 * ir * ir * ir
@@ -110,6 +120,22 @@ def _real_kernel(tgt, sx, sy, sz, F, idx, cstart, nc, cl, box, xi, rc2, self_ind
         out[p, 0] = a0
         out[p, 1] = a1
         out[p, 2] = a2
+
+
+def _lagrange_coefficients(tab: np.ndarray) -> np.ndarray:
+    """Return (n-3, 8): per row i the cubics in t of the 4-point Lagrange interpolant through tab[i:i+4] (n,2).
+
+    Nodes at t = -1, 0, 1, 2; columns 0-3 (4-7) the coefficients of t^0..t^3 for tab[:, 0]
+    (tab[:, 1]). Horner on these replaces the kernel's four weights (1.2-1.4x on the real
+    space with the cell skip, docs/performance.md); the values agree to rounding.
+    """
+    y0, y1, y2, y3 = tab[:-3], tab[1:-2], tab[2:-1], tab[3:]
+    c = np.empty((len(y0), 2, 4))
+    c[:, :, 0] = y1
+    c[:, :, 1] = -y0 / 3 - y1 / 2 + y2 - y3 / 6
+    c[:, :, 2] = y0 / 2 - y1 + y2 / 2
+    c[:, :, 3] = -y0 / 6 + y1 / 2 - y2 / 2 + y3 / 6
+    return np.ascontiguousarray(c.reshape(len(y0), 8))
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
@@ -512,7 +538,7 @@ class EwaldMeshSum:
         self._tau = _real_tail_mean(p.xi * p.rc, p.xi)
         # E1, E2 of J^I on x = xi r in [-dx, xi rc + 3 dx] for the real-space kernel's interpolation
         x = (np.arange(int(p.xi * p.rc * _JTAB_INV_DX) + 5) - 1.0) / _JTAB_INV_DX
-        self._jtab = np.ascontiguousarray(np.stack(_e12(x), axis=-1))
+        self._jcoef = _lagrange_coefficients(np.stack(_e12(x), axis=-1))
         # cell list geometry
         nc = np.maximum(np.floor(L / p.rc).astype(np.int64), 1)
         self._nc = nc
@@ -653,7 +679,7 @@ class EwaldMeshSum:
         """Write the real-space sum at wrapped targets tw into out (forces Fr in the plan's cell order)."""
         p = self.params
         _real_kernel(tw, pl.sx, pl.sy, pl.sz, Fr, pl.order, pl.cstart, self._nc, self._cl,
-                     self.box, p.xi, p.rc ** 2, s, self._d0, self._jtab, _JTAB_INV_DX, out)
+                     self.box, p.xi, p.rc ** 2, s, self._d0, self._jcoef, p.xi * _JTAB_INV_DX, out)
 
     def _spread_fft(self, pl: "_SourcePlan", F: np.ndarray) -> np.ndarray:
         """Return the velocity grid (3,nx,ny,nz): F spread with the plan's windows, FFT, k-space tensor, inverse FFT."""
