@@ -67,7 +67,7 @@ def main() -> None:
         print(f"targets {len(pos)}, carriers {len(src)}: {total * 1e3:.0f} ms", ms(flow.timers))
         print("  far part:", {k: ms(wf.last)[k] for k in ("base_s", "response_s") if k in wf.last},
               "response sum:", ms(getattr(wf.response_sum, "last_timings", {})),
-              "base grid:", ms(getattr(wf._base[2], "last_timings", {})))
+              "base grid:", ms(getattr(wf.base_sum, "last_timings", {})))
     solver.destroy()
 
 

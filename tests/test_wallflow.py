@@ -328,8 +328,10 @@ def test_velocity_base_matches_velocity(periodic_case, free_case):
     wf = WallFlow(m, g, QUAD, es)
     with pytest.raises(RuntimeError):
         wf.velocity_base(x)
+    assert wf.base_sum is None
     u = wf.velocity(x, f)
     wf.set_base(f)
+    assert wf.base_sum is es                               # the base's far part is this sum's
     assert np.array_equal(wf.velocity_base(x), u)
     assert np.array_equal(wf.velocity_base(x), u)          # repeatable
     f2 = f + 0.3
@@ -338,6 +340,7 @@ def test_velocity_base_matches_velocity(periodic_case, free_case):
     fixed = pointsums.EwaldMeshSum(BOX, tol, n_src_hint=3 * m.n_elements, n_tgt_hint=len(x),
                                    fixed_sources=True)
     wf.set_base(f, point_sum=fixed)
+    assert wf.base_sum is fixed
     src, F = wf.sources(f)
     far = RefSum(g).evaluate(src, F, x)
     assert np.abs(wf.velocity_base(x) - u).max() < 2 * tol * np.abs(far).max() / (8 * np.pi)

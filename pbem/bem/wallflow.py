@@ -577,6 +577,11 @@ class WallFlow:
         self._base = (f0, F, ps, prep)
         self.last["set_base_s"] = time.perf_counter() - t0
 
+    @property
+    def base_sum(self):
+        """The point sum of set_base's far part (its last_timings: the base grid's phases), or None before set_base."""
+        return None if getattr(self, "_base", None) is None else self._base[2]
+
     def velocity_base(self, points: np.ndarray, keys: np.ndarray | None = None) -> np.ndarray:
         """Return velocity(points, f0) for the f0 of set_base (to the point sums' tolerance; equal bits
         when set_base used this WallFlow's own point sum). keys (P,): as velocity_with_base."""
