@@ -13,8 +13,11 @@ uniform in the fluid; with --min-gap G each streamer and free cell at least G (a
 cells placed before it (default 0: overlaps allowed, as in the results before 2026-12-24). Per step: wall solves (2 LU solves when any cell carries force),
 cell-wall sums (cells' Stokeslets at the wall nodes, wall velocity at the cells), cell-cell
 sums, bonds (forces, formation/breaking, connectivity). The baseline is one LU solve of the
-same factored operator, timed in the same run (the machine is noisy: read the ratio).
-Target (issues 3, 19): per step <= 2x the time of the LU solves alone (2 per step). --set
+same factored operator, timed in the same run (the machine is noisy: read the ratio), and
+the step's own wall solves: step/solves is the step over the solves it took (2 LU solves a
+try), timed in the same steps, so the machine's load weighs on both; it moves less between
+runs than step/2LU. Target (issues 3, 19): per step <= 2x the time of the LU solves alone (2
+per step). --set
 KEY=VALUE overrides the scene (repeatable), e.g. the scheme, its dt, quadrature.cell_reuse.
 """
 
@@ -153,7 +156,7 @@ def main() -> None:
     print(f"# {args.steps} {scene.time.scheme} steps (dt {scene.time.dt:g}) per row after one warm-up "
           f"step; times per step in ms{'; ' + ', '.join(args.set) if args.set else ''}")
     hdr = (f"{'cells':>6} {'bonded':>6} {'bonds':>6} {'step':>8} {'solve':>8} {'cellwall':>8} {'(nodes':>6} {'local':>5} {'far':>5} {'=base':>5} {'+resp)':>6} {'blob':>6} "
-           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'bondsub':>8} {'tries':>5} {'step/2LU':>8}")
+           f"{'cellcell':>8} {'bonds':>7} {'other':>7} {'bondsub':>8} {'tries':>5} {'step/2LU':>8} {'step/solves':>11}")
     print(hdr)
     rows = []
     for n in [int(v) for v in args.cells.split(",")]:
@@ -191,7 +194,8 @@ def main() -> None:
         row = {"cells": n, "bonded": int((cs.state == C.BONDED).sum()), "bonds": st.bonds.m,
                "step_s": per, "lu_solve_s": t_lu, **tm, "other_s": other, "substeps": subs,
                "flow_substeps": tries, **{f"count_{k}": v for k, v in counts.items()},
-               "ratio_to_2lu": per / (2 * t_lu)}
+               "ratio_to_2lu": per / (2 * t_lu),
+               "ratio_to_solves": per / tm["wall_solve_s"] if tm.get("wall_solve_s", 0) > 0 else float("nan")}
         rows.append(row)
         print(f"{n:6d} {row['bonded']:6d} {row['bonds']:6d} {per * 1e3:8.1f} "
               f"{tm.get('wall_solve_s', 0) * 1e3:8.1f} {tm.get('cell_wall_s', 0) * 1e3:8.1f} "
@@ -200,7 +204,8 @@ def main() -> None:
               f"{tm['cell_wall_far_response_s'] * 1e3:6.1f}) "
               f"{tm.get('cell_wall_blob_s', 0) * 1e3:6.1f} "
               f"{tm.get('cell_cell_s', 0) * 1e3:8.1f} {(tm.get('bonds_s', 0) + tm.get('implicit_s', 0)) * 1e3:7.1f} "
-              f"{other * 1e3:7.1f} {subs:8.1f} {tries:5.2f} {row['ratio_to_2lu']:8.2f}", flush=True)
+              f"{other * 1e3:7.1f} {subs:8.1f} {tries:5.2f} {row['ratio_to_2lu']:8.2f} {row['ratio_to_solves']:11.2f}",
+              flush=True)
     solver.destroy()
     if args.json:
         Path(args.json).write_text(json.dumps({"variant": args.variant, "rows": rows,
