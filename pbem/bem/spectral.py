@@ -36,7 +36,7 @@ def _fft_workers() -> int:
 # numba kernels
 # --------------------------------------------------------------------------------------
 @njit(parallel=True, cache=True, error_model="numpy")
-def _real_kernel(tgt, sx, sy, sz, F, idx, cstart, nc, cl, box, xi, rc2, self_index, d0, coef, xs, out):
+def _real_kernel(tgt, sx, sy, sz, F, idx, cstart, nc, cl, box, rc2, self_index, d0, coef, xs, out):
     """Fill out (P,3) with the real-space sum of J^I(t_p - s_m) F_m over pairs (any image) within rc.
 
     Sources sx, sy, sz (M,), F (M,3) are sorted by cell (idx their original indices, cstart
@@ -679,7 +679,7 @@ class EwaldMeshSum:
         """Write the real-space sum at wrapped targets tw into out (forces Fr in the plan's cell order)."""
         p = self.params
         _real_kernel(tw, pl.sx, pl.sy, pl.sz, Fr, pl.order, pl.cstart, self._nc, self._cl,
-                     self.box, p.xi, p.rc ** 2, s, self._d0, self._jcoef, p.xi * _JTAB_INV_DX, out)
+                     self.box, p.rc ** 2, s, self._d0, self._jcoef, p.xi * _JTAB_INV_DX, out)
 
     def _spread_fft(self, pl: "_SourcePlan", F: np.ndarray) -> np.ndarray:
         """Return the velocity grid (3,nx,ny,nz): F spread with the plan's windows, FFT, k-space tensor, inverse FFT."""
