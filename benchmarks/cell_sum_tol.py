@@ -1,12 +1,13 @@
 """The cells' own point sums (eq. 2.12's Stokeslets at the other cells) against their tolerance, on a run's state.
 
 Usage: .venv/bin/python benchmarks/cell_sum_tol.py [--file run/progress/streamers-coarse-influx4.h5]
-           [--tols 1e-5,1e-4,1e-3,1e-2] [--xis 0.3,0.4,0.5]
+           [--tols 1e-5,1e-4,1e-3,1e-2] [--xis 0.3,0.4,0.5] [--reps 9]
 
 Takes the file's checkpoint (positions; the bonded cells as sources, every cell as a
 target, the bonds' forces as in a run) and evaluates the periodic Stokeslet sum with the
 sum pbem would choose at each `quadrature.cell_sum_tol` (PointSums), against the same sum
-at 1e-8. Prints the time per evaluation (median of 5, after a warm-up), the error as a
+at 1e-8. Prints the time per evaluation (the median of --reps rounds after a warm-up, each
+round evaluating every sum once, so that a loaded machine weighs on all alike), the error as a
 fraction of max|u| of the sum and of the flow speed |v_inf| = 1, and the ratio to the
 time at the first tolerance. Quadrature.cell_sum_tol unset is ewald.tol (1e-4 in the
 paper's scene). --xis: the same sum at each tolerance with these Ewald splits instead of
@@ -33,6 +34,7 @@ def main() -> None:
     ap.add_argument("--file", default=str(ROOT / "run/progress/streamers-coarse-influx4.h5"))
     ap.add_argument("--tols", default="1e-5,1e-4,1e-3,1e-2")
     ap.add_argument("--xis", default="", help="comma-separated xi to try beside the cost model's")
+    ap.add_argument("--reps", type=int, default=9, help="rounds of timing, every sum once per round")
     a = ap.parse_args()
     from pbem.bem.pointsums import PointSums
     from pbem.bem.solver import build_green
@@ -59,18 +61,23 @@ def main() -> None:
     from pbem.bem.spectral import EwaldMeshSum
 
     print(f"{'tol':>8} {'xi':>6} {'ms':>8} {'err/max|u|':>11} {'err/U':>9} {'time ratio':>10}")
-    t_first = None
+    # all sums built first, then timed in turn (median of --reps rounds), so that a noisy
+    # machine's load weighs on every tolerance alike
     xis = [None] + [float(x) for x in a.xis.split(",") if x]
+    cases = []
     for tol, xi in [(float(t), x) for t in a.tols.split(",") for x in xis]:
         s = (PointSums(green, tol)(len(src), len(tgt)) if xi is None
              else EwaldMeshSum(box, tol, xi, n_src_hint=len(src), n_tgt_hint=len(tgt)))
-        shown = getattr(s, "params", None)
-        s.evaluate(src, Fc, tgt, where)
-        ts = []
-        for _ in range(5):
+        u = s.evaluate(src, Fc, tgt, where) / (8 * np.pi)
+        cases.append((tol, s, u, []))
+    for _ in range(a.reps):
+        for tol, s, u, ts in cases:
             t0 = time.perf_counter()
-            u = s.evaluate(src, Fc, tgt, where) / (8 * np.pi)
+            s.evaluate(src, Fc, tgt, where)
             ts.append(time.perf_counter() - t0)
+    t_first = None
+    for tol, s, u, ts in cases:
+        shown = getattr(s, "params", None)
         t = statistics.median(ts)
         t_first = t_first or t
         err = float(np.abs(u - ref).max())

@@ -83,6 +83,24 @@ PAPER_STEPS = {
 }
 
 
+# the cells' own point sums at the full resolution: ewald.tol there is 1e-6 for the wall
+# operator, which they would inherit; 1e-4, the coarse scene's, costs 0.44x per evaluation on
+# the record's t* 1600 state at 2.1e-3 U of error, below the near-wall memo's 2e-2 U
+# (benchmarks/cell_sum_tol.py, docs/accuracy.md)
+PAPER_CELL_SUM_TOL = 1e-4
+
+
+def _with_cell_sum_tol(step_lines: list, variant: str) -> list:
+    """Return the step's scene lines with quadrature.cell_sum_tol = PAPER_CELL_SUM_TOL for the full variant."""
+    if variant != "full":
+        return list(step_lines)
+    line = f"cell_sum_tol = {PAPER_CELL_SUM_TOL:g}          # the cells' sums as in the coarse scene (docs/accuracy.md)"
+    if "[quadrature]" in step_lines:
+        i = step_lines.index("[quadrature]") + 1
+        return [*step_lines[:i], line, *step_lines[i:]]
+    return ["[quadrature]", line, "", *step_lines]
+
+
 # cells per unit time through the whole inlet: the reading under which the streamer grows,
 # reaches the outlet and dissociates again and again (Fig. 3b); at 4, the run of record's,
 # the network clogs the gaps after t* ~750 (issue 22; docs/journal.md, 2026-12-23)
@@ -143,7 +161,7 @@ def paper_scene_toml(layout: str = "staggered", variant: str = "coarse", cells: 
         "r_det = 12.0",
         "r_ad_wall = 1.0               # Appendix A.1",
         "",
-        *PAPER_STEPS[step],
+        *_with_cell_sum_tol(PAPER_STEPS[step], variant),
         "",
         "[output]",
         "every = 1.0                   # snapshot and series interval (t*)",

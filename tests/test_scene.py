@@ -102,6 +102,25 @@ def test_paper_layout_is_valid_and_matches_fig1():
     assert sorted(b["center"][1] for b in mid) == [0.0, 25.0]
 
 
+def test_paper_scene_sums_the_cells_at_one_tolerance_at_both_resolutions(tmp_path):
+    """The full variant's ewald.tol (1e-6, the wall operator's) does not reach the cells' own
+    sums: they stay at the coarse scene's 1e-4 for either step (docs/accuracy.md's error table)."""
+    from pbem.bem.pointsums import point_sum_tol
+    from pbem.presets import paper_scene_toml
+    from pbem.scene import load_scene
+
+    tols = {}
+    for variant in ("coarse", "full"):
+        for step in ("record", "fast"):
+            f = tmp_path / f"{variant}-{step}.toml"
+            f.write_text(paper_scene_toml(variant=variant, step=step))
+            sc = load_scene(f)
+            tols[variant, step] = (point_sum_tol(sc), sc.ewald.tol)
+    assert {t[0] for t in tols.values()} == {1e-4}, tols
+    assert tols["full", "fast"][1] == 1e-6 and tols["coarse", "fast"][1] == 1e-4, tols
+    assert load_scene(tmp_path / "full-fast.toml").quad.cell_reuse == 0.1   # the step's own keys kept
+
+
 def test_override_revalidates():
     sc = parse_scene(base())
     assert override(sc, "mesh.size", 1.0).mesh_size == 1.0
