@@ -9,7 +9,7 @@ cells (wall far-rule sources, quadrature.response_sum_tol), the base flow's prep
 tolerance), with the cells of benchmarks/dynamics_step.py (place_cells, rng seed 7, 2a apart).
 --base: a worktree of another commit (`git worktree add ../prev HEAD~1`); its
 pbem/bem/spectral.py is loaded beside this tree's, both sums get the same points and forces,
-and their evaluate() calls alternate --reps times. Printed: the median of each one's
+and their evaluate() calls alternate --reps times after one warm-up each. Printed: the median of each one's
 last_timings["real_s"], their ratio and the largest difference of the whole sums (of max|u|).
 Whole numbers of one process on whatever else runs; no LU factorisation is needed.
 """
@@ -46,6 +46,8 @@ def _time(sums, src, F, tgt, fixed: bool, reps: int):
     preps = [s.prepare(src, F) if fixed else None for s in sums]
     times = [[] for _ in sums]
     out = [None] * len(sums)
+    for k, s in enumerate(sums):                   # warm-up: kernels loaded, source plans made
+        s.evaluate_prepared(preps[k], tgt) if fixed else s.evaluate(src, F, tgt)
     for _ in range(reps):
         for k, s in enumerate(sums):
             out[k] = s.evaluate_prepared(preps[k], tgt) if fixed else s.evaluate(src, F, tgt)
@@ -80,14 +82,16 @@ def main() -> None:
         src, _ = wf.sources(np.zeros((mesh.n_nodes, 3)))
         pos, _ = place_cells(scene, args.cells, 0.2, np.random.default_rng(7), 2.0)
         box = np.array(scene.box)
-        cases = [("response traction at the cells", src, q.response_sum_tol, False),
-                 ("base grid at the cells", src, q.wall_sum_tol, True),
-                 ("cells at the cells", pos, point_sum_tol(scene), False)]
-        for name, s_pts, tol, fixed in cases:
+        # (name, sources, tol, fixed sources, targets hinted): the hints as build_flow and
+        # PointSums give them
+        cases = [("response traction at the cells", src, q.response_sum_tol, False, 1000),
+                 ("base grid at the cells", src, q.wall_sum_tol, True, 1000),
+                 ("cells at the cells", pos, point_sum_tol(scene), False, len(pos))]
+        for name, s_pts, tol, fixed, n_tgt in cases:
             F = rng.standard_normal(s_pts.shape)
             mods = [spectral] + ([other] if other else [])
-            sums = [m.EwaldMeshSum(box, tol, n_src_hint=len(s_pts), n_tgt_hint=1000 if len(s_pts) > len(pos) else len(pos),
-                                   fixed_sources=fixed) for m in mods]
+            sums = [m.EwaldMeshSum(box, tol, n_src_hint=len(s_pts), n_tgt_hint=n_tgt, fixed_sources=fixed)
+                    for m in mods]
             out, ms = _time(sums, s_pts, F, pos, fixed, args.reps)
             p = sums[0].params
             line = (f"{variant} mesh, {name}: {len(s_pts)} sources, tol {tol:g}, xi {p.xi:.3f}, rc {p.rc:.2f}: "
