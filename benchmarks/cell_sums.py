@@ -276,10 +276,11 @@ def part_iv(rng, quick: bool) -> None:
 
 
 # --------------------------------------------------------------------------------------
-def calibrate(rng) -> None:
-    """Print the window-error ratios behind the (P + 2) prefactor and a fit of the cost constants."""
-    print("\ncalibration 1: window error, measured max-norm error / (exp(-E) model without prefactor), "
-          "real and wave shares 1e-5 tol; the prefactor (P + 2) must bound these")
+def calibrate_window(rng, window: str) -> None:
+    """Print the window-error ratios behind the window's error prefactor ((P + 2) Gaussian, ewald._ES_PREFACTOR (P + 2) ES)."""
+    pref = "(P + 2)" if window == "gaussian" else f"{ewald._ES_PREFACTOR:g} (P + 2)"
+    print(f"\ncalibration 1 ({window} window): window error, measured max-norm error / (exp(-E) model without "
+          f"prefactor), real and wave shares 1e-5 tol; the prefactor {pref} must bound these")
     print(f"{'box':>20} {'over':>5} {'tol':>6}  P:ratio ...")
     for box in (CUBE, PAPER_BOX):
         src = uniform(box, 200, rng)
@@ -289,14 +290,20 @@ def calibrate(rng) -> None:
         for over in (1.0, 1.25, 1.5, 2.0):
             for tol in (1e-3, 1e-5, 1e-7, 1e-9):
                 cells = []
-                for P in range(4, 19, 2):
-                    e = ps.EwaldMeshSum(box, tol, support=P, over=over, parts=(1e-5, 1e-5, 0.2))
+                for P in range(4, 19, 2) if window == "gaussian" else range(3, 15):
+                    e = ps.EwaldMeshSum(box, tol, support=P, over=over, parts=(1e-5, 1e-5, 0.2), window=window)
                     p = e.params
-                    model = p.err_window / (P + 2)
+                    model = p.err_window / ((P + 2) if window == "gaussian" else ewald._ES_PREFACTOR * (P + 2))
                     if model > 3 * max(p.err_real, p.err_wave) and model < 1:
                         err = rel_err(e.evaluate(src, F, tgt), ref)
                         cells.append(f"{P}:{err / model:.1f}")
                 print(f"{str(box):>20} {over:5.2f} {tol:6.0e}  " + " ".join(cells))
+
+
+def calibrate(rng) -> None:
+    """Print the window-error ratios of both windows and a fit of the cost constants."""
+    calibrate_window(rng, "gaussian")
+    calibrate_window(rng, "es")
     print("\ncalibration 2: measured / cost-model time per component (real, window = spread + gather, FFT);")
     print("    xi x 1 is the model's choice: its total should be within ~20% of the best total")
     print(f"{'box':>20} {'N':>5} {'tol':>6} {'xi x':>5} {'real':>6} {'window':>6} {'fft':>6} {'total s':>8} {'model s':>8}")
@@ -330,6 +337,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes (a smoke run)")
     ap.add_argument("--calibrate", action="store_true", help="also print the calibration tables")
+    ap.add_argument("--calibrate-window", choices=ewald.WINDOWS,
+                    help="print only this window's error calibration (calibration 1) and stop")
     args = ap.parse_args()
     rng = np.random.default_rng(20261213)
     cpu = next((ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo") if ln.startswith("model name")),
@@ -337,6 +346,9 @@ def main() -> None:
     print(f"# {datetime.now(timezone.utc):%Y-%m-%dT%H:%MZ} {platform.node() or 'vm'} "
           f"{numba.config.NUMBA_NUM_THREADS} cores, {cpu}")
     print(f"numba {numba.__version__}, threads {numba.get_num_threads()}, numpy {np.__version__}")
+    if args.calibrate_window:
+        calibrate_window(rng, args.calibrate_window)
+        return
     t0 = time.perf_counter()
     warm_up(CUBE)
     warm_up(PAPER_BOX)

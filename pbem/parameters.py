@@ -7,6 +7,11 @@ from dataclasses import dataclass
 # the Ewald tolerance (units of greens.g_scale) when the scene gives none: the default of
 # ewald.tol, and of the cells' point sums in the paper's fixed-truncation mode
 EWALD_TOL = 1e-6
+# the window that carries the spectral Ewald point sums' mesh part (bem.ewald.WINDOWS): "es"
+# (exponential of semicircle) needs ~2/3 of the Gaussian's support on the same grid, so the
+# spreading and the gathers cost ~1/3 (docs/performance.md, "The ES window")
+EWALD_WINDOWS = ("es", "gaussian")
+EWALD_WINDOW = "es"
 
 
 @dataclass(frozen=True)
@@ -63,3 +68,6 @@ class QuadratureParams:
     # move between steps. 0 =
     # evaluated at the cell every stage. Measured error and saving: docs/accuracy.md
     cell_reuse: float = 0.0
+    # the window of every spectral Ewald point sum (cells, wall far field, response):
+    # "es" or "gaussian" (the only window before 2026-12-25; docs/accuracy.md)
+    ewald_window: str = EWALD_WINDOW

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from pbem.errors import InputError
-from pbem.parameters import EWALD_TOL, QuadratureParams
+from pbem.parameters import EWALD_TOL, EWALD_WINDOWS, QuadratureParams
 
 # Allowed keys per section; anything else is an error (typos must not pass silently).
 _DOMAIN_KEYS = {"box", "flow"}
@@ -557,7 +557,7 @@ def _parse_quadrature(q: Any) -> QuadratureParams:
         key = f"quadrature.{k}"
         default = getattr(QuadratureParams(), k)
         if isinstance(default, str):
-            allowed = ("nodes", "quadrature", "edges")
+            allowed = EWALD_WINDOWS if k == "ewald_window" else ("nodes", "quadrature", "edges")
             if v not in allowed:
                 raise InputError(key, f"must be one of {', '.join(allowed)}, got {v!r}")
             vals[k] = v

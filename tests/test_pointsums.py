@@ -64,13 +64,41 @@ _CASES = [(CUBE, 1e-4), (CUBE, 1e-7), (PAPER_BOX, 1e-4), (PAPER_BOX, 1e-7)]
 # ---------------------------------------------------------------- accuracy contract
 @pytest.mark.parametrize("box,tol", _CASES)
 def test_both_methods_meet_tol_against_ewald_direct(box, tol):
-    """Random sources / targets (anywhere, wrapped internally): error <= tol vs ewald_direct(1e-12)."""
+    """Random sources / targets (anywhere, wrapped internally): error <= tol vs ewald_direct(1e-12), both windows."""
     src, F, tgt = _config(box, 150, 100, seed=int(-np.log10(tol)) + len(str(box)))
     ref = _ref(src, F, tgt, box)
-    e_mesh = _err(ps.EwaldMeshSum(box, tol).evaluate(src, F, tgt), ref)
-    assert e_mesh <= tol, f"EwaldMeshSum error {e_mesh:.2e} > tol {tol:g} (reference ewald_direct 1e-12)"
+    for window in ewald.WINDOWS:
+        e_mesh = _err(ps.EwaldMeshSum(box, tol, window=window).evaluate(src, F, tgt), ref)
+        assert e_mesh <= tol, (f"EwaldMeshSum ({window} window) error {e_mesh:.2e} > tol {tol:g} "
+                               "(reference ewald_direct 1e-12)")
     e_dir = _err(ps.DirectSum(_green(box, tol)).evaluate(src, F, tgt), ref)
     assert e_dir <= tol, f"DirectSum error {e_dir:.2e} > tol {tol:g} (reference ewald_direct 1e-12)"
+
+
+@pytest.mark.parametrize("box,tol", [(CUBE, 1e-3), (CUBE, 1e-6), (PAPER_BOX, 1e-4), (PAPER_BOX, 1e-8)])
+@pytest.mark.parametrize("window", ewald.WINDOWS)
+def test_window_error_model_bounds_the_window_error(box, tol, window):
+    """With the real and wave parts made negligible and the whole tol given to the window, the
+    window the error model picks (support, shape, grid) meets tol against ewald_direct(1e-12)."""
+    src, F, tgt = _config(box, 150, 100, seed=17)
+    ref = _ref(src, F, tgt, box)
+    m = ps.EwaldMeshSum(box, tol, parts=(1e-4, 1e-4, 1.0), window=window)
+    e = _err(m.evaluate(src, F, tgt), ref)
+    assert e <= tol, (f"{window} window, support {m.params.support}, grid {m.params.grid}: error {e:.2e} > "
+                      f"tol {tol:g}, model {m.params.err_window:.1e}")
+
+
+def test_es_transform_against_quadrature():
+    """ewald.es_hat(s, beta) = int_{-1}^{1} exp(beta (sqrt(1 - z^2) - 1)) cos(s z) dz to 1e-13 (adaptive
+    scipy quad in z = sin t, where the integrand is smooth; in z its sqrt edge limits quad to ~1e-11)."""
+    from scipy import integrate
+
+    for beta in (5.0, 16.0, 40.0):
+        for s in (0.0, 3.7, 25.0, 90.0):
+            exact = 2 * integrate.quad(lambda t: np.exp(beta * (np.cos(t) - 1)) * np.cos(s * np.sin(t)) * np.cos(t),
+                                       0, np.pi / 2, epsabs=1e-14, epsrel=1e-13, limit=500)[0]
+            got = float(ewald.es_hat(np.array([s]), beta)[0])
+            assert abs(got - exact) <= 1e-13, f"es_hat({s}, {beta}) = {got!r}, quad {exact!r}"
 
 
 @pytest.mark.parametrize("box", [CUBE, PAPER_BOX])
@@ -107,9 +135,10 @@ def test_single_self_pair_is_exact_R0(box):
     F = np.array([[0.4, -1.0, 2.0]])
     R0 = greens.remainder_direct(np.zeros(3), ewald.choose_ewald(box, 1e-13))
     exact = R0 @ F[0]
-    u = ps.EwaldMeshSum(box, 1e-4).evaluate(x, F, x, np.array([0]))[0]
-    assert np.max(np.abs(u - exact)) <= 1e-12 * np.max(np.abs(exact)), \
-        f"mesh self response {u} != R(0) F = {exact} (remainder_direct)"
+    for window in ewald.WINDOWS:
+        u = ps.EwaldMeshSum(box, 1e-4, window=window).evaluate(x, F, x, np.array([0]))[0]
+        assert np.max(np.abs(u - exact)) <= 1e-12 * np.max(np.abs(exact)), \
+            f"mesh self response ({window} window) {u} != R(0) F = {exact} (remainder_direct)"
     u = ps.DirectSum(_green(box, 1e-4)).evaluate(x, F, x, np.array([0]))[0]
     assert np.max(np.abs(u - exact)) <= 1e-4 * np.max(np.abs(exact)), \
         f"DirectSum self response {u} != R(0) F = {exact} (remainder_direct)"

@@ -39,6 +39,8 @@ def base(**kw):
     (lambda s: s.update(quadrature={"wall_sum_tol": 0.0}), "quadrature.wall_sum_tol"),
     (lambda s: s.update(quadrature={"response_sum_tol": 1.0}), "quadrature.response_sum_tol"),
     (lambda s: s.update(quadrature={"cell_sum_tol": 0.0}), "quadrature.cell_sum_tol"),
+    (lambda s: s.update(quadrature={"ewald_window": "kaiser"}), "quadrature.ewald_window"),
+    (lambda s: s.update(quadrature={"remainder": "es"}), "quadrature.remainder"),
     (lambda s: s.update(quadrature={"wall_local_ratio": 1.0}), "quadrature.wall_local_ratio"),
 ])
 def test_bad_input_names_key(mutate, key):

@@ -16,6 +16,8 @@ import numpy as np
 import scipy.fft as sfft
 from scipy import integrate, optimize, special
 
+from pbem.parameters import EWALD_WINDOW, EWALD_WINDOWS
+
 _TWO_OVER_SQRTPI = 2.0 / math.sqrt(math.pi)
 
 
@@ -227,6 +229,9 @@ _PART = 0.2
 # grid oversampling factors tried by the cost model (grid Nyquist / kc)
 _OVERSAMPLING = (1.0, 1.25, 1.5, 2.0)
 _MAX_SUPPORT = 24
+# the mesh part's window (pbem.parameters: the choices and the default)
+WINDOWS = EWALD_WINDOWS
+WINDOW = EWALD_WINDOW
 # Cost model (seconds, 2-core VM): real space per target / visited candidate pair / accepted
 # pair, window (spread + gather) per point, component and node (+ a per-point overhead counted
 # in nodes), FFT per node per log2(nodes) per transform (6 transforms). Fitted to component
@@ -287,6 +292,129 @@ def _window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
     return int(Ps[i]), float(a[j[i]]), float(Eb[i])
 
 
+# The exponential-of-semicircle ("ES") window of Barnett, Magland & af Klinteberg (SIAM J. Sci.
+# Comput. 41 (2019) C479) on P nodes per axis: phi_d(x) = psi(2 x / (P h_d)) with
+# psi(z) = exp(beta (sqrt(1 - z^2) - 1)) on |z| < 1, zero beyond. Compact, so nothing is
+# truncated; its error is the aliasing of mode k by its images k - 2 pi/h_d, 2 pi/h_d + k and
+# 4 pi/h_d - k after the deconvolution by phi_hat(k)^2, weighted by the mode's own
+# exp(-k^2/(4 xi^2)) as for the Gaussian. psi_hat oscillates beyond its main lobe, so the images
+# are bounded by its decreasing envelope. At the same grid it needs ~2/3 of the Gaussian's P
+# (P^3 ~ 1/4: tools/window_probe). The error is estimated as _ES_PREFACTOR (P + 2) exp(-E); the
+# prefactor bounds the measured ratio (benchmarks/cell_sums.py --calibrate-es).
+_ES_BETAS = (1.8, 2.0, 2.2, 2.4, 2.6, 2.8)   # beta / P tried
+_ES_PREFACTOR = 2.0
+_ES_MAX_SUPPORT = 16       # reaches ~1e-12 (benchmarks/cell_sums.py --calibrate-window es)
+_ES_ENV: dict = {}
+
+
+def _es_quadrature(smax: float, beta: float) -> tuple[np.ndarray, np.ndarray]:
+    """Return Gauss-Legendre nodes sin(t) and weights for psi_hat up to |s| <= smax (see es_hat)."""
+    # z = sin(t): the integrand exp(beta (cos t - 1)) cos(s sin t) cos t is analytic on [0, pi/2]
+    t, wt = np.polynomial.legendre.leggauss(48 + int(smax) + int(beta))
+    t = 0.25 * math.pi * (t + 1.0)
+    return np.sin(t), wt * 0.5 * math.pi * np.cos(t)
+
+
+def es_hat(s, beta: float) -> np.ndarray:
+    """Return psi_hat(s) = int_{-1}^{1} exp(beta (sqrt(1 - z^2) - 1)) cos(s z) dz at s (any shape, dimensionless)."""
+    s = np.asarray(s, dtype=float)
+    flat = s.reshape(-1)
+    z, wt = _es_quadrature(float(np.max(np.abs(flat), initial=0.0)), beta)
+    wt = wt * np.exp(beta * (np.sqrt(1.0 - z * z) - 1.0))
+    out = np.empty(flat.shape)
+    for i in range(0, len(flat), 4096):        # bounded memory for long wave-number axes
+        out[i:i + 4096] = np.cos(np.outer(flat[i:i + 4096], z)) @ wt
+    return out.reshape(s.shape)
+
+
+_ES_DS = 1.0 / 16        # step of the psi_hat tables in s
+
+
+def _es_tables(P: int) -> tuple[np.ndarray, np.ndarray]:
+    """Return (psi_hat, env) (len(_ES_BETAS), n) on s = 0, _ES_DS, .. 2 pi P + 1 for beta = c P: env the decreasing envelope of |psi_hat| beyond s."""
+    if P not in _ES_ENV:
+        s = np.arange(0.0, 2 * math.pi * P + 1.0, _ES_DS)
+        z, wt = _es_quadrature(float(s[-1]), max(_ES_BETAS) * P)
+        W = np.stack([wt * np.exp(c * P * (np.sqrt(1.0 - z * z) - 1.0)) for c in _ES_BETAS], axis=1)
+        v = np.ascontiguousarray((np.cos(np.outer(s, z)) @ W).T)     # one cosine table for every beta
+        env = np.maximum.accumulate(np.abs(v)[:, ::-1], axis=1)[:, ::-1]
+        _ES_ENV[P] = (v, env)
+    return _ES_ENV[P]
+
+
+def _es_exponents(P: int, h: np.ndarray, xi: float, kc: float) -> np.ndarray:
+    """Return the ES window's error exponents E (len(_ES_BETAS),) (aliasing and rounding, worst axis) per beta = c P."""
+    v, env = _es_tables(P)
+    n = v.shape[1]
+
+    def at(tab, x):              # linear interpolation on the uniform s grid, x (3, K)
+        q = np.clip(x / _ES_DS, 0.0, n - 1.000001)
+        i = q.astype(np.int64)
+        f = q - i
+        return tab[:, i] * (1 - f) + tab[:, i + 1] * f          # (C, 3, K)
+
+    R = 0.5 * P * np.asarray(h, dtype=float)[:, None]           # (3, 1)
+    sn = 0.5 * math.pi * P                                      # the Nyquist in s on every axis
+    k = np.linspace(0.0, kc, 65)[None, :]
+    sk = k * R
+    main = at(v, sk)
+    if np.any(main <= 0):                  # kc beyond the main lobe: the deconvolution fails
+        ok = np.all(main > 0, axis=(1, 2))
+    else:
+        ok = np.ones(len(_ES_BETAS), bool)
+    main = np.maximum(main, 1e-300)
+    img = at(env, 2 * sn - sk) + at(env, 2 * sn + sk) + at(env, 4 * sn - sk)
+    decay = k * k / (4 * xi * xi)
+    alias = np.min(decay - np.log(np.maximum(img, 1e-300) / main), axis=(1, 2))
+    amp = np.max(2 * np.log(v[:, :1] / main[:, :, -1]), axis=1) - kc * kc / (4 * xi * xi)
+    E = np.minimum(alias, -math.log(1e-16) - np.maximum(0.0, amp))
+    return np.where(ok, E, 0.0)
+
+
+def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
+                      support: int | None = None, hint: int | None = None) -> tuple[int, float, float]:
+    """Return (P, beta, E): the smallest ES support P <= _ES_MAX_SUPPORT (or the given one) with
+    _ES_PREFACTOR (P + 2) exp(-E) <= eps, beta the best of _ES_BETAS P; the search starts at hint.
+
+    The error falls with P (more nodes under the same grid), so the search walks down from a
+    hint that meets eps, or up from one that does not. Memoised on its arguments.
+    """
+    key = (tuple(float(v) for v in h), float(xi), float(kc), float(eps), support)
+    if key in _ES_CHOICE:
+        return _ES_CHOICE[key]
+
+    def at(P):
+        E = _es_exponents(P, h, xi, kc)
+        j = int(np.argmax(E))
+        return P, _ES_BETAS[j] * P, float(E[j])
+
+    def ok(c):
+        return _ES_PREFACTOR * (c[0] + 2) * math.exp(-c[2]) <= eps
+
+    if support is not None:
+        best = at(int(support))
+    else:
+        P = min(max(int(hint or 6), 3), _ES_MAX_SUPPORT)
+        best = at(P)
+        if ok(best):
+            while P > 3:
+                c = at(P - 1)
+                if not ok(c):
+                    break
+                P, best = P - 1, c
+        else:
+            while P < _ES_MAX_SUPPORT and not ok(best):
+                P += 1
+                best = at(P)
+    if len(_ES_CHOICE) > 4096:
+        _ES_CHOICE.clear()
+    _ES_CHOICE[key] = best
+    return best
+
+
+_ES_CHOICE: dict = {}
+
+
 def periodic_rms2_cached(box) -> float:
     """Return periodic_rms2(box), memoised per box."""
     key = tuple(float(v) for v in box)
@@ -309,10 +437,10 @@ class _MeshParams:
     kc: float            # wave-number cut-off (1/length); modes with |k| >= kc are dropped
     grid: tuple          # FFT grid (nx, ny, nz)
     oversampling: float  # requested grid Nyquist / kc
-    support: int         # Gaussian window: P nodes per axis
-    a: float             # window exp(-a |x|^2) (1/length^2)
-    m: float             # window truncation point in standard deviations: sqrt(2 a) P h_min / 2
-    eta: float           # 2 xi^2 / a (Lindbo-Tornberg's shape parameter)
+    support: int         # window: P nodes per axis
+    a: float             # Gaussian window exp(-a |x|^2) (1/length^2); 0 for the ES window
+    m: float             # Gaussian truncation point in standard deviations: sqrt(2 a) P h_min / 2 (0 for ES)
+    eta: float           # 2 xi^2 / a (Lindbo-Tornberg's shape parameter; 0 for ES)
     sigma: float         # RMS of J^E over the cell (1/length), the error unit
     err_real: float      # a priori RMS error estimates / sigma
     err_wave: float
@@ -320,6 +448,8 @@ class _MeshParams:
     cost_model_s: float  # predicted time for the hinted sizes
     n_src_hint: int
     n_tgt_hint: int
+    window: str = "gaussian"   # "gaussian" or "es" (exponential of semicircle)
+    beta: float = 0.0          # ES shape exp(beta (sqrt(1 - z^2) - 1)), z = 2 x / (P h_d); 0 for the Gaussian
 
 
 def cost_parts(box, rc: float, grid, P: int, n_src: int, n_tgt: int, counts=None,
@@ -355,12 +485,17 @@ def _grid_size(kc: float, L: float, P: int, over: float = 1.0) -> int:
 def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
                  support: int | None = None, over: float | None = None,
                  parts: tuple | None = None, counts=None, fixed_sources: bool = False,
-                 max_grid: float = 2 ** 27) -> _MeshParams:
+                 max_grid: float = 2 ** 27, window: str = WINDOW) -> _MeshParams:
     """Return the mesh parameters meeting tol: xi and oversampling by the cost model unless given.
 
     counts: None, or a callable rc -> (candidates, pairs) per target measured on representative
-    points (cost_parts); fixed_sources: cost of prepared sums (see cost_parts); max_grid: node cap.
+    points (cost_parts); fixed_sources: cost of prepared sums (see cost_parts); max_grid: node cap;
+    window: "es" or "gaussian" (WINDOW).
     """
+    if window not in WINDOWS:
+        raise ValueError(f"window must be one of {WINDOWS}, got {window!r}")
+    choose = _es_window_choice if window == "es" else _window_choice
+    hint = [None]          # the ES search starts at the last xi's support
     counter = counts
     L = np.asarray(box, dtype=float)
     V = float(np.prod(L))
@@ -375,10 +510,12 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
         rc = alpha / xi_
         kc = 2 * xi_ * beta
         n = np.array([_grid_size(kc, float(Lk), 0, ov) for Lk in L])
-        P, a, E = _window_choice(L / n, xi_, kc, pw * tol, support)
+        P, a, E = (_es_window_choice(L / n, xi_, kc, pw * tol, support, hint[0]) if window == "es"
+                   else _window_choice(L / n, xi_, kc, pw * tol, support))
+        hint[0] = P
         if np.any(n < P + 2):
             n = np.array([_grid_size(kc, float(Lk), P, ov) for Lk in L])
-            P, a, E = _window_choice(L / n, xi_, kc, pw * tol, P)
+            P, a, E = choose(L / n, xi_, kc, pw * tol, P)
         return alpha, beta, rc, kc, tuple(int(v) for v in n), P, a, E
 
     memo: dict = {}
@@ -412,12 +549,15 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
     hmin = float(np.min(L / np.asarray(n)))
     er = math.sqrt(4 * math.pi * math.exp(_interp(lir, x, alpha)) / (xi * V * sigma2))
     ek = math.sqrt(32 * math.exp(_interp(lik, x, beta)) / (xi * V * sigma2))
+    if window == "es":     # choose's second value is the ES shape beta, not a Gaussian width
+        shape = dict(a=0.0, m=0.0, eta=0.0, beta=float(a), err_window=float(_ES_PREFACTOR * (P + 2) * math.exp(-E)))
+    else:
+        shape = dict(a=float(a), m=float(math.sqrt(2 * a) * P * hmin / 2), eta=float(2 * xi * xi / a),
+                     beta=0.0, err_window=float((P + 2) * math.exp(-E)))
     return _MeshParams(box=tuple(float(v) for v in L), tol=float(tol), xi=xi, rc=float(rc),
-                       kc=float(kc), grid=n, oversampling=float(ov), support=int(P), a=float(a),
-                       m=float(math.sqrt(2 * a) * P * hmin / 2), eta=float(2 * xi * xi / a),
-                       sigma=math.sqrt(sigma2), err_real=er, err_wave=ek,
-                       err_window=float((P + 2) * math.exp(-E)), cost_model_s=float(c),
-                       n_src_hint=int(n_src), n_tgt_hint=int(n_tgt))
+                       kc=float(kc), grid=n, oversampling=float(ov), support=int(P),
+                       sigma=math.sqrt(sigma2), err_real=er, err_wave=ek, cost_model_s=float(c),
+                       n_src_hint=int(n_src), n_tgt_hint=int(n_tgt), window=window, **shape)
 
 
 def _interp(log_i, x, v):

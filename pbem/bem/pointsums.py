@@ -202,8 +202,8 @@ class PointSums:
     is paid once per class.
     """
 
-    def __init__(self, green, tol: float):
-        self.green, self.tol = green, tol
+    def __init__(self, green, tol: float, window: str | None = None):
+        self.green, self.tol, self.window = green, tol, window
         self._cache: dict[Any, Any] = {}
 
     def __call__(self, n_src: int, n_tgt: int):
@@ -218,7 +218,8 @@ class PointSums:
             return self._cache[key]
         key = ("mesh", int(round(math.log2(max(n_src, 1)))), int(round(math.log2(max(n_tgt, 1)))))
         if key not in self._cache:
-            self._cache[key] = EwaldMeshSum(g.box, self.tol, n_src_hint=n_src, n_tgt_hint=n_tgt)
+            self._cache[key] = EwaldMeshSum(g.box, self.tol, n_src_hint=n_src, n_tgt_hint=n_tgt,
+                                            window=self.window)
         return self._cache[key]
 
     def describe(self) -> dict:

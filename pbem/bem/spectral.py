@@ -17,7 +17,7 @@ import scipy.fft as sfft
 from numba import njit, prange
 
 from pbem.bem import greens
-from pbem.bem.ewald import _JTAB_INV_DX, _TWO_OVER_SQRTPI, _e12, _real_tail_mean, mesh_params
+from pbem.bem.ewald import WINDOW, _JTAB_INV_DX, _TWO_OVER_SQRTPI, _e12, _real_tail_mean, es_hat, mesh_params
 
 from pbem.numba_cache import drop_stale  # noqa: E402
 
@@ -153,6 +153,25 @@ def _window_kernel(pts, h, n, a, start, w):
             for j in range(P):
                 dist = (i0 + j) * h[d] - x
                 w[p, d, j] = math.exp(-a * dist * dist)
+            s = i0 % n[d]
+            if s < 0:
+                s += n[d]
+            start[p, d] = s
+
+
+@njit(parallel=True, cache=True, error_model="numpy")
+def _es_window_kernel(pts, h, n, beta, start, w):
+    """As _window_kernel with the ES window: w (N,3,P) = exp(beta (sqrt(1 - z^2) - 1)), z = 2 d / (P h_d), 0 at |z| >= 1."""
+    P = w.shape[2]
+    for p in prange(pts.shape[0]):
+        for d in range(3):
+            x = pts[p, d]
+            i0 = int(math.floor(x / h[d] - 0.5 * P)) + 1
+            inv = 2.0 / (P * h[d])
+            for j in range(P):
+                z = ((i0 + j) * h[d] - x) * inv
+                t = 1.0 - z * z
+                w[p, d, j] = math.exp(beta * (math.sqrt(t) - 1.0)) if t > 0.0 else 0.0
             s = i0 % n[d]
             if s < 0:
                 s += n[d]
@@ -483,14 +502,14 @@ class EwaldMeshSum:
     def __init__(self, box, tol: float, xi: float | None = None, *, n_src_hint: int = 1000,
                  n_tgt_hint: int = 1000, support: int | None = None, over: float | None = None,
                  parts: tuple | None = None, fixed_sources: bool = False,
-                 max_grid: float | None = None):
+                 max_grid: float | None = None, window: str | None = None):
         """Choose xi (cost model for the hinted sizes), rc, kc, grid and window for tol; precompute k-space weights.
 
         support, over and parts override the window support P, the grid oversampling and
         the (real, wave, window) shares of tol (calibration and benchmarks only).
         fixed_sources=True: tune for prepare() / evaluate_prepared (spreading and FFTs
         paid once: small rc, fine grid, capped at max_grid nodes, default 2^21 = 50 MB of
-        velocity grid; else 2^27).
+        velocity grid; else 2^27). window: "es" or "gaussian" (None: ewald.WINDOW).
         """
         t0 = time.perf_counter()
         if not (0 < tol < 1):
@@ -501,7 +520,7 @@ class EwaldMeshSum:
         if max_grid is None:
             max_grid = 2 ** 21 if fixed_sources else 2 ** 27
         p = mesh_params(self.box, tol, xi, int(n_src_hint), int(n_tgt_hint), support, over, parts,
-                         None, bool(fixed_sources), float(max_grid))
+                         None, bool(fixed_sources), float(max_grid), window or WINDOW)
         self.params = p
         L = self.box
         V = float(np.prod(L))
@@ -516,11 +535,20 @@ class EwaldMeshSum:
         keep = (k2 > 0) & (k2 < p.kc ** 2)
         k2s = np.where(keep, k2, 1.0)
         u = k2s / (4 * p.xi ** 2)
-        cg = (p.a / math.pi) ** 1.5
         h3 = V / float(np.prod(n))
-        # Jhat^II e^{+k^2/(2a)}: the two Gaussian windows supply exp(-k^2/(2a)) of exp(-u)
-        w = 8 * math.pi / k2s * (1 + u + 2 * u * u) * np.exp(-u + k2s / (2 * p.a))
-        self._wk = np.ascontiguousarray(np.where(keep, h3 * cg * cg * w, 0.0))
+        if p.window == "es":
+            # h^3 Jhat^II(k) / phi_hat(k)^2, phi_hat = prod_d R_d psi_hat(k_d R_d), R_d = P h_d / 2
+            R = 0.5 * p.support * self._h
+            ph = (R[0] * es_hat(kx * R[0], p.beta))[:, None, None] \
+                * (R[1] * es_hat(ky * R[1], p.beta))[None, :, None] \
+                * (R[2] * es_hat(kz * R[2], p.beta))[None, None, :]
+            w = 8 * math.pi / k2s * (1 + u + 2 * u * u) * np.exp(-u) / np.where(keep, ph * ph, 1.0)
+            self._wk = np.ascontiguousarray(np.where(keep, h3 * w, 0.0))
+        else:
+            cg = (p.a / math.pi) ** 1.5
+            # Jhat^II e^{+k^2/(2a)}: the two Gaussian windows supply exp(-k^2/(2a)) of exp(-u)
+            w = 8 * math.pi / k2s * (1 + u + 2 * u * u) * np.exp(-u + k2s / (2 * p.a))
+            self._wk = np.ascontiguousarray(np.where(keep, h3 * cg * cg * w, 0.0))
         self._kx, self._ky, self._kz = kx, ky, kz
         # diagonal of the mesh part at r = 0, (1/V) sum_{0<|k|<kc} Jhat^II(k) (cancels coincident pairs)
         self._d0 = _wave_diag0(L, p.xi, p.kc)
@@ -589,7 +617,7 @@ class EwaldMeshSum:
         ss = sw[order]
         start = np.empty((len(sw), 3), dtype=np.int64)
         w = np.empty((len(sw), 3, P))
-        _window_kernel(sw, self._h, n, self.params.a, start, w)
+        self._weights(sw, start, w)
         morder = np.argsort(start[:, 0], kind="stable")
         start = np.ascontiguousarray(start[morder])
         w = np.ascontiguousarray(w[morder])
@@ -675,6 +703,14 @@ class EwaldMeshSum:
                              "gather_s": t3 - t2, "mesh_s": t3 - t2, "total_s": time.perf_counter() - t0}
         return out
 
+    def _weights(self, pts: np.ndarray, start: np.ndarray, w: np.ndarray) -> None:
+        """Fill start (N,3) and w (N,3,P) with the window's first nodes and weights at wrapped points pts (N,3)."""
+        p = self.params
+        if p.window == "es":
+            _es_window_kernel(pts, self._h, self._n, p.beta, start, w)
+        else:
+            _window_kernel(pts, self._h, self._n, p.a, start, w)
+
     def _real(self, pl: "_SourcePlan", Fr: np.ndarray, tw: np.ndarray, s: np.ndarray, out: np.ndarray) -> None:
         """Write the real-space sum at wrapped targets tw into out (forces Fr in the plan's cell order)."""
         p = self.params
@@ -706,7 +742,7 @@ class EwaldMeshSum:
         P = self.params.support
         tstart = np.empty((len(tw), 3), dtype=np.int64)
         tw_w = np.empty((len(tw), 3, P))
-        _window_kernel(tw, self._h, self._n, self.params.a, tstart, tw_w)
+        self._weights(tw, tstart, tw_w)
         out = np.empty((len(tw), 3))
         _gather_kernel(tstart, tw_w, grid, out)
         if np.any(s >= 0):

@@ -164,10 +164,11 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
         if not on_root(solver):
             progress = lambda msg: None  # noqa: E731 - one voice under mpiexec
         green = solver.green
-        sums = PointSums(green, tol)
+        win = solver.quad.ewald_window
+        sums = PointSums(green, tol, win)
         wtol = solver.quad.wall_sum_tol
         n_q = 3 * solver.mesh.n_elements
-        wallflow = WallFlow(solver.mesh, green, solver.quad, PointSums(green, wtol)(n_q, 1000),
+        wallflow = WallFlow(solver.mesh, green, solver.quad, PointSums(green, wtol, win)(n_q, 1000),
                             local_ratio=solver.quad.wall_local_ratio)
         base = response = None
         if green.periodic:
@@ -175,10 +176,10 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
 
             # the base traction never changes: its grid is spread and transformed once
             base = EwaldMeshSum(green.box, wtol, n_src_hint=n_q, n_tgt_hint=1000,
-                                fixed_sources=True)
+                                fixed_sources=True, window=win)
             # the response to the cells changes every stage, and is a small part of the flow
             response = EwaldMeshSum(green.box, solver.quad.response_sum_tol, n_src_hint=n_q,
-                                    n_tgt_hint=1000)
+                                    n_tgt_hint=1000, window=win)
         t0 = time.perf_counter()
         wallflow.set_base(solver.traction0, base)
         wallflow.response_sum = response
@@ -191,14 +192,15 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
                  f"{solver.quad.response_sum_tol:g})")
     else:
         green = build_green(scene)
-        sums = PointSums(green, tol)
+        sums = PointSums(green, tol, scene.quad.ewald_window)
     blobs = None
     if solver is not None and solver.quad.cell_blob > 0:
         from pbem.cells.blobs import BlobCoupling
 
         blobs = BlobCoupling(solver.mesh, solver.quad.cell_blob * scene.mesh_size, scene.box,
                              solver.quad.cell_reuse * scene.cells.radius)
-    node_sums = PointSums(green, solver.quad.response_sum_tol) if solver is not None else None
+    node_sums = (PointSums(green, solver.quad.response_sum_tol, solver.quad.ewald_window)
+                 if solver is not None else None)
     return solver, CoupledFlow(scene, solver, wallflow, sums, blobs, node_sums)
 
 

@@ -29,12 +29,13 @@ RUN_FILE = "run.h5"
 
 # what a restart may change: the end time, and the step control (a new trajectory from the
 # checkpoint on, recorded in run.h5's `restarts`); anything else is another run
-# (and the memoised near-wall correction's cube, an accuracy knob of the same kind)
+# (and the memoised near-wall correction's cube and the Ewald sums' window, accuracy knobs of
+# the same kind)
 RESTART_MAY_CHANGE = ("time.t_end", "time.dt", "time.scheme", "time.tol", "time.cluster_radius", "time.cluster_radius_max",
                       "time.cluster_margin", "time.cluster_screen", "time.compression_explicit",
                       "time.locate_events", "time.swept_bonds", "time.gain_adapt", "time.local", "time.local_stages",
                       "time.tracer_substeps",
-                      "quadrature.cell_reuse")
+                      "quadrature.cell_reuse", "quadrature.ewald_window")
 
 
 def scene_key(scene: Scene | dict) -> str:

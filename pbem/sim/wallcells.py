@@ -43,8 +43,10 @@ def cache_path(scene: Scene, cache_dir: Path) -> Path:
     """Return the file cache_dir/wallcells-HASH.csv of the scene's A.1 pre-run (the hash of what it depends on)."""
     cs = scene.cells
     key = {k: scene.raw.get(k) for k in ("domain", "ewald", "mesh", "quadrature", "bodies")}
-    # the pre-run's tracers do not memoise the near-wall correction (Integrator.hydro)
-    quad = {k: v for k, v in (key["quadrature"] or {}).items() if k != "cell_reuse"}
+    # the pre-run's tracers do not memoise the near-wall correction (Integrator.hydro); the
+    # window changes its sums within their tolerance only, so the cached (committed) cells of
+    # the Gaussian era stay the initial state of every run
+    quad = {k: v for k, v in (key["quadrature"] or {}).items() if k not in ("cell_reuse", "ewald_window")}
     key["quadrature"] = quad or None
     key["cells"] = {"radius": cs.radius, "influx_rate": cs.influx_rate, "seed": cs.seed,
                     "wall_adherent": cs.wall_adherent}
