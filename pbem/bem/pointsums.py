@@ -19,8 +19,11 @@ Pairs at zero distance:
 EwaldMeshSum is the spectral Ewald method of Lindbo & Tornberg (J. Comput. Phys. 229 (2010)
 8994) applied to Beenakker's (Hasimoto's) split J^E = J^I + J^II: J^I (erfc-screened, real
 space) is summed over pairs closer than rc with a cell list; J^II (smooth, wave space) by
-spreading the forces to a uniform grid with truncated Gaussians, one real FFT per force
-component, a multiplication by the wave-space tensor, and the adjoint (gather) step.
+spreading the forces to a uniform grid with a window of P nodes per axis, one real FFT per
+force component, a multiplication by the wave-space tensor divided by the window's transform
+squared, and the adjoint (gather) step. The window is the exponential of semicircle (ES) of
+Barnett et al. (2019) by default, or Lindbo & Tornberg's truncated Gaussian
+(quadrature.ewald_window; the ES needs ~2/3 of the Gaussian's P at the same tolerance).
 
 Accuracy (the contract of both classes' tol): for random configurations,
 max_p |u_p - u_ref_p| <= tol * max_p |u_ref_p|, u_ref from greens.ewald_direct with tight
@@ -33,7 +36,8 @@ RMS force for random positions:
   * wave space, modes |k| < kc = 2 xi beta:  eps_K^2 = 32 I_K(beta) / (xi V sigma^2)
     (continuum tail integrals of |J^I|_F^2 and |Jhat^II|_F^2; the measured RMS errors of each
     term alone were 1.1-2.6x these in development runs, tol 1e-3..1e-9, both test boxes),
-  * window (Gaussian truncation + aliasing, Lindbo-Tornberg), see _window_choice.
+  * window (aliasing, and the Gaussian's truncation), see ewald._es_window_choice and
+    ewald._window_choice.
 The RMS estimates translate to the max-norm ratio because max err / RMS err and max|u| / RMS|u|
 are both ~3 for random configurations; measured ratios err/(tol max|u|) are 0.1-0.65 over tol
 1e-3..1e-9 (benchmarks/results/cell_sums.txt, part iv). Errors that are coherent at r = 0 and

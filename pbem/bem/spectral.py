@@ -490,7 +490,7 @@ class PreparedSum:
 
 
 class EwaldMeshSum:
-    """Beenakker split J^E = J^I (cell list, r < rc) + J^II (Gaussian spectral Ewald on an FFT grid).
+    """Beenakker split J^E = J^I (cell list, r < rc) + J^II (spectral Ewald on an FFT grid, ES or Gaussian window).
 
     Repeated calls with the same source points (new forces) reuse the per-source work (window
     weights, spreading order, cell list); prepare(src, F) fixes the forces too, after which
