@@ -300,10 +300,10 @@ def _window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
 # exp(-k^2/(4 xi^2)) as for the Gaussian. psi_hat oscillates beyond its main lobe, so the images
 # are bounded by its decreasing envelope. At the same grid it needs ~2/3 of the Gaussian's P
 # (P^3 ~ 1/4: tools/window_probe). The error is estimated as _ES_PREFACTOR (P + 2) exp(-E); the
-# prefactor bounds the measured ratio (benchmarks/cell_sums.py --calibrate-es).
+# prefactor bounds the measured ratio (benchmarks/cell_sums.py --calibrate-window es).
 _ES_BETAS = (1.8, 2.0, 2.2, 2.4, 2.6, 2.8)   # beta / P tried
 _ES_PREFACTOR = 2.0
-_ES_MAX_SUPPORT = 16       # reaches ~1e-12 (benchmarks/cell_sums.py --calibrate-window es)
+_ES_MAX_SUPPORT = 16   # the calibrated P <= 14 and a margin: tol 1e-10 takes P 14-15 in the test boxes
 _ES_ENV: dict = {}
 
 
@@ -377,7 +377,9 @@ def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
     _ES_PREFACTOR (P + 2) exp(-E) <= eps, beta the best of _ES_BETAS P; the search starts at hint.
 
     The error falls with P (more nodes under the same grid), so the search walks down from a
-    hint that meets eps, or up from one that does not. Memoised on its arguments.
+    hint that meets eps, or up from one that does not; when no P does (the deconvolution's
+    rounding grows with P when a given xi is large), the P of the smallest estimate.
+    Memoised on its arguments.
     """
     key = (tuple(float(v) for v in h), float(xi), float(kc), float(eps), support)
     if key in _ES_CHOICE:
@@ -403,9 +405,13 @@ def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
                     break
                 P, best = P - 1, c
         else:
+            top = best
             while P < _ES_MAX_SUPPORT and not ok(best):
                 P += 1
                 best = at(P)
+                top = best if best[2] > top[2] else top
+            if not ok(best):       # none meets eps (a given xi too large): the smallest error
+                best = top
     if len(_ES_CHOICE) > 4096:
         _ES_CHOICE.clear()
     _ES_CHOICE[key] = best
