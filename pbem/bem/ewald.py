@@ -372,14 +372,14 @@ def _es_exponents(P: int, h: np.ndarray, xi: float, kc: float) -> np.ndarray:
 
 
 def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
-                      support: int | None = None, hint: int | None = None) -> tuple[int, float, float]:
+                      support: int | None = None) -> tuple[int, float, float]:
     """Return (P, beta, E): the smallest ES support P <= _ES_MAX_SUPPORT (or the given one) with
-    _ES_PREFACTOR (P + 2) exp(-E) <= eps, beta the best of _ES_BETAS P; the search starts at hint.
+    _ES_PREFACTOR (P + 2) exp(-E) <= eps, beta the best of _ES_BETAS P.
 
-    The error falls with P (more nodes under the same grid), so the search walks down from a
-    hint that meets eps, or up from one that does not; when no P does (the deconvolution's
-    rounding grows with P when a given xi is large), the P of the smallest estimate.
-    Memoised on its arguments.
+    The aliasing falls with P and the deconvolution's rounding grows with it, so the P that
+    meet eps form one range: the search walks down from P = 6 when 6 meets eps, else up;
+    when none from 6 up does (a given xi far too large), the P of the smallest estimate. A pure
+    function of its arguments (memoised): the choice never depends on earlier calls.
     """
     key = (tuple(float(v) for v in h), float(xi), float(kc), float(eps), support)
     if key in _ES_CHOICE:
@@ -396,7 +396,7 @@ def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
     if support is not None:
         best = at(int(support))
     else:
-        P = min(max(int(hint or 6), 3), _ES_MAX_SUPPORT)
+        P = 6
         best = at(P)
         if ok(best):
             while P > 3:
@@ -501,7 +501,6 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
     if window not in WINDOWS:
         raise ValueError(f"window must be one of {WINDOWS}, got {window!r}")
     choose = _es_window_choice if window == "es" else _window_choice
-    hint = [None]          # the ES search starts at the last xi's support
     counter = counts
     L = np.asarray(box, dtype=float)
     V = float(np.prod(L))
@@ -516,9 +515,7 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
         rc = alpha / xi_
         kc = 2 * xi_ * beta
         n = np.array([_grid_size(kc, float(Lk), 0, ov) for Lk in L])
-        P, a, E = (_es_window_choice(L / n, xi_, kc, pw * tol, support, hint[0]) if window == "es"
-                   else _window_choice(L / n, xi_, kc, pw * tol, support))
-        hint[0] = P
+        P, a, E = choose(L / n, xi_, kc, pw * tol, support)
         if np.any(n < P + 2):
             n = np.array([_grid_size(kc, float(Lk), P, ov) for Lk in L])
             P, a, E = choose(L / n, xi_, kc, pw * tol, P)
