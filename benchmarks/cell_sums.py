@@ -108,7 +108,8 @@ def part_i(rng, quick: bool) -> None:
     t_dir = best_time(lambda: direct.evaluate(x, F, x, si), 3)
     p = mesh.params
     print(f"    mesh parameters: xi {p.xi:.4f}, rc {p.rc:.2f}, kc {p.kc:.3f}, grid {p.grid}, "
-          f"oversampling {p.oversampling}, support P {p.support}, m {p.m:.2f}")
+          f"oversampling {p.oversampling}, {p.window} window, support P {p.support}, "
+          + (f"beta {p.beta:.1f}" if p.window == "es" else f"m {p.m:.2f}"))
     print(f"{'method':>44} {'setup s':>8} {'eval s':>8} {'error':>9} {'baseline/eval':>13}")
     rows = [("EwaldMeshSum", t_mesh_setup, t_mesh, rel_err(u_mesh, ref)),
             ("DirectSum (tabulated R, table tol 1e-7)", t_dir_setup, t_dir, rel_err(u_dir, ref)),

@@ -535,7 +535,10 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
         xis = lo * np.geomspace(1.0, 40.0, 49)
     else:
         xis = [float(xi)]
-    best = None
+    def window_est(P, E):
+        return (_ES_PREFACTOR if window == "es" else 1.0) * (P + 2) * math.exp(-E)
+
+    best = short = None    # the cheapest meeting the window's share, and the cheapest of all
     for ov in overs:
         for xi_ in xis:
             s = setup(float(xi_), ov)
@@ -543,8 +546,12 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
             if rc > 0.5 * float(L.min()) or np.prod(np.asarray(n, float)) > max_grid:
                 continue
             c = cost(rc, n, P)
-            if best is None or c < best[0]:
+            if short is None or c < short[0]:
+                short = (c, float(xi_), ov, s)
+            # a grid on which no support meets the window's share is taken only if every grid is
+            if window_est(P, s[7]) <= pw * tol and (best is None or c < best[0]):
                 best = (c, float(xi_), ov, s)
+    best = best or short
     if best is None:
         raise ValueError(f"EwaldMeshSum: no feasible parameters for box {tuple(L)}, tol {tol}, xi {xi} "
                          f"(rc must be <= min(L)/2 and the grid below {max_grid:g} nodes)")
