@@ -109,6 +109,29 @@ def paper_scene(variant: str, tag: str, sets: list[str] = ()):
     return scene
 
 
+def step_sum_cases(variant: str, n_cells: int, tag: str):
+    """Return (box (3,), cell positions (n,3), cases) for the three spectral Ewald sums of a coupled step.
+
+    cases: (name, sources, tol, fixed sources, targets hinted) with the hints build_flow and
+    PointSums give: the walls' response traction at the cells, the base grid (prepared), the
+    cells at the cells; the cells placed as this benchmark places them (rng seed 7, 2a apart).
+    """
+    from pbem.bem.pointsums import point_sum_tol
+    from pbem.bem.solver import build_green, build_mesh
+    from pbem.bem.wallflow import WallFlow
+
+    scene = paper_scene(variant, tag)
+    mesh = build_mesh(scene)
+    q = scene.quad
+    wf = WallFlow(mesh, build_green(scene), q, None, local_ratio=q.wall_local_ratio)
+    src, _ = wf.sources(np.zeros((mesh.n_nodes, 3)))
+    pos, _ = place_cells(scene, n_cells, 0.2, np.random.default_rng(7), 2.0)
+    cases = [("response traction at the cells", src, q.response_sum_tol, False, 1000),
+             ("base grid at the cells", src, q.wall_sum_tol, True, 1000),
+             ("cells at the cells", pos, point_sum_tol(scene), False, len(pos))]
+    return np.array(scene.box), pos, cases
+
+
 def _unit(rng):
     v = rng.standard_normal(3)
     return v / np.linalg.norm(v)

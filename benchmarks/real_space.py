@@ -63,30 +63,15 @@ def main() -> None:
     ap.add_argument("--reps", type=int, default=15)
     args = ap.parse_args()
 
-    from dynamics_step import paper_scene, place_cells
+    from dynamics_step import step_sum_cases
     from pbem.bem import spectral
-    from pbem.bem.pointsums import point_sum_tol
-    from pbem.bem.solver import build_green, build_mesh
-    from pbem.bem.wallflow import WallFlow
 
     other = _other_spectral(Path(args.base).resolve()) if args.base else None
     print(f"# real_space.py {time.strftime('%Y-%m-%d %H:%M')}: {args.cells} cells, median of "
           f"{args.reps} alternating calls; this tree" + (f" against {args.base}" if other else ""))
     rng = np.random.default_rng(7)
     for variant in args.variant.split(","):
-        scene = paper_scene(variant, f"real_space_{variant}")
-        mesh = build_mesh(scene)
-        green = build_green(scene)
-        q = scene.quad
-        wf = WallFlow(mesh, green, q, None, local_ratio=q.wall_local_ratio)
-        src, _ = wf.sources(np.zeros((mesh.n_nodes, 3)))
-        pos, _ = place_cells(scene, args.cells, 0.2, np.random.default_rng(7), 2.0)
-        box = np.array(scene.box)
-        # (name, sources, tol, fixed sources, targets hinted): the hints as build_flow and
-        # PointSums give them
-        cases = [("response traction at the cells", src, q.response_sum_tol, False, 1000),
-                 ("base grid at the cells", src, q.wall_sum_tol, True, 1000),
-                 ("cells at the cells", pos, point_sum_tol(scene), False, len(pos))]
+        box, pos, cases = step_sum_cases(variant, args.cells, f"real_space_{variant}")
         for name, s_pts, tol, fixed, n_tgt in cases:
             F = rng.standard_normal(s_pts.shape)
             mods = [spectral] + ([other] if other else [])
