@@ -33,7 +33,8 @@ def _other_spectral(base: Path):
     """Return the module pbem/bem/spectral.py of the tree at base (with this tree's other modules)."""
     path = base / "pbem" / "bem" / "spectral.py"
     if not path.is_file():
-        sys.exit(f"real_space.py: --base: no {path}")
+        print(f"real_space.py: --base: no {path}", file=sys.stderr)
+        sys.exit(2)
     spec = importlib.util.spec_from_file_location("base_spectral", path)
     mod = importlib.util.module_from_spec(spec)
     sys.modules["base_spectral"] = mod
