@@ -358,10 +358,7 @@ def _es_exponents(P: int, h: np.ndarray, xi: float, kc: float) -> np.ndarray:
     k = np.linspace(0.0, kc, 65)[None, :]
     sk = k * R
     main = at(v, sk)
-    if np.any(main <= 0):                  # kc beyond the main lobe: the deconvolution fails
-        ok = np.all(main > 0, axis=(1, 2))
-    else:
-        ok = np.ones(len(_ES_BETAS), bool)
+    ok = np.all(main > 0, axis=(1, 2))     # else kc lies beyond the main lobe: no deconvolution
     main = np.maximum(main, 1e-300)
     img = at(env, 2 * sn - sk) + at(env, 2 * sn + sk) + at(env, 4 * sn - sk)
     decay = k * k / (4 * xi * xi)
@@ -391,7 +388,7 @@ def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
         return P, _ES_BETAS[j] * P, float(E[j])
 
     def ok(c):
-        return _ES_PREFACTOR * (c[0] + 2) * math.exp(-c[2]) <= eps
+        return _window_estimate("es", c[0], c[2]) <= eps
 
     if support is not None:
         best = at(int(support))
@@ -419,6 +416,11 @@ def _es_window_choice(h: np.ndarray, xi: float, kc: float, eps: float,
 
 
 _ES_CHOICE: dict = {}
+
+
+def _window_estimate(window: str, P: int, E: float) -> float:
+    """Return the window's error estimate / sigma for support P and error exponent E: (P + 2) exp(-E), times _ES_PREFACTOR for the ES."""
+    return (_ES_PREFACTOR if window == "es" else 1.0) * (P + 2) * math.exp(-E)
 
 
 def periodic_rms2_cached(box) -> float:
@@ -535,9 +537,6 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
         xis = lo * np.geomspace(1.0, 40.0, 49)
     else:
         xis = [float(xi)]
-    def window_est(P, E):
-        return (_ES_PREFACTOR if window == "es" else 1.0) * (P + 2) * math.exp(-E)
-
     best = short = None    # the cheapest meeting the window's share, and the cheapest of all
     for ov in overs:
         for xi_ in xis:
@@ -549,7 +548,7 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
             if short is None or c < short[0]:
                 short = (c, float(xi_), ov, s)
             # a grid on which no support meets the window's share is taken only if every grid is
-            if window_est(P, s[7]) <= pw * tol and (best is None or c < best[0]):
+            if _window_estimate(window, P, s[7]) <= pw * tol and (best is None or c < best[0]):
                 best = (c, float(xi_), ov, s)
     best = best or short
     if best is None:
@@ -560,14 +559,15 @@ def mesh_params(box, tol: float, xi: float | None, n_src: int, n_tgt: int,
     er = math.sqrt(4 * math.pi * math.exp(_interp(lir, x, alpha)) / (xi * V * sigma2))
     ek = math.sqrt(32 * math.exp(_interp(lik, x, beta)) / (xi * V * sigma2))
     if window == "es":     # choose's second value is the ES shape beta, not a Gaussian width
-        shape = dict(a=0.0, m=0.0, eta=0.0, beta=float(a), err_window=float(_ES_PREFACTOR * (P + 2) * math.exp(-E)))
+        shape = dict(a=0.0, m=0.0, eta=0.0, beta=float(a))
     else:
         shape = dict(a=float(a), m=float(math.sqrt(2 * a) * P * hmin / 2), eta=float(2 * xi * xi / a),
-                     beta=0.0, err_window=float((P + 2) * math.exp(-E)))
+                     beta=0.0)
     return _MeshParams(box=tuple(float(v) for v in L), tol=float(tol), xi=xi, rc=float(rc),
                        kc=float(kc), grid=n, oversampling=float(ov), support=int(P),
                        sigma=math.sqrt(sigma2), err_real=er, err_wave=ek, cost_model_s=float(c),
-                       n_src_hint=int(n_src), n_tgt_hint=int(n_tgt), window=window, **shape)
+                       n_src_hint=int(n_src), n_tgt_hint=int(n_tgt), window=window,
+                       err_window=float(_window_estimate(window, P, E)), **shape)
 
 
 def _interp(log_i, x, v):

@@ -139,29 +139,14 @@ def _lagrange_coefficients(tab: np.ndarray) -> np.ndarray:
 
 
 @njit(parallel=True, cache=True, error_model="numpy")
-def _window_kernel(pts, h, n, a, start, w):
-    """Fill start (N,3) with each point's first grid index (mod n) and w (N,3,P) with exp(-a d^2).
+def _window_kernel(pts, h, n, es, shape, start, w):
+    """Fill start (N,3) with each point's first grid index (mod n) and w (N,3,P) with its window weights.
 
     pts (N,3) wrapped into [0, L); grid node i of axis d sits at i h_d; the P nodes used are
-    those with (i h_d - x_d)/h_d in (-P/2, P/2].
+    those with (i h_d - x_d)/h_d in (-P/2, P/2], at distance dist from the point. es False:
+    the Gaussian exp(-shape dist^2); es True: the ES window exp(shape (sqrt(1 - z^2) - 1)),
+    z = 2 dist / (P h_d), 0 at |z| >= 1.
     """
-    P = w.shape[2]
-    for p in prange(pts.shape[0]):
-        for d in range(3):
-            x = pts[p, d]
-            i0 = int(math.floor(x / h[d] - 0.5 * P)) + 1
-            for j in range(P):
-                dist = (i0 + j) * h[d] - x
-                w[p, d, j] = math.exp(-a * dist * dist)
-            s = i0 % n[d]
-            if s < 0:
-                s += n[d]
-            start[p, d] = s
-
-
-@njit(parallel=True, cache=True, error_model="numpy")
-def _es_window_kernel(pts, h, n, beta, start, w):
-    """As _window_kernel with the ES window: w (N,3,P) = exp(beta (sqrt(1 - z^2) - 1)), z = 2 d / (P h_d), 0 at |z| >= 1."""
     P = w.shape[2]
     for p in prange(pts.shape[0]):
         for d in range(3):
@@ -169,9 +154,13 @@ def _es_window_kernel(pts, h, n, beta, start, w):
             i0 = int(math.floor(x / h[d] - 0.5 * P)) + 1
             inv = 2.0 / (P * h[d])
             for j in range(P):
-                z = ((i0 + j) * h[d] - x) * inv
-                t = 1.0 - z * z
-                w[p, d, j] = math.exp(beta * (math.sqrt(t) - 1.0)) if t > 0.0 else 0.0
+                dist = (i0 + j) * h[d] - x
+                if es:
+                    z = dist * inv
+                    t = 1.0 - z * z
+                    w[p, d, j] = math.exp(shape * (math.sqrt(t) - 1.0)) if t > 0.0 else 0.0
+                else:
+                    w[p, d, j] = math.exp(-shape * dist * dist)
             s = i0 % n[d]
             if s < 0:
                 s += n[d]
@@ -706,10 +695,8 @@ class EwaldMeshSum:
     def _weights(self, pts: np.ndarray, start: np.ndarray, w: np.ndarray) -> None:
         """Fill start (N,3) and w (N,3,P) with the window's first nodes and weights at wrapped points pts (N,3)."""
         p = self.params
-        if p.window == "es":
-            _es_window_kernel(pts, self._h, self._n, p.beta, start, w)
-        else:
-            _window_kernel(pts, self._h, self._n, p.a, start, w)
+        es = p.window == "es"
+        _window_kernel(pts, self._h, self._n, es, p.beta if es else p.a, start, w)
 
     def _real(self, pl: "_SourcePlan", Fr: np.ndarray, tw: np.ndarray, s: np.ndarray, out: np.ndarray) -> None:
         """Write the real-space sum at wrapped targets tw into out (forces Fr in the plan's cell order)."""
