@@ -485,6 +485,13 @@ class TestSweptBonds:
         want = (np.linalg.norm(d1, axis=1) > 3.0) & (C.closest_approach(d0, d1) < 3.0)
         assert want.sum() > 20
         assert got == set(zip(i[want].tolist(), j[want].tolist()))
+        # only the pairs with an end among a few cells wanted (fewer than the fast ones): those
+        # all found, and nothing that is not a swept pair
+        among = rng.random(n) < 0.1
+        assert 0 < among.sum() < fast.sum()
+        some = {tuple(p) for p in C.swept_pairs(pos, disp, 3.0, box, among=among)}
+        mine = want & (among[i] | among[j])
+        assert mine.sum() > 5 and set(zip(i[mine].tolist(), j[mine].tolist())) <= some <= got
 
     @pytest.mark.parametrize("swept", [False, True])
     def test_a_grazing_pass_bonds_at_any_step_when_swept(self, swept):

@@ -422,3 +422,14 @@ def test_local_rows_are_the_correction_at_the_cube_centre(periodic_case):
     grad = max(np.abs(wf.local_correction(z + d * e, f0 + fc) - exact).max() / d for e in np.eye(3))
     err = np.abs(u3 - exact).max()
     assert 0 < err < 1.5 * 0.87 * reuse * grad * np.sqrt(3)
+    zz = z
+    # the pool made of the live rows alone: most points move (a few kept), then all of them
+    for moved in (zz.copy(), None):
+        w = zz + 5 * reuse if moved is None else moved
+        if moved is not None:
+            w[3:] += 5 * reuse
+        uw, _ = rows.correction(keys[keep], w, fc)
+        cw = (np.floor(w / reuse) + 0.5) * reuse
+        assert np.abs(uw - wf.local_correction(cw, f0 + fc)).max() < 1e-12 * scale
+        assert len(rows.memo.rnode) == rows.memo.size.sum()  # no stale rows left
+        zz = w

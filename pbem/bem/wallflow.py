@@ -348,15 +348,29 @@ class CubeRows:
         start = np.empty(len(k), np.int64)
         size = np.empty(len(k), np.int64)
         start[hit], size[hit] = self.start[at[hit]], self.size[at[hit]]
-        start[miss], size[miss] = len(self.rnode) + nptr[:-1], np.diff(nptr)
-        if len(miss):
-            self.rnode = np.concatenate([self.rnode, nnode])
-            self.racc = np.concatenate([self.racc, nacc])
-        if 2 * int(size.sum()) < len(self.rnode):  # over half the pool is stale: compact it
+        start[miss], size[miss] = nptr[:-1], np.diff(nptr)  # in the new rows, for now
+        n_old = len(self.rnode)
+        if 2 * int(size.sum()) < n_old + len(nnode):
+            # over half the pool would be stale: make it the live rows alone, in key order,
+            # without first appending the new rows (when every key moved: the new rows as built)
             ptr = np.zeros(len(k) + 1, np.int64)
             np.cumsum(size, out=ptr[1:])
-            take = np.repeat(start - ptr[:-1], size) + np.arange(ptr[-1])
-            self.rnode, self.racc, start = self.rnode[take], self.racc[take], ptr[:-1].copy()
+            if len(miss) == len(k):
+                self.rnode, self.racc = nnode, nacc
+            else:
+                old = np.repeat(hit, size)
+                take = np.repeat(start - ptr[:-1], size) + np.arange(ptr[-1])
+                rnode = np.empty(ptr[-1], np.int64)
+                racc = np.empty((ptr[-1], 6))
+                rnode[old], racc[old] = self.rnode[take[old]], self.racc[take[old]]
+                rnode[~old], racc[~old] = nnode[take[~old]], nacc[take[~old]]
+                self.rnode, self.racc = rnode, racc
+            start = ptr[:-1].copy()
+        else:
+            start[miss] += n_old
+            if len(miss):
+                self.rnode = np.concatenate([self.rnode, nnode])
+                self.racc = np.concatenate([self.racc, nacc])
         self.keys, self.cube, self.extras = k, c, tuple(extras)
         self.start, self.size = start, size
         return order, self.extras, start, size

@@ -234,7 +234,9 @@ def new_bonds(cells: CellSet, bonds: BondSet, r_ad: float, box,
     """
     p = candidate_pairs(cells.pos, r_ad, box)
     if disp is not None:
-        p = np.unique(np.concatenate([p, swept_pairs(cells.pos, disp, r_ad, box)]), axis=0)
+        # under every rule of may_bond a pair that bonds has an end that is not free
+        p = np.unique(np.concatenate([p, swept_pairs(cells.pos, disp, r_ad, box,
+                                                     among=cells.state != FREE)]), axis=0)
     if len(p) == 0:
         return np.zeros((0, 2), np.int64), np.zeros(0)
     c = recruiters(cells, bonds, pairs)
@@ -257,14 +259,16 @@ def closest_approach(d0: np.ndarray, d1: np.ndarray) -> np.ndarray:
 
 
 def swept_pairs(pos: np.ndarray, disp: np.ndarray, r_ad: float, box,
-                slow: float = 0.25) -> np.ndarray:
+                slow: float = 0.25, among: np.ndarray | None = None) -> np.ndarray:
     """Return the row pairs (p, 2) beyond r_ad now whose straight paths over the step came within it.
 
     pos (n, 3) are the step's end positions and disp (n, 3) each cell's displacement over it,
     so a pair's separation went linearly from d1 - (disp_j - disp_i) to d1. The candidates
     are found about the paths' midpoints m: a pair's least distance is at least |m_j - m_i|
     - (h_i + h_j), h the half displacements; cells with h <= slow (a) among themselves within
-    r_ad + 2 slow, each faster cell against all within r_ad + h_i + max h.
+    r_ad + 2 slow, each faster cell against all within r_ad + h_i + max h. among (n,) bool:
+    only the pairs with at least one end in it are wanted (others may be returned too); the
+    second search then starts from those cells when they are fewer than the fast ones.
     """
     n = len(pos)
     if n < 2:
@@ -273,6 +277,9 @@ def swept_pairs(pos: np.ndarray, disp: np.ndarray, r_ad: float, box,
     mid = pos - 0.5 * disp
     p = [candidate_pairs(mid, r_ad + 2.0 * slow, box)]
     fast = np.flatnonzero(h > slow)
+    if among is not None and len(fast) and among.sum() < len(fast):
+        # a wanted pair with a fast end has an end in among, within r_ad + h_i + max h of it
+        fast = np.flatnonzero(among)
     if len(fast):
         tree, q = cell_tree(mid, r_ad + 4.0 * float(h.max()), box)
         hits = tree.query_ball_point(q[fast], r_ad + h[fast] + float(h.max()))
