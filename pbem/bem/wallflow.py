@@ -93,24 +93,30 @@ _NO_ROWS = (np.zeros(1, np.int64), np.zeros(0, np.int64), np.zeros((0, 6)))  # _
 
 # --------------------------------------------------------------------------- numba cores
 @njit(cache=True)
-def _cell_range(x, k, periodic, box, lo, csize, ncell, reach, out):
+def _cell_range(x, k, periodic, box, lo, csize, ncell, reach, out, gap):
     """Write the cell indices along axis k to visit for target coordinate x into out; return count.
 
     Periodic: the 2 reach + 1 cells around x's cell, wrapped (all ncell cells when that many
     would repeat one). Free space: those cells clipped to [0, ncell); none if x is beyond.
+    gap[i] receives the distance along k from x to cell out[i]'s nearest image (0 when all
+    cells are visited, where the image is not tracked).
     """
     n = ncell[k]
+    h = csize[k]
     if periodic:
         if 2 * reach[k] + 1 >= n:
             for i in range(n):
                 out[i] = i
+                gap[i] = 0.0
             return n
         xw = x - box[k] * math.floor(x / box[k])
-        c = min(max(int(xw / csize[k]), 0), n - 1)
+        c = min(max(int(xw / h), 0), n - 1)
         for i in range(2 * reach[k] + 1):
-            out[i] = (c - reach[k] + i) % n
+            j = c - reach[k] + i  # unwrapped: the image within reach of xw
+            out[i] = j % n
+            gap[i] = max(0.0, j * h - xw, xw - (j + 1) * h)
         return 2 * reach[k] + 1
-    u = (x - lo[k]) / csize[k]
+    u = (x - lo[k]) / h
     u = min(max(u, -1e9), 1e9)  # far-away targets: no overflow in the cast
     c = int(math.floor(u))
     a = max(c - reach[k], 0)
@@ -118,6 +124,7 @@ def _cell_range(x, k, periodic, box, lo, csize, ncell, reach, out):
     cnt = 0
     for i in range(a, b + 1):
         out[cnt] = i
+        gap[cnt] = max(0.0, lo[k] + i * h - x, x - (lo[k] + (i + 1) * h))
         cnt += 1
     return cnt
 
@@ -190,6 +197,12 @@ def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts
     """
     ny = ncell[1]
     nz = ncell[2]
+    # no element of a cell whose box lies this far from the target is local (its centroid is in
+    # the box; local2 * diam^2 <= r2 for every element); the margin covers rounding
+    r2 = 0.0
+    for e in range(diam2.shape[0]):
+        r2 = max(r2, local2 * diam2[e])
+    r2 *= 1.0 + 1e-9
     for p in prange(points.shape[0]):
         x = np.empty(3)
         xs = np.empty(3)
@@ -199,11 +212,14 @@ def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts
         ri = np.empty(max(ncell[0], 2 * reach[0] + 1), dtype=np.int64)
         rj = np.empty(max(ncell[1], 2 * reach[1] + 1), dtype=np.int64)
         rk = np.empty(max(ncell[2], 2 * reach[2] + 1), dtype=np.int64)
+        gi = np.empty(ri.shape[0])
+        gj = np.empty(rj.shape[0])
+        gk = np.empty(rk.shape[0])
         for k in range(3):
             x[k] = points[p, k]
-        ni = _cell_range(x[0], 0, periodic, box, lo, csize, ncell, reach, ri)
-        nj = _cell_range(x[1], 1, periodic, box, lo, csize, ncell, reach, rj)
-        nk = _cell_range(x[2], 2, periodic, box, lo, csize, ncell, reach, rk)
+        ni = _cell_range(x[0], 0, periodic, box, lo, csize, ncell, reach, ri, gi)
+        nj = _cell_range(x[1], 1, periodic, box, lo, csize, ncell, reach, rj, gj)
+        nk = _cell_range(x[2], 2, periodic, box, lo, csize, ncell, reach, rk, gk)
         ux = 0.0
         uy = 0.0
         uz = 0.0
@@ -211,8 +227,16 @@ def _local_velocity(points, cstart, celems, lo, csize, ncell, reach, tris, verts
         sq = -1
         nq = far_w.shape[0]
         for a in range(ni):
+            ga = gi[a] * gi[a]
+            if ga >= r2:
+                continue
             for b in range(nj):
+                gab = ga + gj[b] * gj[b]
+                if gab >= r2:
+                    continue
                 for c in range(nk):
+                    if gab + gk[c] * gk[c] >= r2:
+                        continue
                     cell = (ri[a] * ny + rj[b]) * nz + rk[c]
                     for kk in range(cstart[cell], cstart[cell + 1]):
                         e = celems[kk]
