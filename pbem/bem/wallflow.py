@@ -375,21 +375,20 @@ class CubeRows:
         start[miss], size[miss] = nptr[:-1], np.diff(nptr)  # in the new rows, for now
         n_old = len(self.rnode)
         if 2 * int(size.sum()) < n_old + len(nnode):
-            # over half the pool would be stale: make it the live rows alone, in key order,
-            # without first appending the new rows (when every key moved: the new rows as built)
-            ptr = np.zeros(len(k) + 1, np.int64)
-            np.cumsum(size, out=ptr[1:])
-            if len(miss) == len(k):
-                self.rnode, self.racc = nnode, nacc
+            # over half the pool would be stale: make it the kept keys' rows, gathered, then the
+            # new rows as built (a key's rows stay in their order; where they sit is free)
+            kept = np.flatnonzero(hit)
+            hsize = size[kept]
+            hptr = np.zeros(len(kept) + 1, np.int64)
+            np.cumsum(hsize, out=hptr[1:])
+            if len(kept):
+                take = np.repeat(start[kept] - hptr[:-1], hsize) + np.arange(hptr[-1])
+                self.rnode = np.concatenate([self.rnode[take], nnode])
+                self.racc = np.concatenate([self.racc[take], nacc])
             else:
-                old = np.repeat(hit, size)
-                take = np.repeat(start - ptr[:-1], size) + np.arange(ptr[-1])
-                rnode = np.empty(ptr[-1], np.int64)
-                racc = np.empty((ptr[-1], 6))
-                rnode[old], racc[old] = self.rnode[take[old]], self.racc[take[old]]
-                rnode[~old], racc[~old] = nnode[take[~old]], nacc[take[~old]]
-                self.rnode, self.racc = rnode, racc
-            start = ptr[:-1].copy()
+                self.rnode, self.racc = nnode, nacc
+            start[kept] = hptr[:-1]
+            start[miss] += hptr[-1]
         else:
             start[miss] += n_old
             if len(miss):
