@@ -276,14 +276,15 @@ def swept_pairs(pos: np.ndarray, disp: np.ndarray, r_ad: float, box,
     h = 0.5 * np.sqrt(np.einsum("ij,ij->i", disp, disp))
     mid = pos - 0.5 * disp
     p = [candidate_pairs(mid, r_ad + 2.0 * slow, box)]
-    fast = np.flatnonzero(h > slow)
-    if among is not None and len(fast) and among.sum() < len(fast):
-        # a wanted pair with a fast end has an end in among, within r_ad + h_i + max h of it
-        fast = np.flatnonzero(among)
-    if len(fast):
+    seek = np.flatnonzero(h > slow)  # the cells the second search starts from: the fast ones
+    if among is not None and len(seek) and among.sum() < len(seek):
+        # or those in among: a wanted pair with a fast end has an end there, within
+        # r_ad + h_i + max h of the other
+        seek = np.flatnonzero(among)
+    if len(seek):
         tree, q = cell_tree(mid, r_ad + 4.0 * float(h.max()), box)
-        hits = tree.query_ball_point(q[fast], r_ad + h[fast] + float(h.max()))
-        i = np.repeat(fast, [len(x) for x in hits])
+        hits = tree.query_ball_point(q[seek], r_ad + h[seek] + float(h.max()))
+        i = np.repeat(seek, [len(x) for x in hits])
         j = np.concatenate([np.asarray(x, np.int64) for x in hits]) if len(i) else np.zeros(0, np.int64)
         f = np.column_stack([np.minimum(i, j), np.maximum(i, j)])
         p.append(f[f[:, 0] != f[:, 1]])
