@@ -31,11 +31,13 @@ build = CF.build_flow
 def build_at_xi(*a, **k):
     solver, flow = build(*a, **k)
     wf = flow.wallflow
-    old = wf.response_sum
-    if xi is not None:  # the same sum as build_flow's, at this xi
-        wf.response_sum = spectral.EwaldMeshSum(old.box, old.params.tol, xi,
-                                                n_src_hint=old.params.n_src_hint,
-                                                n_tgt_hint=old.params.n_tgt_hint)
+    old = wf.response_sum   # a PointSums: one sum per size class of the cells
+    if xi is None:
+        print(f"response sum: tol {{old.tol:g}}, xi by the cost model per size class of the cells")
+        return solver, flow
+    # one sum at this xi for every size class
+    wf.response_sum = spectral.EwaldMeshSum(old.green.box, old.tol, xi, n_src_hint=wf.n_sources,
+                                            window=old.window)
     p = wf.response_sum.params
     print(f"response sum: tol {{p.tol:g}}, xi {{p.xi:.3g}}, rc {{p.rc:.3g}}, grid {{p.grid}}, support {{p.support}}")
     return solver, flow

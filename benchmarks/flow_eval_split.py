@@ -66,7 +66,7 @@ def main() -> None:
         ms = lambda d: {k: round(v * 1e3, 1) for k, v in d.items() if isinstance(v, float)}  # noqa: E731
         print(f"targets {len(pos)}, carriers {len(src)}: {total * 1e3:.0f} ms", ms(flow.timers))
         print("  far part:", {k: ms(wf.last)[k] for k in ("base_s", "response_s") if k in wf.last},
-              "response sum:", ms(getattr(wf.response_sum, "last_timings", {})),
+              "response sum:", ms(getattr(wf.last_response_sum, "last_timings", {})),
               "base grid:", ms(getattr(wf.base_sum, "last_timings", {})))
     solver.destroy()
 

@@ -44,7 +44,6 @@ def main() -> None:
 
     from pbem.cells import model as C
     from pbem.bem.petsc import init_petsc
-    from pbem.bem.spectral import EwaldMeshSum
     from pbem.bem.pointsums import PointSums
     from pbem.cells.flow import build_flow
 
@@ -71,7 +70,7 @@ def main() -> None:
         n_q = wf.n_sources
         rows = []
         for tol in [float(v) for v in args.tols.split(",")]:
-            wf.response_sum = EwaldMeshSum(solver.green.box, tol, n_src_hint=n_q, n_tgt_hint=1000)
+            wf.response_sum = PointSums(solver.green, tol)  # as build_flow: per size class
             flow.node_sums = PointSums(solver.green, tol)
             v0 = flow.velocity(tgt, src, 0.0 * F, self_index)
             ts = []

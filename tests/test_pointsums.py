@@ -324,6 +324,49 @@ def test_source_cache_and_prepare_are_bit_identical():
         fresh.evaluate_prepared(prep, tgt)
 
 
+def test_prepare_linear_is_prepare_of_the_mapped_forces():
+    """prepare_linear(src, W, f) == prepare(src, W @ f) to rounding (self pairs included) for a sparse W
+    of three nodes per source (the wall's far rule), both windows; the node map is built once per W
+    and source set; its bits do not depend on the thread count; it meets tol against the direct sum."""
+    import scipy.sparse as sps
+
+    box = PAPER_BOX
+    rng = np.random.default_rng(31)
+    nodes = rng.uniform(-0.5, 1.5, (400, 3)) * np.asarray(box)
+    tri = np.stack([rng.permutation(400) for _ in range(3)], axis=1)[:300]    # 300 "elements"
+    bary = np.array([[2 / 3, 1 / 6, 1 / 6], [1 / 6, 2 / 3, 1 / 6], [1 / 6, 1 / 6, 2 / 3]])
+    # three sources per element near its first node, W rows interpolating the element's nodes
+    src = (nodes[tri[:, 0]][:, None, :] + rng.normal(scale=0.8, size=(300, 3, 3))).reshape(-1, 3)
+    rows = np.repeat(np.arange(900), 3)
+    cols = np.repeat(tri, 3, axis=0).reshape(-1)
+    W = sps.csr_matrix((np.tile(bary, (300, 1)).reshape(-1) * 0.7, (rows, cols)), shape=(900, 400))
+    f = rng.normal(size=(400, 3))
+    tgt = rng.uniform(-1.0, 2.0, (200, 3)) * np.asarray(box)
+    si = np.full(200, -1)
+    si[:30] = np.arange(0, 90, 3)
+    tgt[:30] = src[si[:30]]
+    for window in ("es", "gaussian"):
+        m = ps.EwaldMeshSum(box, 1e-4, n_src_hint=900, n_tgt_hint=200, window=window)
+        a = m.prepare(src, W @ f).evaluate(tgt, si)
+        b = m.prepare_linear(src, W, f).evaluate(tgt, si)
+        assert _err(b, a) < 1e-13, f"{window}: prepare_linear differs from prepare by {_err(b, a):.1e}"
+        nm = m.node_map(src, W)
+        assert m.node_map(src.copy(), W) is nm                  # kept for this W and source set
+        assert m.node_map(src, W.copy()) is not nm              # another W: a new map
+        threads = numba.get_num_threads()
+        try:
+            numba.set_num_threads(1)
+            c = m.prepare_linear(src, W, f).evaluate(tgt, si)
+        finally:
+            numba.set_num_threads(threads)
+        assert np.array_equal(b, m.prepare_linear(src, W, f).evaluate(tgt, si))
+        assert np.array_equal(b, c), f"{window}: the node map's bits depend on the thread count"
+    ref = _ref(src, W @ f, tgt[30:], box)
+    assert _err(m.prepare_linear(src, W, f).evaluate(tgt[30:]), ref) <= 1e-4
+    with pytest.raises(ValueError, match="W"):
+        m.prepare_linear(src, W, f[:-1])
+
+
 def test_fixed_sources_parameters_meet_tol():
     """fixed_sources=True (finer grid, shorter rc, grid capped) still meets tol; prepared == evaluate."""
     box, tol = PAPER_BOX, 1e-5

@@ -374,6 +374,11 @@ def test_velocity_with_base_is_velocity_of_the_sum(periodic_case, free_case):
         err = np.abs(wf.velocity_with_base(x, fc) - u).max()
         assert err < 2 * tol * far_c, f"response tol {tol:g}: error {err / far_c:.2e} of fc's far field"
         assert err > 1e-9 * scale  # the loose sum is in use
+    # per size class of the targets (build_flow's response sum): the class's sum, within its tol
+    wf.response_sum = pointsums.PointSums(g, 1e-3)
+    err = np.abs(wf.velocity_with_base(x, fc) - u).max()
+    assert wf.last_response_sum is wf.response_sum(wf.n_sources, len(x))
+    assert 1e-9 * scale < err < 2e-3 * far_c, f"per class: error {err / far_c:.2e} of fc's far field"
     mf, gf, ff = free_case  # no prepare(): the base falls back to the point sum
     wfr = WallFlow(mf, gf, QUAD, RefSum(gf))
     xf = shell_points(mf, (0, 0, 0), 1.0, 3, dists=(0.05, 1.0))

@@ -227,6 +227,28 @@ def _spread_kernel(start, w, F, bucket, plane_order, grid):
 
 
 @njit(parallel=True, cache=True)
+def _map_spread_kernel(indptr, indices, data, f, grid):
+    """Fill grid (3,nx,ny,nz) with the node map's rows applied to f (N,3): row r of (indptr, indices, data) is grid node r.
+
+    Each node's sum runs over its row in stored order, so the bits do not depend on the threads.
+    """
+    g = grid.reshape(3, -1)
+    for r in prange(indptr.shape[0] - 1):
+        a0 = 0.0
+        a1 = 0.0
+        a2 = 0.0
+        for k in range(indptr[r], indptr[r + 1]):
+            j = indices[k]
+            d = data[k]
+            a0 += d * f[j, 0]
+            a1 += d * f[j, 1]
+            a2 += d * f[j, 2]
+        g[0, r] = a0
+        g[1, r] = a1
+        g[2, r] = a2
+
+
+@njit(parallel=True, cache=True)
 def _gather_kernel(start, w, grid, out):
     """Fill out (N,3) with sum over the P^3 window nodes of w_x w_y w_z grid[:, node] (grid (3,nx,ny,nz))."""
     nx = grid.shape[1]
@@ -462,6 +484,18 @@ class _SourcePlan:
 
 
 @dataclass(eq=False)
+class _NodeMap:
+    """EwaldMeshSum.prepare_linear's map from node values to the spread grid: (grid nodes x N) CSR, S W."""
+
+    plan: _SourcePlan
+    W: object              # the caller's (M x N) matrix, the cache key (by identity)
+    Wo: object             # W's rows in the plan's cell-list order (CSR): Fr = Wo @ f
+    indptr: np.ndarray     # CSR of S W: row = flat grid node, column = node of f
+    indices: np.ndarray
+    data: np.ndarray
+
+
+@dataclass(eq=False)
 class PreparedSum:
     """EwaldMeshSum.prepare(src, F): fixed sources and forces with their velocity grid (see evaluate_prepared)."""
 
@@ -564,6 +598,7 @@ class EwaldMeshSum:
         self._plane_order = np.ascontiguousarray(
             np.argsort(np.arange(n[0]) % 16, kind="stable").astype(np.int64))
         self._plans: list = []
+        self._maps: list = []
         self.cache_hits = 0
         self._spread_time = 0.0
         self.setup_time = time.perf_counter() - t0
@@ -669,6 +704,70 @@ class EwaldMeshSum:
         prep.setup_s = time.perf_counter() - t0
         return prep
 
+    def prepare_linear(self, src, W, f) -> "PreparedSum":
+        """Return prepare(src, W @ f) for a fixed (M x N) sparse W and node values f (N,3), spread by S W.
+
+        The product of the window matrix S (grid nodes x M) with W is built once per (src, W)
+        (node_map) and applied to f in place of spreading the M sources: the wall's far-rule
+        sources are M = 3-6 per element but only N nodes carry the traction, and a node's
+        windows overlap (S W has 0.3-0.4 of S's entries on the paper's meshes). Equal to
+        prepare(src, W @ f) to rounding (not bit for bit); the bits do not depend on threads.
+        """
+        t0 = time.perf_counter()
+        src = _points(src, "src")
+        f = _points(f, "f")
+        if W.shape != (len(src), len(f)):
+            raise ValueError(f"W {W.shape} must be (len(src), len(f)) = ({len(src)}, {len(f)})")
+        nm = self.node_map(src, W)
+        pl = nm.plan
+        F = np.ascontiguousarray(W @ f)
+        t1 = time.perf_counter()
+        grid = np.empty((3,) + tuple(int(v) for v in self._n))
+        if len(src):
+            _map_spread_kernel(nm.indptr, nm.indices, nm.data, f, grid)
+        else:
+            grid[:] = 0.0
+        self._spread_time = time.perf_counter() - t1
+        grid = self._fft_part(grid) if len(src) else grid
+        prep = PreparedSum(owner=self, plan=pl, F=F, Fr=np.ascontiguousarray(nm.Wo @ f), grid=grid,
+                           mean=self._tau * F.sum(axis=0) / float(np.prod(self.box)), setup_s=0.0)
+        prep.setup_s = time.perf_counter() - t0
+        return prep
+
+    def node_map(self, src, W) -> "_NodeMap":
+        """Return the (grid nodes x N) map S W of prepare_linear for sources src (M,3), W (M x N): cached.
+
+        Kept for the most recent W (by identity: W must not change after the first call) on
+        the most recent source set; ~12 bytes per entry, N (P + element star / h)^3 entries.
+        """
+        pl = self._plan(_points(src, "src"))
+        for nm in self._maps:
+            if nm.W is W and nm.plan is pl:
+                return nm
+        import scipy.sparse as sps
+
+        P = self.params.support
+        n = self._n
+        M = len(pl.start)
+        j = np.arange(P)
+        st, w = pl.start, pl.w                 # spreading order (pl.morder)
+        ix = (st[:, 0, None] + j) % n[0]
+        iy = (st[:, 1, None] + j) % n[1]
+        iz = (st[:, 2, None] + j) % n[2]
+        node = ((ix[:, :, None, None] * n[1] + iy[:, None, :, None]) * n[2]
+                + iz[:, None, None, :]).reshape(M, -1)
+        ww = (w[:, 0, :, None, None] * w[:, 1, None, :, None] * w[:, 2, None, None, :]).reshape(M, -1)
+        S = sps.csr_matrix((ww.ravel(), node.ravel(), np.arange(0, M * P ** 3 + 1, P ** 3)),
+                           shape=(M, int(np.prod(n))))
+        del ww, node
+        Wc = sps.csr_matrix(W)
+        C = (S.T.tocsr() @ Wc[pl.morder]).tocsr()
+        C.sort_indices()
+        nm = _NodeMap(plan=pl, W=W, Wo=Wc[pl.order].tocsr(), indptr=C.indptr.astype(np.int64),
+                      indices=C.indices.astype(np.int32), data=np.ascontiguousarray(C.data))
+        self._maps = [nm]
+        return nm
+
     def evaluate_prepared(self, prep: "PreparedSum", tgt, self_index=None) -> np.ndarray:
         """Return evaluate(src, F, tgt, self_index) for prep = prepare(src, F): real space + gather only."""
         if prep.owner is not self:
@@ -712,6 +811,11 @@ class EwaldMeshSum:
         grid = np.zeros((3, int(n[0]), int(n[1]), int(n[2])))
         _spread_kernel(pl.start, pl.w, Fs, pl.bucket, self._plane_order, grid)
         self._spread_time = time.perf_counter() - t0
+        return self._fft_part(grid)
+
+    def _fft_part(self, grid: np.ndarray) -> np.ndarray:
+        """Return the velocity grid (3,nx,ny,nz) of a spread force grid: FFT, k-space tensor, inverse FFT."""
+        n = self._n
         # pocketfft transforms each grid line alone, so the bits do not depend on how lines are
         # split among threads (tests/test_pointsums.py checks 1, 2 and 3 workers)
         hh = sfft.rfftn(grid, axes=(1, 2, 3), workers=_fft_workers())

@@ -78,7 +78,7 @@ from numba import njit, prange
 from pbem.bem import kernels as _k
 from pbem.bem import quadrature as qd
 from pbem.bem.greens import remainder_eval
-from pbem.bem.pointsums import freeze
+from pbem.bem.pointsums import PointSums, freeze
 
 
 from pbem.numba_cache import drop_stale  # noqa: E402
@@ -492,7 +492,10 @@ class WallFlow:
         self.green = green
         self.quad = quad
         self.point_sum = point_sum
-        self.response_sum = None  # velocity_with_base's default sum for fc (None: point_sum)
+        # velocity_with_base's default sum for fc (None: point_sum): a sum, or a PointSums that
+        # gives one per size class of the targets
+        self.response_sum = None
+        self.last_response_sum = None  # the sum velocity_with_base used last
         self.grading = float(grading)
         self.local_ratio = float(quad.mid_ratio if local_ratio is None else local_ratio)
         if not self.local_ratio >= quad.near_ratio:
@@ -638,10 +641,12 @@ class WallFlow:
         """Return velocity(points, f0 + fc) (P, 3): f0's far part from set_base's grid, fc's by a point sum.
 
         One local correction for f0 + fc (it is linear in f). The far part of the correction
-        traction fc (N, 3) goes through point_sum, else response_sum if set, else this
-        WallFlow's point_sum. It may be looser than the base's: fc's flow is a small part of
-        the velocity (docs/performance.md). keys (P,) (distinct ints naming the points across
-        calls, e.g. cell ids): with self.rows set (LocalRows), the local correction is memoised.
+        traction fc (N, 3) goes through point_sum, else response_sum if set (a PointSums: its
+        sum for this many points), else this WallFlow's point_sum; a mesh sum spreads fc
+        through its node map (prepare_linear). It may be looser than the base's: fc's flow is
+        a small part of the velocity (docs/performance.md). keys (P,) (distinct ints naming
+        the points across calls, e.g. cell ids): with self.rows set (LocalRows), the local
+        correction is memoised.
         keep: a dict that gets fc's far part with its sources fixed ("response",
         pointsums.freeze), for velocity_tracers at other points (same bits).
         """
@@ -655,12 +660,16 @@ class WallFlow:
         t2 = time.perf_counter()
         ps = point_sum if point_sum is not None else self.response_sum
         ps = ps if ps is not None else self.point_sum
+        if isinstance(ps, PointSums):       # one sum per size class of the targets (their real space)
+            ps = ps(self.n_sources, len(pts))
+        self.last_response_sum = ps
+        # a mesh sum spreads fc through its node map (S W) rather than the far-rule sources
+        frozen = (ps.prepare_linear(self._src, self._W, fc) if hasattr(ps, "prepare_linear")
+                  else freeze(ps, self._src, self._W @ fc))
         if keep is not None:
             keep["fc"] = fc
-            keep["response"] = freeze(ps, self._src, self._W @ fc)
-            part = keep["response"].evaluate(pts, s)
-        else:
-            part = ps.evaluate(self._src, self._W @ fc, pts, self_index=s)
+            keep["response"] = frozen
+        part = frozen.evaluate(pts, s)
         far = far + np.asarray(part, dtype=np.float64).reshape(-1, 3)
         t3 = time.perf_counter()
         self.last.update({"sources_s": 0.0, "point_sum_s": t3 - t1, "base_s": t2 - t1,

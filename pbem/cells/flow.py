@@ -177,9 +177,9 @@ def build_flow(scene: Scene, prefix: str = "", progress: Callable[[str], None] |
             # the base traction never changes: its grid is spread and transformed once
             base = EwaldMeshSum(green.box, wtol, n_src_hint=n_q, n_tgt_hint=1000,
                                 fixed_sources=True, window=win)
-            # the response to the cells changes every stage, and is a small part of the flow
-            response = EwaldMeshSum(green.box, solver.quad.response_sum_tol, n_src_hint=n_q,
-                                    n_tgt_hint=1000, window=win)
+            # the response to the cells changes every stage, and is a small part of the flow; its
+            # real space grows with the cells, so its xi is chosen per size class of the cells
+            response = PointSums(green, solver.quad.response_sum_tol, win)
         t0 = time.perf_counter()
         wallflow.set_base(solver.traction0, base)
         wallflow.response_sum = response
