@@ -19,10 +19,7 @@ local element, and the local elements per such cell.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +44,7 @@ def main() -> None:
               file=sys.stderr)
         sys.exit(2)
 
+    from _timing import machine_line, median_ms
     from dynamics_step import paper_scene, place_cells
     from pbem.bem.petsc import init_petsc
     from pbem.bem.wallflow import WallFlow, _NO_ROWS, _local_velocity
@@ -77,23 +75,11 @@ def main() -> None:
             args_ = wf._local_args(pts, f0, np.zeros((len(pts), 3)), nused,
                                    np.full(len(pts), -1, np.int64))
             _local_velocity(*args_, 1, *_NO_ROWS)  # counts only
-            wf.local_correction(pts, f0)  # warm-up
-            ts = []
-            for _ in range(args.reps):
-                t0 = time.perf_counter()
-                u = wf.local_correction(pts, f0)
-                ts.append(time.perf_counter() - t0)
-            return u, 1e3 * float(np.median(ts)), nused
+            t, u = median_ms(lambda: wf.local_correction(pts, f0), args.reps)
+            return u, t, nused
 
         ref, t_ref, _ = run(args.ref)
-        cpu = ""
-        try:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
-                       if ln.startswith("model name"))
-        except (OSError, StopIteration):
-            pass
-        print(f"# near_wall.py  {time.strftime('%Y-%m-%d %H:%M')}  {platform.node()}  "
-              f"{os.cpu_count()} cores  {cpu}")
+        print(machine_line("near_wall.py"))
         print(f"# paper scene, variant {args.variant}: {mesh.n_nodes} nodes, {mesh.n_elements} "
               f"elements; {len(pts)} cells; the solved background traction; max|u| at the cells "
               f"{scale:.3f} (v_inf included); reference: wall_local_ratio {args.ref:g} "

@@ -21,8 +21,6 @@ The error of each is max|u - u_ref| / max|u_ref| against a sum at --ref-tol.
 from __future__ import annotations
 
 import argparse
-import os
-import platform
 import sys
 import time
 from pathlib import Path
@@ -53,6 +51,7 @@ def main() -> None:
         print("response_sum.py: --ref-tol must be in (0, 1e-4) and --reps >= 1", file=sys.stderr)
         sys.exit(2)
 
+    from _timing import machine_line, median_ms
     from dynamics_step import paper_scene, place_cells
     from pbem.bem.petsc import init_petsc
     from pbem.bem.spectral import EwaldMeshSum
@@ -65,28 +64,12 @@ def main() -> None:
         wf = flow.wallflow
         src, W, box = wf._src, wf._W, solver.green.box
         tol = solver.quad.response_sum_tol
-        cpu = ""
-        try:
-            cpu = next(ln.split(":", 1)[1].strip() for ln in open("/proc/cpuinfo")
-                       if ln.startswith("model name"))
-        except (OSError, StopIteration):
-            pass
-        print(f"# response_sum.py  {time.strftime('%Y-%m-%d %H:%M')}  {platform.node()}  "
-              f"{os.cpu_count()} cores  {cpu}")
+        print(machine_line("response_sum.py"))
         print(f"# paper scene, variant {args.variant}: {solver.mesh.n_nodes} nodes, {len(src)} far-rule "
               f"sources; response_sum_tol {tol:g}; errors against tol {args.ref_tol:g}; ms per "
               f"stage (median of {args.reps})")
         one = EwaldMeshSum(box, tol, n_src_hint=len(src), n_tgt_hint=1000,
                            window=solver.quad.ewald_window)
-
-        def timed(f):
-            f()
-            ts = []
-            for _ in range(args.reps):
-                t0 = time.perf_counter()
-                u = f()
-                ts.append(time.perf_counter() - t0)
-            return 1e3 * float(np.median(ts)), u
 
         print(f"{'cells':>6} | {'xi':>6} {'grid':>15} {'ms':>6} {'error':>8} | {'xi':>6} {'grid':>15} "
               f"{'ms':>6} {'error':>8} | {'ms':>6} {'error':>8} {'map nnz':>8} {'build s':>7}")
@@ -108,7 +91,7 @@ def main() -> None:
             for ps, lin in ((one, False), (cls, False), (cls, True)):
                 f = ((lambda ps=ps: ps.prepare_linear(src, W, fc).evaluate(pos)) if lin
                      else (lambda ps=ps: ps.prepare(src, F).evaluate(pos)))
-                t, u = timed(f)
+                t, u = median_ms(f, args.reps)
                 row.append((ps.params, t, float(np.abs(u - ref).max()) / sc))
             (p1, t1, e1), (p2, t2, e2), (_, t3, e3) = row
             print(f"{len(pos):6d} | {p1.xi:6.3f} {str(p1.grid):>15} {t1:6.1f} {e1:8.1e} | {p2.xi:6.3f} "
