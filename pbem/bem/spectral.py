@@ -708,10 +708,10 @@ class EwaldMeshSum:
         """Return prepare(src, W @ f) for a fixed (M x N) sparse W and node values f (N,3), spread by S W.
 
         The product of the window matrix S (grid nodes x M) with W is built once per (src, W)
-        (node_map) and applied to f in place of spreading the M sources: the wall's far-rule
-        sources are M = 3-6 per element but only N nodes carry the traction, and a node's
-        windows overlap (S W has 0.3-0.4 of S's entries on the paper's meshes). Equal to
-        prepare(src, W @ f) to rounding (not bit for bit); the bits do not depend on threads.
+        (node_map) and applied to f in place of spreading the M sources: the wall's far rule
+        has M = 3 points per element (far_degree 2), about 6 per node, and the windows of a
+        node's points overlap (S W has 0.26-0.37 of S's entries on the paper's meshes). Equal
+        to prepare(src, W @ f) to rounding (not bit for bit); the bits do not depend on threads.
         """
         t0 = time.perf_counter()
         src = _points(src, "src")
