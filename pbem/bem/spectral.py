@@ -720,7 +720,9 @@ class EwaldMeshSum:
             raise ValueError(f"W {W.shape} must be (len(src), len(f)) = ({len(src)}, {len(f)})")
         nm = self.node_map(src, W)
         pl = nm.plan
-        F = np.ascontiguousarray(W @ f)
+        Fr = np.ascontiguousarray(nm.Wo @ f)     # W f in the cell-list order; F is its scatter
+        F = np.empty_like(Fr)
+        F[pl.order] = Fr
         t1 = time.perf_counter()
         grid = np.empty((3,) + tuple(int(v) for v in self._n))
         if len(src):
@@ -729,7 +731,7 @@ class EwaldMeshSum:
             grid[:] = 0.0
         self._spread_time = time.perf_counter() - t1
         grid = self._fft_part(grid) if len(src) else grid
-        prep = PreparedSum(owner=self, plan=pl, F=F, Fr=np.ascontiguousarray(nm.Wo @ f), grid=grid,
+        prep = PreparedSum(owner=self, plan=pl, F=F, Fr=Fr, grid=grid,
                            mean=self._tau * F.sum(axis=0) / float(np.prod(self.box)), setup_s=0.0)
         prep.setup_s = time.perf_counter() - t0
         return prep
